@@ -1,0 +1,75 @@
+//! Key expressions, defined once and namespaced by run id:
+//! `roved/<run>/<topic>`.
+
+/// Error for a run id that cannot be a key-expression chunk.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("run id {0:?} must be 1-64 characters of [A-Za-z0-9_-]")]
+pub struct BadRunId(pub String);
+
+/// All key expressions of one run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    prefix: String,
+}
+
+impl Keys {
+    pub fn new(run: &str) -> Result<Self, BadRunId> {
+        let ok = !run.is_empty()
+            && run.len() <= 64
+            && run.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+        if ok {
+            Ok(Keys { prefix: format!("roved/{run}") })
+        } else {
+            Err(BadRunId(run.to_string()))
+        }
+    }
+
+    fn key(&self, rest: &str) -> String {
+        format!("{}/{rest}", self.prefix)
+    }
+
+    /// actor -> learner, oracle: [`crate::TransitionBatch`].
+    pub fn transitions(&self) -> String {
+        self.key("transitions")
+    }
+    /// actor -> anyone: [`crate::EpisodeResult`].
+    pub fn episodes(&self) -> String {
+        self.key("episodes")
+    }
+    /// actor -> launcher: [`crate::EvalResult`].
+    pub fn eval(&self) -> String {
+        self.key("eval")
+    }
+    /// learner -> actor: policy [`crate::WeightSnapshot`].
+    pub fn policy_weights(&self) -> String {
+        self.key("weights/policy")
+    }
+    /// learner -> actor: [`crate::RunControl`].
+    pub fn control(&self) -> String {
+        self.key("control")
+    }
+    /// Queryable of the router: [`crate::LabelRequest`] -> [`crate::LabelBatch`].
+    pub fn router_label(&self) -> String {
+        self.key("router/label")
+    }
+    /// Queryable of the oracle gateway: [`crate::OracleRequest`] -> [`crate::OracleReply`].
+    pub fn oracle_query(&self) -> String {
+        self.key("oracle/query")
+    }
+    /// [`crate::Heartbeat`] of one service.
+    pub fn status(&self, service: &str) -> String {
+        self.key(&format!("status/{service}"))
+    }
+    /// All heartbeats.
+    pub fn status_all(&self) -> String {
+        self.key("status/*")
+    }
+    /// Liveliness token of one service instance.
+    pub fn alive(&self, service: &str, instance: &str) -> String {
+        self.key(&format!("alive/{service}/{instance}"))
+    }
+    /// Liveliness tokens of every instance of a service.
+    pub fn alive_any(&self, service: &str) -> String {
+        self.key(&format!("alive/{service}/*"))
+    }
+}

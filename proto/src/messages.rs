@@ -1,0 +1,283 @@
+//! Message types. Each is plain data; see the crate docs for the encoding.
+
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+/// A vector of `f32` carried as raw little-endian bytes (about 30x cheaper
+/// to encode than a MessagePack array of floats).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Floats(pub Vec<f32>);
+
+impl Serialize for Floats {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut bytes = Vec::with_capacity(self.0.len() * 4);
+        for v in &self.0 {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        serde_bytes::Bytes::new(&bytes).serialize(s)
+    }
+}
+
+impl<'de> Deserialize<'de> for Floats {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let bytes = serde_bytes::ByteBuf::deserialize(d)?;
+        if bytes.len() % 4 != 0 {
+            return Err(serde::de::Error::custom(format!(
+                "float buffer of {} bytes is not a multiple of 4",
+                bytes.len()
+            )));
+        }
+        Ok(Floats(
+            bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        ))
+    }
+}
+
+impl From<Vec<f32>> for Floats {
+    fn from(v: Vec<f32>) -> Self {
+        Floats(v)
+    }
+}
+
+/// One environment step as the actor saw it.
+///
+/// `gt_reward` and `success` are the simulator's ground truth. They are for
+/// the scripted oracle and for evaluation metrics only: the learner stores
+/// them as its reward solely in the `sac-gt` baseline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Transition {
+    /// Global step index of this actor, starting at 0, contiguous.
+    pub seq: u64,
+    /// Episode index of this actor.
+    pub episode: u64,
+    /// Step index inside the episode.
+    pub t: u32,
+    pub obs: Floats,
+    pub action: Floats,
+    pub next_obs: Floats,
+    /// True only for a real terminal state (never in Meta-World).
+    pub terminated: bool,
+    /// True at the time limit.
+    pub truncated: bool,
+    pub gt_reward: f32,
+    pub success: bool,
+}
+
+/// Transitions are sent in small batches to keep the message rate low.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBatch {
+    pub actor: u32,
+    pub transitions: Vec<Transition>,
+}
+
+/// The end of a training episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub actor: u32,
+    pub episode: u64,
+    /// Actor steps taken when the episode ended.
+    pub env_steps: u64,
+    pub length: u32,
+    pub gt_return: f32,
+    /// Max over the episode of `info['success']`.
+    pub success: bool,
+}
+
+/// The outcome of one evaluation (B-Pref: 10 episodes, deterministic policy,
+/// success = max over each episode of `info['success']`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalResult {
+    pub actor: u32,
+    pub env_steps: u64,
+    pub policy_version: u64,
+    pub episodes: u32,
+    pub success_rate: f32,
+    pub mean_return: f32,
+}
+
+/// One named tensor of a weight snapshot, row-major.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<u32>,
+    pub data: Floats,
+}
+
+/// Which model a snapshot holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ModelKind {
+    Policy,
+    RewardEnsemble,
+}
+
+/// Model weights with a monotonically increasing version.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WeightSnapshot {
+    pub kind: ModelKind,
+    pub version: u64,
+    /// Learner's env-step count when the snapshot was taken.
+    pub env_steps: u64,
+    pub tensors: Vec<NamedTensor>,
+}
+
+/// A contiguous segment of one actor's steps `[start_seq, start_seq + len)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct SegmentRef {
+    pub actor: u32,
+    pub start_seq: u64,
+    pub len: u32,
+}
+
+/// Two segments to compare. `pair_id` is unique within a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SegmentPair {
+    pub pair_id: u64,
+    pub left: SegmentRef,
+    pub right: SegmentRef,
+}
+
+/// A preference between the two segments of a pair: the paper's
+/// y = (1,0), (0,1) or (0.5,0.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preference {
+    /// sigma_0 (left) is preferred: y = (1, 0).
+    Left,
+    /// sigma_1 (right) is preferred: y = (0, 1).
+    Right,
+    /// A tie: y = (0.5, 0.5).
+    Equal,
+}
+
+impl Preference {
+    /// Probability mass on the right segment, y(1).
+    pub fn right_mass(self) -> f32 {
+        match self {
+            Preference::Left => 0.0,
+            Preference::Right => 1.0,
+            Preference::Equal => 0.5,
+        }
+    }
+}
+
+/// What answered for a label.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum LabelSource {
+    /// An oracle backend (scripted teacher, Gemini, a person).
+    Oracle(OracleBackend),
+    /// The VLE's label, trusted.
+    Vle,
+    /// The VLE's label, flipped by the filter.
+    VleFlipped,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum OracleBackend {
+    Scripted,
+    Gemini,
+    Human,
+}
+
+impl OracleBackend {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            OracleBackend::Scripted => "scripted",
+            OracleBackend::Gemini => "gemini",
+            OracleBackend::Human => "human",
+        }
+    }
+}
+
+/// How the oracle dealt with one query.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum OracleOutcome {
+    /// A preference (an `Equal` one counts as outcome "equal" in metrics).
+    Answered(Preference),
+    /// The teacher declined (B-Pref skip); the query still used budget.
+    Skipped,
+    /// Not asked: the budget is spent.
+    RefusedOverBudget,
+    /// Not asked: the gateway has no record of a segment's steps.
+    Unavailable,
+}
+
+/// Learner -> router: label these pairs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelRequest {
+    pub request_id: u64,
+    pub pairs: Vec<SegmentPair>,
+}
+
+/// One labelled pair.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Label {
+    pub pair_id: u64,
+    /// `None` when no label could be had (skipped, over budget, unavailable).
+    pub preference: Option<Preference>,
+    pub source: LabelSource,
+    pub outcome: OracleOutcome,
+}
+
+/// Router -> learner: the labels for a request, with the oracle budget state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelBatch {
+    pub request_id: u64,
+    pub labels: Vec<Label>,
+    pub oracle_used: u64,
+    pub oracle_budget: u64,
+}
+
+/// Router -> oracle gateway.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OracleRequest {
+    pub request_id: u64,
+    pub pairs: Vec<SegmentPair>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OracleAnswer {
+    pub pair_id: u64,
+    pub outcome: OracleOutcome,
+}
+
+/// Oracle gateway -> router.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OracleReply {
+    pub request_id: u64,
+    pub backend: OracleBackend,
+    pub answers: Vec<OracleAnswer>,
+    pub used: u64,
+    pub budget: u64,
+}
+
+/// An error reply to a query (the request could not be served at all).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorReply {
+    pub message: String,
+}
+
+/// Learner -> actor: flow control, so that the update-to-step ratio stays
+/// at PEBBLE's one gradient step per environment step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunControl {
+    /// The actor may take steps while its step count is below this.
+    pub allowed_env_steps: u64,
+    /// The run is over: finish and exit.
+    pub stop: bool,
+}
+
+/// Periodic status of a service, for the launcher's progress line and logs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Heartbeat {
+    pub service: String,
+    pub instance: String,
+    pub uptime_s: f64,
+    /// Named figures (e.g. `env_steps`, `updates`, `oracle_used`).
+    pub figures: Vec<(String, f64)>,
+    /// The service has finished its work for the run.
+    pub finished: bool,
+}
+
+impl Heartbeat {
+    pub fn figure(&self, name: &str) -> Option<f64> {
+        self.figures.iter().find(|(n, _)| n == name).map(|(_, v)| *v)
+    }
+}

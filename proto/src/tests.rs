@@ -1,0 +1,167 @@
+use super::*;
+use std::fmt::Debug;
+
+fn seg(start: u64) -> SegmentRef {
+    SegmentRef { actor: 0, start_seq: start, len: 50 }
+}
+
+fn transition(seq: u64) -> Transition {
+    Transition {
+        seq,
+        episode: 3,
+        t: 7,
+        obs: Floats(vec![0.5; 39]),
+        action: Floats(vec![-1.0, 0.0, 1.0, 0.25]),
+        next_obs: Floats(vec![0.25; 39]),
+        terminated: false,
+        truncated: true,
+        gt_reward: 4.5,
+        success: true,
+    }
+}
+
+/// Every message type, one value each.
+fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError>)) {
+    fn case<T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + Debug + 'static>(
+        v: T,
+        f: &mut dyn FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError>),
+    ) {
+        let bytes = encode(&v);
+        let check = move |b: &[u8]| -> Result<(), DecodeError> {
+            let back: T = decode(b)?;
+            assert_eq!(back, v);
+            Ok(())
+        };
+        f(bytes, &check);
+    }
+    let pair = SegmentPair { pair_id: 9, left: seg(0), right: seg(100) };
+    case(TransitionBatch { actor: 1, transitions: vec![transition(0), transition(1)] }, &mut f);
+    case(EpisodeResult { actor: 0, episode: 2, env_steps: 1500, length: 500, gt_return: 812.5, success: true }, &mut f);
+    case(EvalResult { actor: 0, env_steps: 10_000, policy_version: 4, episodes: 10, success_rate: 0.8, mean_return: 3000.0 }, &mut f);
+    case(
+        WeightSnapshot {
+            kind: ModelKind::Policy,
+            version: 12,
+            env_steps: 5000,
+            tensors: vec![NamedTensor { name: "l0.weight".into(), shape: vec![2, 3], data: Floats(vec![1., 2., 3., 4., 5., 6.]) }],
+        },
+        &mut f,
+    );
+    case(LabelRequest { request_id: 5, pairs: vec![pair, pair] }, &mut f);
+    case(
+        LabelBatch {
+            request_id: 5,
+            labels: vec![
+                Label { pair_id: 9, preference: Some(Preference::Right), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Right) },
+                Label { pair_id: 10, preference: None, source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::RefusedOverBudget },
+                Label { pair_id: 11, preference: Some(Preference::Left), source: LabelSource::VleFlipped, outcome: OracleOutcome::Skipped },
+            ],
+            oracle_used: 250,
+            oracle_budget: 2000,
+        },
+        &mut f,
+    );
+    case(OracleRequest { request_id: 1, pairs: vec![pair] }, &mut f);
+    case(
+        OracleReply {
+            request_id: 1,
+            backend: OracleBackend::Gemini,
+            answers: vec![
+                OracleAnswer { pair_id: 9, outcome: OracleOutcome::Answered(Preference::Equal) },
+                OracleAnswer { pair_id: 10, outcome: OracleOutcome::Unavailable },
+            ],
+            used: 1,
+            budget: 10,
+        },
+        &mut f,
+    );
+    case(ErrorReply { message: "bad".into() }, &mut f);
+    case(RunControl { allowed_env_steps: 1500, stop: false }, &mut f);
+    case(
+        Heartbeat { service: "learner".into(), instance: "a".into(), uptime_s: 1.5, figures: vec![("updates".into(), 3.0)], finished: false },
+        &mut f,
+    );
+}
+
+#[test]
+fn every_message_round_trips() {
+    let mut n = 0;
+    check_all(|bytes, check| {
+        check(&bytes).unwrap();
+        n += 1;
+    });
+    assert_eq!(n, 11);
+}
+
+#[test]
+fn every_truncation_is_an_error_not_a_panic() {
+    check_all(|bytes, check| {
+        for cut in 0..bytes.len() {
+            let err = check(&bytes[..cut]).expect_err("a truncated message must not decode");
+            assert!(
+                matches!(err, DecodeError::Truncated | DecodeError::Malformed(_)),
+                "cut at {cut}: {err:?}"
+            );
+        }
+    });
+}
+
+#[test]
+fn truncation_is_reported_as_truncated() {
+    let bytes = encode(&RunControl { allowed_env_steps: 1_000_000, stop: false });
+    assert_eq!(decode::<RunControl>(&bytes[..bytes.len() - 2]), Err(DecodeError::Truncated));
+    assert_eq!(decode::<RunControl>(&[]), Err(DecodeError::Truncated));
+}
+
+#[test]
+fn wrong_version_is_refused() {
+    #[derive(serde::Serialize)]
+    struct Old(u16, RunControl);
+    let bytes = rmp_serde::to_vec(&Old(SCHEMA_VERSION + 1, RunControl { allowed_env_steps: 1, stop: false })).unwrap();
+    assert_eq!(
+        decode::<RunControl>(&bytes),
+        Err(DecodeError::UnknownVersion { found: SCHEMA_VERSION + 1, expected: SCHEMA_VERSION })
+    );
+}
+
+#[test]
+fn oversized_input_is_refused_before_decoding() {
+    let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect() });
+    assert_eq!(
+        decode_with_limit::<TransitionBatch>(&bytes, 100),
+        Err(DecodeError::TooLarge { size: bytes.len(), limit: 100 })
+    );
+    assert!(decode_with_limit::<TransitionBatch>(&bytes, bytes.len()).is_ok());
+}
+
+#[test]
+fn wrong_type_and_garbage_are_malformed() {
+    let bytes = encode(&RunControl { allowed_env_steps: 1, stop: true });
+    assert!(matches!(decode::<TransitionBatch>(&bytes), Err(DecodeError::Malformed(_))));
+    let garbage: Vec<u8> = (0..255u8).map(|i| i.wrapping_mul(37)).collect();
+    assert!(decode::<TransitionBatch>(&garbage).is_err());
+    let mut extra = bytes.clone();
+    extra.push(0);
+    assert_eq!(decode::<RunControl>(&extra), Err(DecodeError::TrailingBytes(1)));
+}
+
+#[test]
+fn float_buffers_of_odd_length_are_malformed() {
+    #[derive(serde::Serialize)]
+    struct Raw(u16, (serde_bytes::ByteBuf,));
+    let bytes = rmp_serde::to_vec(&Raw(SCHEMA_VERSION, (serde_bytes::ByteBuf::from(vec![1u8, 2, 3]),))).unwrap();
+    #[derive(serde::Deserialize, Debug)]
+    #[allow(dead_code)]
+    struct OneFloats(Floats);
+    assert!(matches!(decode::<OneFloats>(&bytes), Err(DecodeError::Malformed(_))));
+}
+
+#[test]
+fn run_ids_are_validated_and_keys_namespaced() {
+    let k = Keys::new("exp-1_a").unwrap();
+    assert_eq!(k.transitions(), "roved/exp-1_a/transitions");
+    assert_eq!(k.alive("router", "r0"), "roved/exp-1_a/alive/router/r0");
+    assert!(Keys::new("a/b").is_err());
+    assert!(Keys::new("").is_err());
+    assert!(Keys::new("x*").is_err());
+}

@@ -1,0 +1,120 @@
+//! Flags shared by every service, and the one path from flags, environment
+//! and config file to a Zenoh configuration.
+
+use crate::{config::ZenohSection, RunConfig, StartError};
+use clap::{Args, ValueEnum};
+use std::path::PathBuf;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Human,
+    Json,
+}
+
+/// Flags every service binary takes (flatten into its own clap parser).
+#[derive(Debug, Clone, Args)]
+pub struct ServiceArgs {
+    /// Run config (TOML). Without it, the built-in defaults.
+    #[arg(long, env = "ROVED_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Override a config field: `--set section.field=value` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// Zenoh mode: peer or client (overrides zenoh.mode).
+    #[arg(long, env = "ROVED_ZENOH_MODE")]
+    pub zenoh_mode: Option<String>,
+    /// Zenoh endpoint to listen on (repeatable; replaces zenoh.listen).
+    #[arg(long, env = "ROVED_ZENOH_LISTEN", value_delimiter = ',')]
+    pub listen: Vec<String>,
+    /// Zenoh endpoint to connect to (repeatable; replaces zenoh.connect).
+    #[arg(long, env = "ROVED_ZENOH_CONNECT", value_delimiter = ',')]
+    pub connect: Vec<String>,
+    /// Zenoh JSON5 config file used as the base (overrides zenoh.config_file).
+    #[arg(long, env = "ROVED_ZENOH_CONFIG")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Address of the /metrics and /healthz HTTP endpoint.
+    #[arg(long, env = "ROVED_METRICS_ADDR", default_value = "127.0.0.1:0")]
+    pub metrics_addr: String,
+    #[arg(long, env = "ROVED_LOG_FORMAT", value_enum, default_value = "human")]
+    pub log_format: LogFormat,
+    /// Instance name of this replica (default: service name and pid).
+    #[arg(long, env = "ROVED_INSTANCE")]
+    pub instance: Option<String>,
+    /// Directory of the run (ledgers, checkpoints). Default: runs_dir/name.
+    #[arg(long, env = "ROVED_RUN_DIR")]
+    pub run_dir: Option<PathBuf>,
+}
+
+impl ServiceArgs {
+    pub fn load_config(&self) -> Result<RunConfig, StartError> {
+        let mut config = RunConfig::load(self.config.as_deref(), &self.overrides)?;
+        let z = &mut config.zenoh;
+        if let Some(m) = &self.zenoh_mode {
+            z.mode = m.clone();
+        }
+        if !self.listen.is_empty() {
+            z.listen = self.listen.clone();
+        }
+        if !self.connect.is_empty() {
+            z.connect = self.connect.clone();
+        }
+        if let Some(f) = &self.zenoh_config {
+            z.config_file = Some(f.display().to_string());
+        }
+        config.validate().map_err(StartError::Invalid)?;
+        Ok(config)
+    }
+
+    pub fn run_dir(&self, config: &RunConfig) -> PathBuf {
+        self.run_dir.clone().unwrap_or_else(|| PathBuf::from(&config.run.runs_dir).join(&config.run.name))
+    }
+}
+
+/// Builds the Zenoh config: the optional base file, then mode and explicit
+/// endpoints. Multicast scouting is always off (it fails in containers and
+/// is not wanted on loopback); gossip stays on so that peers given one seed
+/// endpoint still form a full mesh.
+pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
+    let zerr = |e: Box<dyn std::error::Error + Send + Sync>| StartError::Zenoh(e.to_string());
+    let mut config = match &z.config_file {
+        Some(path) => zenoh::Config::from_file(path).map_err(|e| StartError::Config {
+            path: path.clone(),
+            message: format!("not a valid zenoh config: {e}"),
+        })?,
+        None => zenoh::Config::default(),
+    };
+    config.insert_json5("mode", &serde_json::to_string(&z.mode).unwrap()).map_err(zerr)?;
+    config.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
+    if !z.listen.is_empty() {
+        config.insert_json5("listen/endpoints", &serde_json::to_string(&z.listen).unwrap()).map_err(zerr)?;
+    }
+    if !z.connect.is_empty() {
+        config.insert_json5("connect/endpoints", &serde_json::to_string(&z.connect).unwrap()).map_err(zerr)?;
+    }
+    Ok(config)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zenoh_config_has_endpoints_and_no_multicast() {
+        let z = ZenohSection {
+            listen: vec!["tcp/127.0.0.1:7601".into()],
+            connect: vec!["tcp/127.0.0.1:7600".into()],
+            ..Default::default()
+        };
+        let c = zenoh_config(&z).unwrap();
+        let text = format!("{c}");
+        assert!(text.contains("tcp/127.0.0.1:7601") && text.contains("tcp/127.0.0.1:7600"), "{text}");
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
+        assert_eq!(c.get_json("mode").unwrap(), "\"peer\"");
+    }
+
+    #[test]
+    fn bad_endpoint_is_an_error() {
+        let z = ZenohSection { listen: vec!["nonsense".into()], ..Default::default() };
+        assert!(zenoh_config(&z).is_err());
+    }
+}

@@ -1,0 +1,458 @@
+//! The run configuration.
+//!
+//! One TOML file configures a whole run; every service reads the sections it
+//! needs. Every default is the paper's value (Sec. V-A) or, where the paper
+//! is silent, PEBBLE/B-Pref's. `deploy/roved.toml` documents each field and a
+//! test keeps it equal to these defaults.
+
+use crate::StartError;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Which algorithm the run trains with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// PEBBLE: reward learned from oracle preferences only.
+    Pebble,
+    /// SAC on the simulator's ground-truth reward (sanity baseline).
+    SacGt,
+}
+
+impl Method {
+    pub fn needs_oracle(self) -> bool {
+        matches!(self, Method::Pebble)
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    pub run: RunSection,
+    pub env: EnvSection,
+    pub actor: ActorSection,
+    pub sac: SacConfig,
+    pub unsup: UnsupConfig,
+    pub reward: RewardConfig,
+    pub feedback: FeedbackConfig,
+    pub teacher: TeacherConfig,
+    pub oracle: OracleConfig,
+    pub python: PythonSection,
+    pub zenoh: ZenohSection,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Run id: names `runs/<name>/` and namespaces every Zenoh key.
+    pub name: String,
+    pub method: Method,
+    pub seed: u64,
+    /// Environment steps of the whole run.
+    pub total_env_steps: u64,
+    /// Where run directories are made.
+    pub runs_dir: String,
+    /// Learner checkpoint every this many env steps (0: only at the end).
+    pub checkpoint_every: u64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection {
+            name: "roved".into(),
+            method: Method::Pebble,
+            seed: 1,
+            total_env_steps: 1_000_000,
+            runs_dir: "runs".into(),
+            checkpoint_every: 50_000,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvSection {
+    /// Any Meta-World v3 task name.
+    pub task: String,
+    /// Keep one goal for the whole run (default: a new random goal each
+    /// episode, as B-Pref).
+    pub fixed_goal: bool,
+}
+
+impl Default for EnvSection {
+    fn default() -> Self {
+        EnvSection { task: "drawer-close-v3".into(), fixed_goal: false }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorSection {
+    /// Uniform random actions for this many first steps (paper: 1K).
+    pub num_seed_steps: u64,
+    /// Evaluate every this many env steps.
+    pub eval_every: u64,
+    /// Evaluation episodes (B-Pref: 10).
+    pub eval_episodes: u32,
+    /// Transitions per published batch.
+    pub transition_batch: usize,
+    /// How far the actor may run ahead of the learner's gradient updates.
+    pub max_lead: u64,
+}
+
+impl Default for ActorSection {
+    fn default() -> Self {
+        ActorSection { num_seed_steps: 1000, eval_every: 10_000, eval_episodes: 10, transition_batch: 50, max_lead: 500 }
+    }
+}
+
+/// Soft Actor-Critic (paper Sec. V-A; the rest as B-Pref).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    pub hidden: usize,
+    pub layers: usize,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub alpha_lr: f64,
+    pub critic_tau: f64,
+    pub batch_size: usize,
+    pub gamma: f64,
+    pub critic_target_update_every: u64,
+    pub actor_update_every: u64,
+    pub init_alpha: f64,
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+    /// Gradient updates per env step (PEBBLE: 1).
+    pub updates_per_step: u64,
+    /// Publish policy weights every this many updates.
+    pub publish_every: u64,
+    pub replay_capacity: usize,
+    /// Gradient updates right after the critic reset that ends the
+    /// unsupervised phase (B-Pref `reset_update`).
+    pub reset_updates: u64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            hidden: 256,
+            layers: 3,
+            actor_lr: 1e-4,
+            critic_lr: 1e-4,
+            alpha_lr: 1e-4,
+            critic_tau: 5e-3,
+            batch_size: 512,
+            gamma: 0.99,
+            critic_target_update_every: 2,
+            actor_update_every: 1,
+            init_alpha: 0.1,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            updates_per_step: 1,
+            publish_every: 250,
+            replay_capacity: 1_000_000,
+            reset_updates: 100,
+        }
+    }
+}
+
+/// Unsupervised pre-training with a k-NN state-entropy reward (PEBBLE).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UnsupConfig {
+    /// Paper: 5K steps after the 1K random ones.
+    pub steps: u64,
+    pub k: usize,
+}
+
+impl Default for UnsupConfig {
+    fn default() -> Self {
+        UnsupConfig { steps: 5000, k: 5 }
+    }
+}
+
+/// The reward-model ensemble (paper Sec. V-A).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    pub ensemble: usize,
+    pub hidden: usize,
+    pub layers: usize,
+    pub lr: f64,
+    pub batch_size: usize,
+    /// Gradient steps per reward update.
+    pub steps_per_update: usize,
+    pub segment_len: u32,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig { ensemble: 3, hidden: 256, layers: 3, lr: 3e-4, batch_size: 128, steps_per_update: 200, segment_len: 50 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PairSampling {
+    Uniform,
+    /// Top-N ensemble disagreement from a larger uniform candidate pool.
+    Disagreement,
+}
+
+/// The feedback schedule (paper Sec. V-A).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FeedbackConfig {
+    /// Oracle labels asked right after the warm-up steps.
+    pub initial_pairs: usize,
+    /// A feedback round every this many env steps.
+    pub every: u64,
+    /// Pairs per round (N).
+    pub pairs_per_round: usize,
+    pub sampling: PairSampling,
+    /// Candidate pool = this times N for disagreement sampling.
+    pub candidate_factor: usize,
+    /// Seconds the learner waits for a round's labels.
+    pub label_timeout_s: f64,
+}
+
+impl Default for FeedbackConfig {
+    fn default() -> Self {
+        FeedbackConfig {
+            initial_pairs: 250,
+            every: 3000,
+            pairs_per_round: 128,
+            sampling: PairSampling::Disagreement,
+            candidate_factor: 10,
+            label_timeout_s: 600.0,
+        }
+    }
+}
+
+/// B-Pref scripted teacher. `preset` picks the values; any field set here
+/// as well overrides the preset's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TeacherConfig {
+    /// oracle | mistake | noisy | skip | myopic | equal
+    pub preset: String,
+    pub beta: Option<f64>,
+    pub gamma: Option<f64>,
+    pub eps_mistake: Option<f64>,
+    pub eps_skip: Option<f64>,
+    pub eps_equal: Option<f64>,
+}
+
+impl Default for TeacherConfig {
+    fn default() -> Self {
+        TeacherConfig { preset: "oracle".into(), beta: None, gamma: None, eps_mistake: None, eps_skip: None, eps_equal: None }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OracleKind {
+    Scripted,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OracleConfig {
+    pub backend: OracleKind,
+    /// Most oracle queries of the whole run; never exceeded.
+    pub budget: u64,
+    /// Append-only ledger of every query answered (relative paths are
+    /// inside the run directory). It survives a restart of the gateway.
+    pub ledger: String,
+}
+
+impl Default for OracleConfig {
+    fn default() -> Self {
+        OracleConfig { backend: OracleKind::Scripted, budget: 2000, ledger: "oracle-ledger.jsonl".into() }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PythonSection {
+    /// The virtual environment that has `metaworld`.
+    pub venv: String,
+    /// MUJOCO_GL for headless rendering (egl or osmesa).
+    pub mujoco_gl: String,
+}
+
+impl Default for PythonSection {
+    fn default() -> Self {
+        PythonSection { venv: ".venv".into(), mujoco_gl: "egl".into() }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ZenohSection {
+    /// peer (default) or client (to a zenohd router).
+    pub mode: String,
+    /// Endpoints to connect to. The launcher adds the loopback mesh.
+    pub connect: Vec<String>,
+    /// Endpoints to listen on.
+    pub listen: Vec<String>,
+    /// Optional zenoh JSON5 config file used as the base.
+    pub config_file: Option<String>,
+    /// The launcher's loopback ports start here (one per service).
+    pub base_port: u16,
+    /// The launcher's metrics ports start here (one per service).
+    pub metrics_base_port: u16,
+}
+
+impl Default for ZenohSection {
+    fn default() -> Self {
+        ZenohSection {
+            mode: "peer".into(),
+            connect: vec![],
+            listen: vec![],
+            config_file: None,
+            base_port: 7600,
+            metrics_base_port: 9600,
+        }
+    }
+}
+
+impl RunConfig {
+    /// Loads the config: defaults, then the file (if any), then each
+    /// `section.field=value` override (the value is TOML; a bare word is a
+    /// string). Unknown fields are errors that name the file.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self, StartError> {
+        let label = path.map(|p| p.display().to_string()).unwrap_or_else(|| "<defaults>".into());
+        let err = |message: String| StartError::Config { path: label.clone(), message };
+        let mut value: toml::Value = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| err(format!("cannot read it ({e}); pass an existing file with --config")))?;
+                toml::from_str(&text).map_err(|e| err(format!("not valid TOML: {e}")))?
+            }
+            None => toml::Value::Table(Default::default()),
+        };
+        for o in overrides {
+            apply_override(&mut value, o).map_err(|m| err(format!("override {o:?}: {m}")))?;
+        }
+        let config: RunConfig = value.try_into().map_err(|e: toml::de::Error| err(e.to_string()))?;
+        config.validate().map_err(|m| err(m))?;
+        Ok(config)
+    }
+
+    /// The config as TOML (what the launcher writes into the run directory).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+
+    /// Range checks that serde cannot express.
+    pub fn validate(&self) -> Result<(), String> {
+        roved_proto::Keys::new(&self.run.name).map_err(|e| format!("run.name: {e}"))?;
+        let positive = [
+            ("sac.batch_size", self.sac.batch_size as u64),
+            ("sac.hidden", self.sac.hidden as u64),
+            ("sac.layers", self.sac.layers as u64),
+            ("sac.critic_target_update_every", self.sac.critic_target_update_every),
+            ("sac.actor_update_every", self.sac.actor_update_every),
+            ("sac.publish_every", self.sac.publish_every),
+            ("reward.ensemble", self.reward.ensemble as u64),
+            ("reward.batch_size", self.reward.batch_size as u64),
+            ("reward.segment_len", self.reward.segment_len as u64),
+            ("reward.layers", self.reward.layers as u64),
+            ("feedback.every", self.feedback.every),
+            ("feedback.candidate_factor", self.feedback.candidate_factor as u64),
+            ("actor.transition_batch", self.actor.transition_batch as u64),
+            ("actor.eval_every", self.actor.eval_every),
+            ("actor.max_lead", self.actor.max_lead),
+            ("unsup.k", self.unsup.k as u64),
+        ];
+        for (name, v) in positive {
+            if v == 0 {
+                return Err(format!("{name} must be positive"));
+            }
+        }
+        if !(0.0..1.0).contains(&self.sac.gamma) {
+            return Err("sac.gamma must be in [0, 1)".into());
+        }
+        if self.sac.log_std_min >= self.sac.log_std_max {
+            return Err("sac.log_std_min must be below sac.log_std_max".into());
+        }
+        if self.sac.replay_capacity < self.sac.batch_size {
+            return Err("sac.replay_capacity must hold at least one batch".into());
+        }
+        if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
+            return Err(format!("zenoh.mode {:?} must be \"peer\" or \"client\"", self.zenoh.mode));
+        }
+        Ok(())
+    }
+}
+
+/// Sets `a.b.c = value` in a TOML table, creating tables on the way.
+fn apply_override(root: &mut toml::Value, spec: &str) -> Result<(), String> {
+    let (path, raw) = spec.split_once('=').ok_or("expected section.field=value")?;
+    let parts: Vec<&str> = path.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err("empty key".into());
+    }
+    let raw = raw.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let mut node = root;
+    for p in &parts[..parts.len() - 1] {
+        let table = node.as_table_mut().ok_or_else(|| format!("{p} is not a table"))?;
+        node = table.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default()));
+    }
+    let table = node.as_table_mut().ok_or("parent is not a table")?;
+    table.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers() {
+        let c = RunConfig::default();
+        assert_eq!((c.sac.hidden, c.sac.layers, c.sac.actor_lr, c.sac.critic_tau), (256, 3, 1e-4, 5e-3));
+        assert_eq!((c.reward.ensemble, c.reward.lr, c.reward.batch_size, c.reward.steps_per_update), (3, 3e-4, 128, 200));
+        assert_eq!((c.actor.num_seed_steps, c.unsup.steps, c.unsup.k), (1000, 5000, 5));
+        assert_eq!((c.feedback.initial_pairs, c.feedback.every, c.feedback.pairs_per_round, c.reward.segment_len), (250, 3000, 128, 50));
+    }
+
+    #[test]
+    fn documented_file_matches_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/roved.toml");
+        let from_file = RunConfig::load(Some(&path), &[]).unwrap();
+        assert_eq!(from_file, RunConfig::default(), "deploy/roved.toml drifted from the code defaults");
+        // Every section and field of the defaults appears in the file.
+        let text = std::fs::read_to_string(&path).unwrap();
+        let file: toml::Table = toml::from_str(&text).unwrap();
+        let defaults: toml::Table = toml::from_str(&RunConfig::default().to_toml()).unwrap();
+        for (section, fields) in defaults {
+            for key in fields.as_table().unwrap().keys() {
+                assert!(
+                    file.get(&section).and_then(|s| s.get(key)).is_some(),
+                    "deploy/roved.toml does not document {section}.{key}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn overrides_apply_and_unknown_fields_fail() {
+        let c = RunConfig::load(None, &["sac.batch_size=256".into(), "env.task=door-open-v3".into(), "run.method=\"sac-gt\"".into()]).unwrap();
+        assert_eq!(c.sac.batch_size, 256);
+        assert_eq!(c.env.task, "door-open-v3");
+        assert_eq!(c.run.method, Method::SacGt);
+        let e = RunConfig::load(None, &["sac.batch_sise=256".into()]).unwrap_err().to_string();
+        assert!(e.contains("batch_sise"), "{e}");
+        let e = RunConfig::load(None, &["sac.batch_size=0".into()]).unwrap_err().to_string();
+        assert!(e.contains("sac.batch_size must be positive"), "{e}");
+        let e = RunConfig::load(Some(Path::new("/nonexistent/x.toml")), &[]).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/x.toml"), "{e}");
+    }
+}

@@ -1,0 +1,108 @@
+//! Prometheus metrics and the `/metrics` + `/healthz` HTTP endpoint.
+
+use crate::StartError;
+use prometheus::{Encoder, IntCounterVec, Opts, Registry, TextEncoder};
+use std::net::SocketAddr;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpListener;
+
+/// A service's metrics registry with the counters every service has.
+#[derive(Clone)]
+pub struct Metrics {
+    pub registry: Registry,
+    /// Messages that could not be decoded, by topic.
+    pub malformed: IntCounterVec,
+}
+
+impl Metrics {
+    pub fn new(service: &str) -> Self {
+        let registry = Registry::new_custom(Some("roved".into()), Some([("service".to_string(), service.to_string())].into()))
+            .expect("valid registry labels");
+        let malformed = IntCounterVec::new(
+            Opts::new("malformed_messages_total", "Messages that failed to decode and were dropped"),
+            &["topic"],
+        )
+        .unwrap();
+        registry.register(Box::new(malformed.clone())).unwrap();
+        Metrics { registry, malformed }
+    }
+
+    /// Registers a counter family and returns it.
+    pub fn counter_vec(&self, name: &str, help: &str, labels: &[&str]) -> IntCounterVec {
+        let c = IntCounterVec::new(Opts::new(name, help), labels).expect("valid metric");
+        self.registry.register(Box::new(c.clone())).expect("metric registered once");
+        c
+    }
+
+    /// Registers a gauge and returns it.
+    pub fn gauge(&self, name: &str, help: &str) -> prometheus::Gauge {
+        let g = prometheus::Gauge::new(name, help).expect("valid metric");
+        self.registry.register(Box::new(g.clone())).expect("metric registered once");
+        g
+    }
+
+    /// The text exposition of every metric.
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        TextEncoder::new().encode(&self.registry.gather(), &mut buf).expect("text encoding");
+        String::from_utf8(buf).expect("utf-8 exposition")
+    }
+
+    /// Serves `/metrics` and `/healthz` on `addr` until the task is dropped.
+    /// Returns the bound address (useful with port 0).
+    pub async fn serve(&self, addr: &str) -> Result<SocketAddr, StartError> {
+        let listener = TcpListener::bind(addr)
+            .await
+            .map_err(|source| StartError::Bind { addr: addr.to_string(), source })?;
+        let bound = listener.local_addr().map_err(|source| StartError::Bind { addr: addr.to_string(), source })?;
+        let metrics = self.clone();
+        tokio::spawn(async move {
+            loop {
+                let Ok((mut stream, _)) = listener.accept().await else { continue };
+                let metrics = metrics.clone();
+                tokio::spawn(async move {
+                    let mut buf = [0u8; 2048];
+                    let n = match tokio::time::timeout(std::time::Duration::from_secs(5), stream.read(&mut buf)).await {
+                        Ok(Ok(n)) => n,
+                        _ => return,
+                    };
+                    let request = String::from_utf8_lossy(&buf[..n]);
+                    let path = request.split_whitespace().nth(1).unwrap_or("");
+                    let (status, ctype, body) = match path {
+                        "/metrics" => ("200 OK", "text/plain; version=0.0.4", metrics.render()),
+                        "/healthz" => ("200 OK", "text/plain", "ok\n".to_string()),
+                        _ => ("404 Not Found", "text/plain", "not found\n".to_string()),
+                    };
+                    let head = format!(
+                        "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+                        body.len()
+                    );
+                    let _ = stream.write_all(head.as_bytes()).await;
+                    let _ = stream.write_all(body.as_bytes()).await;
+                    let _ = stream.shutdown().await;
+                });
+            }
+        });
+        Ok(bound)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn serves_metrics_and_health() {
+        let m = Metrics::new("test");
+        m.malformed.with_label_values(&["x"]).inc();
+        let addr = m.serve("127.0.0.1:0").await.unwrap();
+        for (path, want) in [("/metrics", "roved_malformed_messages_total{topic=\"x\",service=\"test\"} 1"), ("/healthz", "ok")] {
+            let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+            s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes()).await.unwrap();
+            let mut out = String::new();
+            s.read_to_string(&mut out).await.unwrap();
+            assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+            assert!(out.contains(want), "{out}");
+        }
+    }
+}
