@@ -281,3 +281,8 @@ impl Heartbeat {
         self.figures.iter().find(|(n, _)| n == name).map(|(_, v)| *v)
     }
 }
+
+/// Observation size of every Meta-World v3 task.
+pub const META_WORLD_OBS_DIM: usize = 39;
+/// Action size of every Meta-World v3 task.
+pub const META_WORLD_ACTION_DIM: usize = 4;

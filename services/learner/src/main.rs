@@ -1,0 +1,218 @@
+//! roved-learner: wires [`roved_learner::Learner`] to Zenoh.
+//!
+//! In: transitions. Out: policy weights, run control (flow control for the
+//! actor), label requests to the router, heartbeats.
+
+use anyhow::Context;
+use clap::Parser;
+use roved_learner::{Learner, Work};
+use roved_nn::snapshot;
+use roved_proto::{
+    encode, ErrorReply, LabelBatch, ModelKind, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
+    META_WORLD_OBS_DIM,
+};
+use roved_runtime::{service::decode_counted, Service, ServiceArgs};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(about = "roved learner: SAC, PEBBLE reward learning, weight publishing")]
+struct Args {
+    #[command(flatten)]
+    service: ServiceArgs,
+}
+
+type Figures = Arc<Mutex<(Vec<(String, f64)>, bool)>>;
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let svc = Service::start("learner", &args.service).await?;
+    let keys = svc.keys.clone();
+
+    let (tx, rx) = mpsc::channel::<TransitionBatch>();
+    let malformed = svc.metrics.malformed.clone();
+    let topic = keys.transitions();
+    let _sub = svc
+        .session
+        .declare_subscriber(keys.transitions())
+        .callback(move |sample| {
+            if let Some(b) = decode_counted::<TransitionBatch>(&malformed, &topic, &sample.payload().to_bytes()) {
+                let _ = tx.send(b);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe transitions: {e}"))?;
+
+    let figures: Figures = Arc::new(Mutex::new((vec![], false)));
+    let f = figures.clone();
+    svc.spawn_heartbeat(move || f.lock().unwrap().clone());
+
+    if svc.config.run.method.needs_oracle() && !svc.wait_for_services(&["router", "oracle"]).await {
+        svc.close().await;
+        return Ok(());
+    }
+    let svc = Arc::new(svc);
+    let s2 = svc.clone();
+    let result = tokio::task::spawn_blocking(move || run(&s2, rx, figures)).await?;
+    if let Err(e) = &result {
+        tracing::error!(error = %e, "learner failed");
+    }
+    // Let the last control/heartbeat go out, then close.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    if let Ok(svc) = Arc::try_unwrap(svc) {
+        svc.close().await;
+    }
+    result
+}
+
+fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures) -> anyhow::Result<()> {
+    let cfg = &svc.config;
+    let keys = &svc.keys;
+    let mut learner = Learner::new(cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?;
+    let session = &svc.session;
+    let put = |key: String, bytes: Vec<u8>| {
+        if let Err(e) = session.put(key, bytes).wait() {
+            tracing::warn!(error = %e, "publish failed");
+        }
+    };
+    let checkpoints = svc.run_dir.join("checkpoints");
+    let started = Instant::now();
+    let (mut idle, mut label_wait) = (Duration::ZERO, Duration::ZERO);
+    let mut last_control = Instant::now() - Duration::from_secs(1);
+    let mut next_checkpoint = cfg.run.checkpoint_every;
+    let mut finished = false;
+    let publish_weights = |learner: &Learner| -> anyhow::Result<()> {
+        let snap = WeightSnapshot {
+            kind: ModelKind::Policy,
+            version: learner.sac.updates,
+            env_steps: learner.processed(),
+            tensors: snapshot::export(&learner.sac.actor_vars)?,
+        };
+        put(keys.policy_weights(), encode(&snap));
+        Ok(())
+    };
+
+    while !svc.shutdown.is_triggered() {
+        while let Ok(b) = rx.try_recv() {
+            learner.add_transitions(&b)?;
+        }
+        if last_control.elapsed() > Duration::from_millis(100) {
+            put(keys.control(), encode(&RunControl { allowed_env_steps: learner.allowed_env_steps(), stop: finished }));
+            last_control = Instant::now();
+            update_figures(&figures, &learner, started, idle, label_wait, finished);
+        }
+        if finished {
+            std::thread::sleep(Duration::from_millis(100));
+            continue;
+        }
+        match learner.poll()? {
+            Work::Idle => {
+                let t = Instant::now();
+                if let Ok(b) = rx.recv_timeout(Duration::from_millis(20)) {
+                    learner.add_transitions(&b)?;
+                }
+                idle += t.elapsed();
+            }
+            Work::Query(req) => {
+                let t = Instant::now();
+                let n = req.pairs.len();
+                match ask_router(svc, &req) {
+                    Ok(batch) => {
+                        label_wait += t.elapsed();
+                        let stats = learner.apply_labels(&batch)?;
+                        tracing::info!(
+                            pairs = n,
+                            labelled = batch.labels.iter().filter(|l| l.preference.is_some()).count(),
+                            oracle_used = batch.oracle_used,
+                            budget = batch.oracle_budget,
+                            prefs = learner.prefs.len(),
+                            ?stats,
+                            "feedback round"
+                        );
+                    }
+                    Err(e) => {
+                        label_wait += t.elapsed();
+                        tracing::error!(error = %e, "feedback round failed; training goes on");
+                        learner.abandon_labels();
+                    }
+                }
+            }
+            Work::Stepped { updates } => {
+                if updates > 0 && learner.sac.updates % cfg.sac.publish_every < updates {
+                    publish_weights(&learner)?;
+                }
+                if cfg.run.checkpoint_every > 0 && learner.processed() >= next_checkpoint {
+                    learner.save_weights(&checkpoints.join(format!("step-{}", learner.processed())))?;
+                    next_checkpoint += cfg.run.checkpoint_every;
+                }
+            }
+            Work::Finished => {
+                publish_weights(&learner)?;
+                learner.save_weights(&checkpoints.join("final")).context("saving final weights")?;
+                tracing::info!(steps = learner.processed(), updates = learner.sac.updates, "run finished");
+                finished = true;
+                update_figures(&figures, &learner, started, idle, label_wait, finished);
+            }
+        }
+    }
+    if !finished {
+        learner.save_weights(&checkpoints.join(format!("interrupted-{}", learner.processed())))?;
+        tracing::info!(steps = learner.processed(), "saved weights on shutdown");
+    }
+    Ok(())
+}
+
+fn ask_router(svc: &Service, req: &roved_proto::LabelRequest) -> anyhow::Result<LabelBatch> {
+    let timeout = Duration::from_secs_f64(svc.config.feedback.label_timeout_s);
+    let replies = svc
+        .session
+        .get(svc.keys.router_label())
+        .payload(encode(req))
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("query router: {e}"))?;
+    let reply = replies.recv().map_err(|_| anyhow::anyhow!("no reply from the router within {timeout:?}"))?;
+    match reply.result() {
+        Ok(sample) => Ok(roved_proto::decode::<LabelBatch>(&sample.payload().to_bytes())?),
+        Err(err) => {
+            let msg = roved_proto::decode::<ErrorReply>(&err.payload().to_bytes())
+                .map(|e| e.message)
+                .unwrap_or_else(|_| "unreadable error reply".into());
+            anyhow::bail!("router error: {msg}")
+        }
+    }
+}
+
+fn update_figures(figures: &Figures, l: &Learner, started: Instant, idle: Duration, label_wait: Duration, finished: bool) {
+    let first_loss = l.reward_history.first().map(|s| s.first_loss as f64).unwrap_or(f64::NAN);
+    let last = l.reward_history.last().copied().unwrap_or_default();
+    let t = l.timing;
+    let v = vec![
+        ("env_steps".to_string(), l.processed() as f64),
+        ("received".into(), l.received() as f64),
+        ("updates".into(), l.sac.updates as f64),
+        ("prefs".into(), l.prefs.len() as f64),
+        ("oracle_used".into(), l.oracle_used as f64),
+        ("oracle_budget".into(), l.oracle_budget as f64),
+        ("reward_rounds".into(), l.reward_history.len() as f64),
+        ("reward_first_loss".into(), first_loss),
+        ("reward_last_loss".into(), last.last_loss as f64),
+        ("reward_accuracy".into(), last.accuracy as f64),
+        ("critic_loss".into(), l.last_update.critic_loss as f64),
+        ("alpha".into(), l.last_update.alpha as f64),
+        ("rejected_transitions".into(), l.rejected_transitions as f64),
+        ("wall_s".into(), started.elapsed().as_secs_f64()),
+        ("sac_s".into(), t.sac.as_secs_f64()),
+        ("reward_train_s".into(), t.reward_train.as_secs_f64()),
+        ("relabel_s".into(), t.relabel.as_secs_f64()),
+        ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
+        ("idle_s".into(), idle.as_secs_f64()),
+        ("label_wait_s".into(), label_wait.as_secs_f64()),
+    ];
+    *figures.lock().unwrap() = (v, finished);
+}

@@ -1,0 +1,232 @@
+//! The replay buffer: a ring of transitions in flat `f32` columns.
+
+use candle_core::{Result, Tensor};
+use rand::Rng;
+use roved_proto::{SegmentRef, Transition};
+
+pub struct ReplayBuffer {
+    obs_dim: usize,
+    act_dim: usize,
+    capacity: usize,
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    not_done: Vec<f32>,
+    actor: Vec<u32>,
+    episode: Vec<u64>,
+    seq: Vec<u64>,
+    len: usize,
+    next: usize,
+}
+
+/// A sampled SAC batch.
+pub struct Batch {
+    pub obs: Tensor,
+    pub action: Tensor,
+    pub reward: Tensor,
+    pub next_obs: Tensor,
+    pub not_done: Tensor,
+}
+
+/// A segment's `(s, a)` rows, `len x (obs_dim + act_dim)`, and where it
+/// came from.
+#[derive(Debug, Clone)]
+pub struct Segment {
+    pub rows: Vec<f32>,
+    pub at: SegmentRef,
+}
+
+impl ReplayBuffer {
+    pub fn new(obs_dim: usize, act_dim: usize, capacity: usize) -> Self {
+        ReplayBuffer {
+            obs_dim,
+            act_dim,
+            capacity,
+            obs: vec![0.0; capacity * obs_dim],
+            next_obs: vec![0.0; capacity * obs_dim],
+            actions: vec![0.0; capacity * act_dim],
+            rewards: vec![0.0; capacity],
+            not_done: vec![0.0; capacity],
+            actor: vec![0; capacity],
+            episode: vec![0; capacity],
+            seq: vec![0; capacity],
+            len: 0,
+            next: 0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn row_dim(&self) -> usize {
+        self.obs_dim + self.act_dim
+    }
+
+    /// Adds a transition with the reward SAC will use for it. Returns
+    /// false (and stores nothing) if its dimensions are wrong.
+    pub fn push(&mut self, actor: u32, t: &Transition, reward: f32) -> bool {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        if t.obs.0.len() != o || t.next_obs.0.len() != o || t.action.0.len() != a {
+            return false;
+        }
+        let i = self.next;
+        self.obs[i * o..(i + 1) * o].copy_from_slice(&t.obs.0);
+        self.next_obs[i * o..(i + 1) * o].copy_from_slice(&t.next_obs.0);
+        self.actions[i * a..(i + 1) * a].copy_from_slice(&t.action.0);
+        self.rewards[i] = reward;
+        self.not_done[i] = if t.terminated { 0.0 } else { 1.0 };
+        self.actor[i] = actor;
+        self.episode[i] = t.episode;
+        self.seq[i] = t.seq;
+        self.next = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+        true
+    }
+
+    /// A uniform random batch of `n` transitions.
+    pub fn sample(&self, rng: &mut impl Rng, n: usize) -> Result<Batch> {
+        let idx: Vec<usize> = (0..n).map(|_| rng.gen_range(0..self.len)).collect();
+        self.batch(&idx)
+    }
+
+    pub fn batch(&self, idx: &[usize]) -> Result<Batch> {
+        let (o, a, n) = (self.obs_dim, self.act_dim, idx.len());
+        let gather = |src: &[f32], w: usize| -> Vec<f32> {
+            let mut out = Vec::with_capacity(n * w);
+            for &i in idx {
+                out.extend_from_slice(&src[i * w..(i + 1) * w]);
+            }
+            out
+        };
+        Ok(Batch {
+            obs: roved_nn::matrix(gather(&self.obs, o), n, o)?,
+            action: roved_nn::matrix(gather(&self.actions, a), n, a)?,
+            reward: roved_nn::matrix(gather(&self.rewards, 1), n, 1)?,
+            next_obs: roved_nn::matrix(gather(&self.next_obs, o), n, o)?,
+            not_done: roved_nn::matrix(gather(&self.not_done, 1), n, 1)?,
+        })
+    }
+
+    /// All stored observations, `len x obs_dim` (for the k-NN entropy).
+    pub fn all_obs(&self) -> &[f32] {
+        &self.obs[..self.len * self.obs_dim]
+    }
+
+    /// Position of the `k`-th oldest stored transition.
+    fn pos(&self, k: usize) -> usize {
+        let oldest = if self.len == self.capacity { self.next } else { 0 };
+        (oldest + k) % self.capacity
+    }
+
+    /// A uniformly drawn segment of `len` consecutive steps of one episode,
+    /// or `None` if the buffer holds no such run (after `tries` draws).
+    pub fn sample_segment(&self, rng: &mut impl Rng, len: usize) -> Option<Segment> {
+        if self.len < len || len == 0 {
+            return None;
+        }
+        for _ in 0..1000 {
+            let k = rng.gen_range(0..=self.len - len);
+            let (first, last) = (self.pos(k), self.pos(k + len - 1));
+            let contiguous = self.actor[first] == self.actor[last]
+                && self.episode[first] == self.episode[last]
+                && self.seq[last] == self.seq[first] + len as u64 - 1;
+            if contiguous {
+                return Some(self.segment_at(k, len));
+            }
+        }
+        None
+    }
+
+    fn segment_at(&self, k: usize, len: usize) -> Segment {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut rows = Vec::with_capacity(len * (o + a));
+        for j in 0..len {
+            let i = self.pos(k + j);
+            rows.extend_from_slice(&self.obs[i * o..(i + 1) * o]);
+            rows.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+        }
+        let first = self.pos(k);
+        Segment { rows, at: SegmentRef { actor: self.actor[first], start_seq: self.seq[first], len: len as u32 } }
+    }
+
+    /// Rewrites every stored reward with `f` applied to chunks of `(s, a)`
+    /// rows (PEBBLE relabels the whole buffer after each reward update).
+    pub fn relabel(&mut self, chunk: usize, mut f: impl FnMut(&[f32], usize) -> Result<Vec<f32>>) -> Result<()> {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut rows = Vec::with_capacity(chunk * (o + a));
+        let mut start = 0;
+        while start < self.len {
+            let end = (start + chunk).min(self.len);
+            rows.clear();
+            for i in start..end {
+                rows.extend_from_slice(&self.obs[i * o..(i + 1) * o]);
+                rows.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+            }
+            let r = f(&rows, end - start)?;
+            self.rewards[start..end].copy_from_slice(&r);
+            start = end;
+        }
+        Ok(())
+    }
+
+    pub fn rewards(&self) -> &[f32] {
+        &self.rewards[..self.len]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use roved_proto::Floats;
+
+    fn tr(seq: u64, episode: u64) -> Transition {
+        Transition {
+            seq,
+            episode,
+            t: 0,
+            obs: Floats(vec![seq as f32; 2]),
+            action: Floats(vec![-(seq as f32)]),
+            next_obs: Floats(vec![seq as f32 + 1.0; 2]),
+            terminated: false,
+            truncated: false,
+            gt_reward: 0.0,
+            success: false,
+        }
+    }
+
+    #[test]
+    fn ring_keeps_newest_and_segments_stay_in_one_episode() {
+        let mut b = ReplayBuffer::new(2, 1, 10);
+        for s in 0..25u64 {
+            assert!(b.push(0, &tr(s, s / 4), s as f32));
+        }
+        assert_eq!(b.len(), 10);
+        assert_eq!(b.rewards().iter().map(|&r| r as u64).min(), Some(15));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        for _ in 0..200 {
+            let s = b.sample_segment(&mut rng, 3).unwrap();
+            let first = s.at.start_seq;
+            assert!(first >= 15 && first / 4 == (first + 2) / 4, "segment {first} crosses an episode");
+            assert_eq!(s.rows, vec![first as f32, first as f32, -(first as f32), (first + 1) as f32, (first + 1) as f32, -((first + 1) as f32), (first + 2) as f32, (first + 2) as f32, -((first + 2) as f32)]);
+        }
+        assert!(b.sample_segment(&mut rng, 5).is_none(), "episodes are 4 long");
+        assert!(!b.push(0, &Transition { action: Floats(vec![]), ..tr(1, 1) }, 0.0));
+    }
+
+    #[test]
+    fn relabel_rewrites_every_reward() {
+        let mut b = ReplayBuffer::new(2, 1, 8);
+        for s in 0..5 {
+            b.push(0, &tr(s, 0), 0.0);
+        }
+        b.relabel(2, |rows, n| Ok((0..n).map(|i| rows[i * 3] + rows[i * 3 + 2] * 10.0).collect())).unwrap();
+        assert_eq!(b.rewards(), &[0.0, -9.0, -18.0, -27.0, -36.0]);
+    }
+}
