@@ -1,0 +1,109 @@
+//! The budget ledger: an append-only JSON-lines file with one record per
+//! oracle query made. The count of records is the budget used, so the
+//! budget holds across restarts; a query already recorded is answered from
+//! the ledger without being asked (and charged) again.
+
+use roved_proto::{OracleOutcome, SegmentPair, SegmentRef};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+/// What identifies a query: the pair id and both segments (pair ids alone
+/// restart with a restarted learner).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct LedgerKey {
+    pub pair_id: u64,
+    pub left: SegmentRef,
+    pub right: SegmentRef,
+}
+
+impl LedgerKey {
+    pub fn of(p: &SegmentPair) -> Self {
+        LedgerKey { pair_id: p.pair_id, left: p.left, right: p.right }
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct Record {
+    request_id: u64,
+    key: LedgerKey,
+    outcome: OracleOutcome,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LedgerError {
+    #[error("oracle ledger {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("oracle ledger {path} line {line} is corrupt ({message}); it is the record of queries spent: repair or move it aside only if you mean to reset the budget")]
+    Corrupt { path: PathBuf, line: usize, message: String },
+}
+
+pub struct Ledger {
+    path: PathBuf,
+    file: File,
+    answers: HashMap<LedgerKey, OracleOutcome>,
+    used: u64,
+}
+
+impl Ledger {
+    /// Opens (or creates) the ledger and reads back what it holds.
+    pub fn open(path: &Path) -> Result<Self, LedgerError> {
+        let io = |source| LedgerError::Io { path: path.to_path_buf(), source };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        let mut answers = HashMap::new();
+        let mut used = 0;
+        if path.exists() {
+            let reader = BufReader::new(File::open(path).map_err(io)?);
+            for (i, line) in reader.lines().enumerate() {
+                let line = line.map_err(io)?;
+                if line.trim().is_empty() {
+                    continue;
+                }
+                let rec: Record = serde_json::from_str(&line).map_err(|e| LedgerError::Corrupt {
+                    path: path.to_path_buf(),
+                    line: i + 1,
+                    message: e.to_string(),
+                })?;
+                answers.insert(rec.key, rec.outcome);
+                used += 1;
+            }
+        }
+        let file = OpenOptions::new().create(true).append(true).open(path).map_err(io)?;
+        Ok(Ledger { path: path.to_path_buf(), file, answers, used })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn used(&self) -> u64 {
+        self.used
+    }
+
+    pub fn recorded(&self, key: &LedgerKey) -> Option<OracleOutcome> {
+        self.answers.get(key).copied()
+    }
+
+    /// Appends the records and syncs them to disk before returning.
+    pub fn append(&mut self, request_id: u64, records: &[(LedgerKey, OracleOutcome)]) -> std::io::Result<()> {
+        if records.is_empty() {
+            return Ok(());
+        }
+        let mut text = String::new();
+        for (key, outcome) in records {
+            text.push_str(&serde_json::to_string(&Record { request_id, key: *key, outcome: *outcome }).expect("record serialises"));
+            text.push('\n');
+        }
+        self.file.write_all(text.as_bytes())?;
+        self.file.sync_data()?;
+        for (key, outcome) in records {
+            self.answers.insert(*key, *outcome);
+        }
+        self.used += records.len() as u64;
+        Ok(())
+    }
+}

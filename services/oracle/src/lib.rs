@@ -1,0 +1,89 @@
+//! The oracle gateway's library: the scripted teacher ([`teacher`]), the
+//! ground-truth reward store it reads segment returns from ([`store`]) and
+//! the durable budget ledger ([`ledger`]). [`Gateway`] puts them together.
+
+pub mod ledger;
+pub mod store;
+pub mod teacher;
+
+use ledger::{Ledger, LedgerKey};
+use roved_proto::{OracleAnswer, OracleBackend, OracleOutcome, OracleReply, OracleRequest, TransitionBatch};
+use store::GtStore;
+use teacher::{ScriptedTeacher, TeacherLabel};
+
+/// Answers oracle requests within the budget, recording every query.
+pub struct Gateway {
+    teacher: ScriptedTeacher,
+    ledger: Ledger,
+    store: GtStore,
+    budget: u64,
+    segment_scale: f64,
+}
+
+impl Gateway {
+    /// `segment_scale` is segment length / episode length, used to turn the
+    /// mean episode return into the teacher's margin (B-Pref).
+    pub fn new(teacher: ScriptedTeacher, ledger: Ledger, budget: u64, segment_scale: f64) -> Self {
+        Gateway { teacher, ledger, store: GtStore::default(), budget, segment_scale }
+    }
+
+    pub fn used(&self) -> u64 {
+        self.ledger.used()
+    }
+
+    pub fn budget(&self) -> u64 {
+        self.budget
+    }
+
+    pub fn observe(&mut self, batch: &TransitionBatch) {
+        self.store.observe(batch);
+    }
+
+    /// Answers each pair: a pair already in the ledger gets its recorded
+    /// answer (free); a new one is asked only while `used < budget`, and is
+    /// written to the ledger (and synced) before the reply leaves. Returns
+    /// the reply and the outcomes of the queries newly made or refused.
+    pub fn answer(&mut self, req: &OracleRequest) -> std::io::Result<(OracleReply, Vec<OracleOutcome>)> {
+        let margin = self.store.mean_episode_return() * self.segment_scale;
+        let mut answers = Vec::with_capacity(req.pairs.len());
+        let mut fresh = Vec::new();
+        let mut records = Vec::new();
+        for pair in &req.pairs {
+            let key = LedgerKey::of(pair);
+            if let Some(outcome) = self.ledger.recorded(&key) {
+                answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
+                continue;
+            }
+            let outcome = match (self.store.segment(&pair.left), self.store.segment(&pair.right)) {
+                _ if self.ledger.used() + records.len() as u64 >= self.budget => OracleOutcome::RefusedOverBudget,
+                (Some(l), Some(r)) => match self.teacher.label(pair.pair_id, &l, &r, margin) {
+                    TeacherLabel::Skip => OracleOutcome::Skipped,
+                    TeacherLabel::Prefer(p) => OracleOutcome::Answered(p),
+                },
+                _ => OracleOutcome::Unavailable,
+            };
+            if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {
+                records.push((key, outcome));
+            }
+            fresh.push(outcome);
+            answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
+        }
+        self.ledger.append(req.request_id, &records)?;
+        let reply = OracleReply { request_id: req.request_id, backend: OracleBackend::Scripted, answers, used: self.used(), budget: self.budget };
+        Ok((reply, fresh))
+    }
+}
+
+/// The metric label of an outcome.
+pub fn outcome_label(o: OracleOutcome) -> &'static str {
+    match o {
+        OracleOutcome::Answered(roved_proto::Preference::Equal) => "equal",
+        OracleOutcome::Answered(_) => "answered",
+        OracleOutcome::Skipped => "skipped",
+        OracleOutcome::RefusedOverBudget => "refused_over_budget",
+        OracleOutcome::Unavailable => "unavailable",
+    }
+}
+
+#[cfg(test)]
+mod tests;

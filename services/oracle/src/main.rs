@@ -1,0 +1,96 @@
+//! roved-oracle: the oracle gateway. Serves [`roved_proto::OracleRequest`]s
+//! on its queryable with the scripted teacher, within the budget recorded
+//! in its ledger; reads ground-truth rewards from the transition stream.
+
+use clap::Parser;
+use roved_oracle::{ledger::Ledger, outcome_label, teacher::{ScriptedTeacher, TeacherParams}, Gateway};
+use roved_proto::{encode, ErrorReply, OracleRequest, TransitionBatch};
+use roved_runtime::{service::decode_counted, Service, ServiceArgs};
+use std::sync::{Arc, Mutex};
+
+/// Meta-World episodes are 500 steps.
+const EPISODE_LEN: f64 = 500.0;
+
+#[derive(Parser)]
+#[command(about = "roved oracle gateway: scripted teacher, budgeted and counted")]
+struct Args {
+    #[command(flatten)]
+    service: ServiceArgs,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let svc = Service::start("oracle", &args.service).await?;
+    let cfg = &svc.config;
+    let params = TeacherParams::from_config(&cfg.teacher).map_err(anyhow::Error::msg)?;
+    let ledger_path = svc.run_dir.join(&cfg.oracle.ledger);
+    let ledger = Ledger::open(&ledger_path)?;
+    tracing::info!(ledger = %ledger_path.display(), used = ledger.used(), budget = cfg.oracle.budget, ?params, "oracle ready");
+    let scale = cfg.reward.segment_len as f64 / EPISODE_LEN;
+    let gateway = Arc::new(Mutex::new(Gateway::new(ScriptedTeacher::new(params, cfg.run.seed), ledger, cfg.oracle.budget, scale)));
+
+    let queries = svc.metrics.counter_vec("oracle_queries_total", "Oracle queries by backend and outcome", &["backend", "outcome"]);
+    let used_gauge = svc.metrics.gauge("oracle_budget_used", "Oracle queries spent");
+    let budget_gauge = svc.metrics.gauge("oracle_budget", "Oracle query budget");
+    budget_gauge.set(cfg.oracle.budget as f64);
+    used_gauge.set(gateway.lock().unwrap().used() as f64);
+
+    let g = gateway.clone();
+    let malformed = svc.metrics.malformed.clone();
+    let topic = svc.keys.transitions();
+    let _sub = svc
+        .session
+        .declare_subscriber(svc.keys.transitions())
+        .callback(move |s| {
+            if let Some(b) = decode_counted::<TransitionBatch>(&malformed, &topic, &s.payload().to_bytes()) {
+                g.lock().unwrap().observe(&b);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe transitions: {e}"))?;
+
+    let queryable = svc
+        .session
+        .declare_queryable(svc.keys.oracle_query())
+        .await
+        .map_err(|e| anyhow::anyhow!("declare queryable: {e}"))?;
+
+    let g = gateway.clone();
+    svc.spawn_heartbeat(move || {
+        let g = g.lock().unwrap();
+        (vec![("oracle_used".into(), g.used() as f64), ("oracle_budget".into(), g.budget() as f64)], false)
+    });
+
+    let topic = svc.keys.oracle_query();
+    loop {
+        let query = tokio::select! {
+            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
+            _ = svc.shutdown.wait() => break,
+        };
+        let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+        let Some(req) = svc.decode::<OracleRequest>(&topic, &payload) else {
+            let _ = query.reply_err(encode(&ErrorReply { message: "malformed OracleRequest".into() })).await;
+            continue;
+        };
+        let answered = gateway.lock().unwrap().answer(&req);
+        match answered {
+            Ok((reply, fresh)) => {
+                for o in fresh {
+                    queries.with_label_values(&["scripted", outcome_label(o)]).inc();
+                }
+                used_gauge.set(reply.used as f64);
+                if let Err(e) = query.reply(query.key_expr().clone(), encode(&reply)).await {
+                    tracing::warn!(error = %e, "reply failed");
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, ledger = %ledger_path.display(), "cannot write the ledger; refusing the request");
+                let _ = query.reply_err(encode(&ErrorReply { message: format!("ledger write failed: {e}") })).await;
+            }
+        }
+    }
+    drop(queryable);
+    svc.close().await;
+    Ok(())
+}

@@ -1,0 +1,167 @@
+use super::*;
+use crate::ledger::Ledger;
+use crate::teacher::{ScriptedTeacher, TeacherLabel, TeacherParams};
+use roved_proto::{Floats, Preference, SegmentPair, SegmentRef, Transition};
+
+fn teacher(preset: &str) -> ScriptedTeacher {
+    ScriptedTeacher::new(TeacherParams::preset(preset).unwrap(), 7)
+}
+
+fn label(t: &ScriptedTeacher, id: u64, l: &[f32], r: &[f32], m: f64) -> TeacherLabel {
+    t.label(id, l, r, m)
+}
+
+const P: fn(Preference) -> TeacherLabel = TeacherLabel::Prefer;
+
+#[test]
+fn oracle_prefers_the_larger_return() {
+    let t = teacher("oracle");
+    assert_eq!(label(&t, 0, &[1.0, 1.0], &[0.5, 2.0], 0.0), P(Preference::Right));
+    assert_eq!(label(&t, 0, &[3.0, 1.0], &[0.5, 2.0], 0.0), P(Preference::Left));
+    // B-Pref: a tie is not "right < left", so the left segment wins.
+    assert_eq!(label(&t, 0, &[1.0], &[1.0], 100.0), P(Preference::Left));
+}
+
+#[test]
+fn myopic_weights_late_steps_more() {
+    // gamma = 0.9, H = 2: left = 10*0.9 + 0 = 9, right = 0*0.9 + 9.5 = 9.5.
+    // Unweighted the left would win (10 > 9.5).
+    let t = teacher("myopic");
+    assert_eq!(label(&t, 0, &[10.0, 0.0], &[0.0, 9.5], 0.0), P(Preference::Right));
+    assert_eq!(label(&teacher("oracle"), 0, &[10.0, 0.0], &[0.0, 9.5], 0.0), P(Preference::Left));
+}
+
+#[test]
+fn skip_drops_pairs_below_the_margin() {
+    // eps_skip = 0.1, margin 100 -> skip if max return <= 10.
+    let t = teacher("skip");
+    assert_eq!(label(&t, 0, &[5.0, 5.0], &[1.0, 2.0], 100.0), TeacherLabel::Skip);
+    assert_eq!(label(&t, 0, &[5.0, 5.5], &[1.0, 2.0], 100.0), P(Preference::Left));
+}
+
+#[test]
+fn equal_ties_close_returns() {
+    // eps_equal = 0.1, margin 100 -> tie if |diff| < 10.
+    let t = teacher("equal");
+    assert_eq!(label(&t, 0, &[5.0], &[14.0], 100.0), P(Preference::Equal));
+    assert_eq!(label(&t, 0, &[5.0], &[15.5], 100.0), P(Preference::Right));
+}
+
+#[test]
+fn mistake_flips_about_one_in_ten() {
+    let t = teacher("mistake");
+    let flips = (0..4000).filter(|&id| label(&t, id, &[0.0], &[1.0], 0.0) == P(Preference::Left)).count();
+    assert!((300..500).contains(&flips), "{flips} flips of 4000");
+}
+
+#[test]
+fn noisy_follows_bradley_terry() {
+    // beta = 1, returns differ by 1: P(right) = sigmoid(1) = 0.731.
+    let t = teacher("noisy");
+    let right = (0..4000).filter(|&id| label(&t, id, &[0.0], &[1.0], 0.0) == P(Preference::Right)).count();
+    let p = right as f64 / 4000.0;
+    assert!((p - 0.731).abs() < 0.03, "{p}");
+}
+
+#[test]
+fn labels_are_deterministic_per_seed_and_pair() {
+    let t = teacher("noisy");
+    let a: Vec<_> = (0..50).map(|id| label(&t, id, &[0.0], &[0.3], 0.0)).collect();
+    let b: Vec<_> = (0..50).rev().map(|id| label(&t, id, &[0.0], &[0.3], 0.0)).collect::<Vec<_>>().into_iter().rev().collect();
+    assert_eq!(a, b);
+    let other = ScriptedTeacher::new(TeacherParams::preset("noisy").unwrap(), 8);
+    let c: Vec<_> = (0..50).map(|id| other.label(id, &[0.0], &[0.3], 0.0)).collect();
+    assert_ne!(a, c);
+}
+
+#[test]
+fn config_overrides_the_preset() {
+    let c = roved_runtime::config::TeacherConfig { preset: "mistake".into(), eps_mistake: Some(0.3), ..Default::default() };
+    let p = TeacherParams::from_config(&c).unwrap();
+    assert_eq!((p.beta, p.eps_mistake), (-1.0, 0.3));
+    let bad = roved_runtime::config::TeacherConfig { preset: "wise".into(), ..Default::default() };
+    assert!(TeacherParams::from_config(&bad).unwrap_err().contains("wise"));
+}
+
+fn stream(n: u64) -> TransitionBatch {
+    TransitionBatch {
+        actor: 0,
+        transitions: (0..n)
+            .map(|seq| Transition {
+                seq,
+                episode: seq / 10,
+                t: (seq % 10) as u32,
+                obs: Floats(vec![]),
+                action: Floats(vec![]),
+                next_obs: Floats(vec![]),
+                terminated: false,
+                truncated: seq % 10 == 9,
+                gt_reward: seq as f32,
+                success: false,
+            })
+            .collect(),
+    }
+}
+
+fn pairs(from: u64, n: u64) -> Vec<SegmentPair> {
+    (from..from + n)
+        .map(|i| SegmentPair {
+            pair_id: i,
+            left: SegmentRef { actor: 0, start_seq: i % 50, len: 5 },
+            right: SegmentRef { actor: 0, start_seq: (i * 7) % 50, len: 5 },
+        })
+        .collect()
+}
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("roved-oracle-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d.join("ledger.jsonl")
+}
+
+#[test]
+fn budget_is_never_exceeded_even_across_a_restart() {
+    let path = tmp("budget");
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), 25, 0.1);
+    g.observe(&stream(60));
+    let (reply, fresh) = g.answer(&OracleRequest { request_id: 0, pairs: pairs(0, 20) }).unwrap();
+    assert_eq!((reply.used, fresh.len()), (20, 20));
+    assert!(reply.answers.iter().all(|a| matches!(a.outcome, OracleOutcome::Answered(_))));
+    // Right-hand rewards are the step numbers: pair 1 compares 1..6 with 7..12.
+    assert_eq!(reply.answers[1].outcome, OracleOutcome::Answered(Preference::Right));
+    drop(g);
+
+    // Restart: the ledger still holds 20; only 5 more may be asked.
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), 25, 0.1);
+    g.observe(&stream(60));
+    assert_eq!(g.used(), 20);
+    let (reply, fresh) = g.answer(&OracleRequest { request_id: 1, pairs: pairs(20, 10) }).unwrap();
+    assert_eq!(reply.used, 25);
+    let refused = reply.answers.iter().filter(|a| a.outcome == OracleOutcome::RefusedOverBudget).count();
+    assert_eq!((refused, fresh.len()), (5, 10));
+    // A query already made is answered from the ledger, free of charge.
+    let (again, fresh) = g.answer(&OracleRequest { request_id: 2, pairs: pairs(0, 3) }).unwrap();
+    assert_eq!((again.used, fresh.len()), (25, 0));
+    assert!(again.answers.iter().all(|a| matches!(a.outcome, OracleOutcome::Answered(_))));
+    let lines = std::fs::read_to_string(&path).unwrap().lines().count();
+    assert_eq!(lines, 25);
+}
+
+#[test]
+fn unknown_segments_are_unavailable_and_free() {
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("unavail")).unwrap(), 10, 0.1);
+    g.observe(&stream(20));
+    let p = SegmentPair { pair_id: 0, left: SegmentRef { actor: 0, start_seq: 18, len: 5 }, right: SegmentRef { actor: 3, start_seq: 0, len: 5 } };
+    let (reply, _) = g.answer(&OracleRequest { request_id: 0, pairs: vec![p] }).unwrap();
+    assert_eq!(reply.answers[0].outcome, OracleOutcome::Unavailable);
+    assert_eq!(reply.used, 0);
+}
+
+#[test]
+fn a_corrupt_ledger_stops_with_its_path() {
+    let path = tmp("corrupt");
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(&path, "{not json\n").unwrap();
+    let e = Ledger::open(&path).err().unwrap().to_string();
+    assert!(e.contains(&path.display().to_string()) && e.contains("line 1"), "{e}");
+}
