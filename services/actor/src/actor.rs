@@ -1,0 +1,221 @@
+//! The actor loop, free of messaging: steps an [`Env`] with random actions
+//! for the seed steps, then with the latest policy; honours the learner's
+//! step allowance; evaluates every `eval_every` steps.
+
+use crate::env::{Env, EnvError};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use roved_nn::{snapshot, GaussianPolicy};
+use roved_proto::{EpisodeResult, EvalResult, Floats, Transition, TransitionBatch, WeightSnapshot};
+use roved_runtime::config::RunConfig;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::Duration;
+
+/// What the learner told the actor, filled in by the wiring.
+#[derive(Default)]
+pub struct Controls {
+    pub allowed_env_steps: AtomicU64,
+    pub stop: AtomicBool,
+    pub weights: Mutex<Option<WeightSnapshot>>,
+}
+
+/// What the actor sends out.
+pub enum Outgoing {
+    Transitions(TransitionBatch),
+    Episode(EpisodeResult),
+    Eval(EvalResult),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error("policy: {0}")]
+    Policy(String),
+}
+
+impl From<candle_core::Error> for ActorError {
+    fn from(e: candle_core::Error) -> Self {
+        ActorError::Policy(e.to_string())
+    }
+}
+
+/// The current policy, hot-swapped by snapshot version.
+pub struct PolicyHolder {
+    vars: VarMap,
+    policy: GaussianPolicy,
+    version: Option<u64>,
+}
+
+impl PolicyHolder {
+    pub fn new(cfg: &RunConfig, obs_dim: usize, act_dim: usize) -> Result<Self, ActorError> {
+        let vars = VarMap::new();
+        let s = &cfg.sac;
+        let policy = GaussianPolicy::new(VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu), obs_dim, act_dim, s.hidden, s.layers, s.log_std_min, s.log_std_max)?;
+        Ok(PolicyHolder { vars, policy, version: None })
+    }
+
+    pub fn version(&self) -> Option<u64> {
+        self.version
+    }
+
+    /// Loads a newer snapshot; an older or equal one is ignored.
+    pub fn offer(&mut self, snap: &WeightSnapshot) -> Result<bool, ActorError> {
+        if self.version.is_some_and(|v| snap.version <= v) {
+            return Ok(false);
+        }
+        snapshot::import(&self.vars, &snap.tensors).map_err(|e| ActorError::Policy(e.to_string()))?;
+        self.version = Some(snap.version);
+        Ok(true)
+    }
+
+    fn obs(obs: &[f32]) -> candle_core::Result<Tensor> {
+        Tensor::from_vec(obs.to_vec(), (1, obs.len()), &Device::Cpu)
+    }
+
+    pub fn sample(&self, obs: &[f32], rng: &mut impl Rng) -> Result<Vec<f32>, ActorError> {
+        let noise = roved_nn::randn(rng, 1, self.policy.action_dim())?;
+        Ok(self.policy.sample(&Self::obs(obs)?, &noise)?.action.flatten_all()?.to_vec1()?)
+    }
+
+    pub fn mean(&self, obs: &[f32]) -> Result<Vec<f32>, ActorError> {
+        Ok(self.policy.mean_action(&Self::obs(obs)?)?.flatten_all()?.to_vec1()?)
+    }
+}
+
+pub struct Actor<'a> {
+    cfg: &'a RunConfig,
+    actor_id: u32,
+    controls: &'a Controls,
+    shutdown: &'a dyn Fn() -> bool,
+    policy: PolicyHolder,
+    rng: ChaCha8Rng,
+}
+
+impl<'a> Actor<'a> {
+    pub fn new(cfg: &'a RunConfig, actor_id: u32, obs_dim: usize, act_dim: usize, controls: &'a Controls, shutdown: &'a dyn Fn() -> bool) -> Result<Self, ActorError> {
+        Ok(Actor { cfg, actor_id, controls, shutdown, policy: PolicyHolder::new(cfg, obs_dim, act_dim)?, rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ 0xac70_0000) })
+    }
+
+    fn swap_weights(&mut self) -> Result<(), ActorError> {
+        let snap = self.controls.weights.lock().expect("weights lock").take();
+        if let Some(s) = snap {
+            if self.policy.offer(&s)? {
+                tracing::debug!(version = s.version, "policy weights swapped in");
+            }
+        }
+        Ok(())
+    }
+
+    fn stopped(&self) -> bool {
+        (self.shutdown)() || self.controls.stop.load(Ordering::Relaxed)
+    }
+
+    /// Runs `total_env_steps` steps (or until stopped) on `env`, evaluating
+    /// on `eval_env`. Returns the number of steps taken.
+    pub fn run(&mut self, env: &mut dyn Env, eval_env: &mut dyn Env, out: &mut dyn FnMut(Outgoing)) -> Result<u64, ActorError> {
+        let (cfg, total) = (self.cfg, self.cfg.run.total_env_steps);
+        let act_dim = env.action_dim();
+        let mut obs = env.reset()?;
+        let (mut seq, mut episode, mut t) = (0u64, 0u64, 0u32);
+        let (mut ep_return, mut ep_success) = (0f32, false);
+        let mut batch: Vec<Transition> = Vec::with_capacity(cfg.actor.transition_batch);
+        let actor_id = self.actor_id;
+        let flush = |batch: &mut Vec<Transition>, out: &mut dyn FnMut(Outgoing)| {
+            if !batch.is_empty() {
+                out(Outgoing::Transitions(TransitionBatch { actor: actor_id, transitions: std::mem::take(batch) }));
+            }
+        };
+        while seq < total && !self.stopped() {
+            if seq >= self.controls.allowed_env_steps.load(Ordering::Relaxed) {
+                // The learner must see every step before it lets us go on.
+                flush(&mut batch, out);
+                std::thread::sleep(Duration::from_millis(1));
+                continue;
+            }
+            self.swap_weights()?;
+            let action: Vec<f32> = if seq < cfg.actor.num_seed_steps || self.policy.version().is_none() {
+                (0..act_dim).map(|_| self.rng.gen_range(-1.0f32..=1.0)).collect()
+            } else {
+                self.policy.sample(&obs, &mut self.rng)?
+            };
+            let step = env.step(&action)?;
+            batch.push(Transition {
+                seq,
+                episode,
+                t,
+                obs: Floats(std::mem::replace(&mut obs, step.obs.clone())),
+                action: Floats(action),
+                next_obs: Floats(step.obs),
+                terminated: step.terminated,
+                truncated: step.truncated,
+                gt_reward: step.reward,
+                success: step.success,
+            });
+            ep_return += step.reward;
+            ep_success |= step.success;
+            seq += 1;
+            t += 1;
+            if batch.len() >= cfg.actor.transition_batch {
+                flush(&mut batch, out);
+            }
+            if step.terminated || step.truncated {
+                flush(&mut batch, out);
+                out(Outgoing::Episode(EpisodeResult { actor: self.actor_id, episode, env_steps: seq, length: t, gt_return: ep_return, success: ep_success }));
+                obs = env.reset()?;
+                (episode, t, ep_return, ep_success) = (episode + 1, 0, 0.0, false);
+            }
+            if seq % cfg.actor.eval_every == 0 {
+                flush(&mut batch, out);
+                out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
+            }
+        }
+        flush(&mut batch, out);
+        if seq == total && seq % cfg.actor.eval_every != 0 {
+            out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
+        }
+        Ok(seq)
+    }
+
+    /// B-Pref evaluation: `eval_episodes` episodes with the mean action;
+    /// an episode succeeds if `info['success']` was ever 1.
+    pub fn evaluate(&mut self, env: &mut dyn Env, env_steps: u64) -> Result<EvalResult, ActorError> {
+        self.swap_weights()?;
+        let n = self.cfg.actor.eval_episodes;
+        let (mut successes, mut returns) = (0u32, 0f64);
+        for _ in 0..n {
+            let mut obs = env.reset()?;
+            let mut success = false;
+            loop {
+                let action = match self.policy.version() {
+                    Some(_) => self.policy.mean(&obs)?,
+                    None => (0..env.action_dim()).map(|_| self.rng.gen_range(-1.0f32..=1.0)).collect(),
+                };
+                let s = env.step(&action)?;
+                returns += s.reward as f64;
+                success |= s.success;
+                obs = s.obs;
+                if s.terminated || s.truncated {
+                    break;
+                }
+            }
+            successes += u32::from(success);
+        }
+        let r = EvalResult {
+            actor: self.actor_id,
+            env_steps,
+            policy_version: self.policy.version().unwrap_or(0),
+            episodes: n,
+            success_rate: successes as f32 / n.max(1) as f32,
+            mean_return: (returns / n.max(1) as f64) as f32,
+        };
+        tracing::info!(env_steps, success_rate = r.success_rate, mean_return = r.mean_return, policy_version = r.policy_version, "evaluation");
+        Ok(r)
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,121 @@
+use super::*;
+use crate::env::Step;
+
+/// A 5-step episodic toy env: obs = [t], reward = t, success at t >= 3.
+struct Toy {
+    t: u32,
+    actions: Vec<Vec<f32>>,
+}
+
+impl Env for Toy {
+    fn obs_dim(&self) -> usize {
+        39
+    }
+    fn action_dim(&self) -> usize {
+        4
+    }
+    fn reset(&mut self) -> Result<Vec<f32>, EnvError> {
+        self.t = 0;
+        Ok(vec![0.0; 39])
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
+        self.actions.push(action.to_vec());
+        self.t += 1;
+        Ok(Step { obs: vec![self.t as f32; 39], reward: self.t as f32, terminated: false, truncated: self.t == 5, success: self.t >= 3 })
+    }
+}
+
+fn cfg() -> RunConfig {
+    let mut c = RunConfig::default();
+    c.run.total_env_steps = 23;
+    c.actor.num_seed_steps = 7;
+    c.actor.eval_every = 10;
+    c.actor.eval_episodes = 2;
+    c.actor.transition_batch = 4;
+    c.sac.hidden = 8;
+    c
+}
+
+fn toy() -> Toy {
+    Toy { t: 0, actions: vec![] }
+}
+
+#[test]
+fn streams_every_step_once_in_order_with_episodes_and_evals() {
+    let cfg = cfg();
+    let controls = Controls::default();
+    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
+    let never = || false;
+    let mut actor = Actor::new(&cfg, 0, 39, 4, &controls, &never).unwrap();
+    let (mut env, mut eval) = (toy(), toy());
+    let (mut seqs, mut episodes, mut evals) = (vec![], vec![], vec![]);
+    let steps = actor
+        .run(&mut env, &mut eval, &mut |o| match o {
+            Outgoing::Transitions(b) => {
+                assert!(b.transitions.len() <= 4);
+                seqs.extend(b.transitions.iter().map(|t| (t.seq, t.episode, t.t, t.gt_reward)));
+            }
+            Outgoing::Episode(e) => episodes.push(e),
+            Outgoing::Eval(e) => evals.push(e),
+        })
+        .unwrap();
+    assert_eq!(steps, 23);
+    assert_eq!(seqs.iter().map(|s| s.0).collect::<Vec<_>>(), (0..23).collect::<Vec<_>>());
+    assert_eq!(seqs[5], (5, 1, 0, 1.0), "second episode starts at t = 0");
+    assert_eq!(episodes.len(), 4);
+    assert!(episodes.iter().all(|e| e.length == 5 && e.success && e.gt_return == 15.0));
+    // Evaluations at 10, 20 and the final 23 steps, 2 episodes each.
+    assert_eq!(evals.iter().map(|e| e.env_steps).collect::<Vec<_>>(), vec![10, 20, 23]);
+    assert!(evals.iter().all(|e| e.success_rate == 1.0 && e.mean_return == 15.0));
+    assert_eq!(eval.actions.len(), 3 * 2 * 5);
+    // Seed steps act uniformly at random in [-1, 1].
+    assert!(env.actions[..7].iter().flatten().all(|a| (-1.0..=1.0).contains(a)));
+}
+
+#[test]
+fn waits_at_the_allowance_after_flushing() {
+    let cfg = cfg();
+    let controls = Controls::default();
+    controls.allowed_env_steps.store(6, Ordering::Relaxed);
+    let sent = std::sync::atomic::AtomicU64::new(0);
+    let calls = std::sync::atomic::AtomicU64::new(0);
+    // Stop once the actor has been waiting a while at the allowance.
+    let stop = || calls.fetch_add(1, Ordering::Relaxed) > 200;
+    let mut actor = Actor::new(&cfg, 0, 39, 4, &controls, &stop).unwrap();
+    let (mut env, mut eval) = (toy(), toy());
+    let steps = actor
+        .run(&mut env, &mut eval, &mut |o| {
+            if let Outgoing::Transitions(b) = o {
+                sent.fetch_add(b.transitions.len() as u64, Ordering::Relaxed);
+            }
+        })
+        .unwrap();
+    assert_eq!(steps, 6);
+    assert_eq!(sent.load(Ordering::Relaxed), 6, "a partial batch must be flushed before waiting");
+}
+
+#[test]
+fn policy_is_hot_swapped_by_version() {
+    let cfg = cfg();
+    let mut holder = PolicyHolder::new(&cfg, 39, 4).unwrap();
+    let other = PolicyHolder::new(&cfg, 39, 4).unwrap();
+    let snap = |v| WeightSnapshot { kind: roved_proto::ModelKind::Policy, version: v, env_steps: 0, tensors: snapshot::export(&other.vars).unwrap() };
+    assert!(holder.offer(&snap(3)).unwrap());
+    assert!(!holder.offer(&snap(2)).unwrap(), "older snapshots are ignored");
+    assert_eq!(holder.version(), Some(3));
+    let obs = vec![0.1; 39];
+    assert_eq!(holder.mean(&obs).unwrap(), other.mean(&obs).unwrap());
+    let bad = WeightSnapshot { tensors: vec![], ..snap(9) };
+    assert!(holder.offer(&bad).is_err());
+    assert_eq!(holder.version(), Some(3));
+
+    // Offered weights are picked up by the running actor.
+    let controls = Controls::default();
+    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
+    *controls.weights.lock().unwrap() = Some(snap(1));
+    let never = || false;
+    let mut actor = Actor::new(&cfg, 0, 39, 4, &controls, &never).unwrap();
+    let (mut env, mut eval) = (toy(), toy());
+    actor.run(&mut env, &mut eval, &mut |_| {}).unwrap();
+    assert_eq!(actor.policy.version(), Some(1));
+}

@@ -1,0 +1,125 @@
+//! roved-actor: runs [`roved_actor::actor::Actor`] on real Meta-World and
+//! wires it to Zenoh.
+//!
+//! In: policy weights, run control. Out: transitions, episode results,
+//! evaluation results, heartbeats.
+
+use anyhow::Context;
+use clap::Parser;
+use roved_actor::actor::{Actor, Controls, Outgoing};
+use roved_actor::env::{init_python, Env, MetaWorld};
+use roved_proto::{encode, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
+use roved_runtime::{service::decode_counted, Service, ServiceArgs};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+#[derive(Parser)]
+#[command(about = "roved actor: real Meta-World with the current policy")]
+struct Args {
+    #[command(flatten)]
+    service: ServiceArgs,
+    /// Actor id (distinct per actor of a run).
+    #[arg(long, env = "ROVED_ACTOR_ID", default_value_t = 0)]
+    actor_id: u32,
+    /// The Python venv with metaworld (overrides python.venv).
+    #[arg(long, env = "ROVED_VENV")]
+    venv: Option<PathBuf>,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let svc = Service::start("actor", &args.service).await?;
+    let cfg = svc.config.clone();
+    let venv = args.venv.clone().unwrap_or_else(|| PathBuf::from(&cfg.python.venv));
+    init_python(&venv, &cfg.python.mujoco_gl)?;
+    // Make the envs first: a bad task name stops the actor at start-up.
+    let env = MetaWorld::new(&cfg.env.task, cfg.run.seed, cfg.env.fixed_goal).with_context(|| format!("env.task = {:?}", cfg.env.task))?;
+    let eval_env = MetaWorld::new(&cfg.env.task, cfg.run.seed + 1_000_003, cfg.env.fixed_goal)?;
+    anyhow::ensure!(
+        (env.obs_dim(), env.action_dim()) == (META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM),
+        "unexpected Meta-World sizes {}x{}",
+        env.obs_dim(),
+        env.action_dim()
+    );
+
+    let controls = Arc::new(Controls::default());
+    let got_control = Arc::new(tokio::sync::Notify::new());
+    let (c, n, malformed, topic) = (controls.clone(), got_control.clone(), svc.metrics.malformed.clone(), svc.keys.control());
+    let _control = svc
+        .session
+        .declare_subscriber(svc.keys.control())
+        .callback(move |s| {
+            if let Some(rc) = decode_counted::<RunControl>(&malformed, &topic, &s.payload().to_bytes()) {
+                c.allowed_env_steps.fetch_max(rc.allowed_env_steps, Ordering::Relaxed);
+                if rc.stop {
+                    c.stop.store(true, Ordering::Relaxed);
+                }
+                n.notify_one();
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe control: {e}"))?;
+    let (c, malformed, topic) = (controls.clone(), svc.metrics.malformed.clone(), svc.keys.policy_weights());
+    let _weights = svc
+        .session
+        .declare_subscriber(svc.keys.policy_weights())
+        .callback(move |s| {
+            if let Some(w) = decode_counted::<WeightSnapshot>(&malformed, &topic, &s.payload().to_bytes()) {
+                let mut slot = c.weights.lock().unwrap();
+                if slot.as_ref().is_none_or(|cur| w.version > cur.version) {
+                    *slot = Some(w);
+                }
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe weights: {e}"))?;
+
+    let steps = Arc::new(AtomicU64::new(0));
+    let s = steps.clone();
+    svc.spawn_heartbeat(move || (vec![("env_steps".into(), s.load(Ordering::Relaxed) as f64)], false));
+
+    // Start once the learner is there and has granted steps.
+    tracing::info!("waiting for the learner's run control");
+    tokio::select! {
+        _ = got_control.notified() => {}
+        _ = svc.shutdown.wait() => { svc.close().await; return Ok(()); }
+    }
+
+    let publisher = |key: String| svc.session.declare_publisher(key).congestion_control(CongestionControl::Block).wait();
+    let (p_tr, p_ep, p_ev) = (
+        publisher(svc.keys.transitions()).map_err(|e| anyhow::anyhow!("{e}"))?,
+        publisher(svc.keys.episodes()).map_err(|e| anyhow::anyhow!("{e}"))?,
+        publisher(svc.keys.eval()).map_err(|e| anyhow::anyhow!("{e}"))?,
+    );
+    let shutdown = svc.shutdown.clone();
+    let actor_id = args.actor_id;
+    let total = tokio::task::block_in_place(|| -> anyhow::Result<u64> {
+        let (mut env, mut eval_env) = (env, eval_env);
+        let is_down = || shutdown.is_triggered();
+        let mut actor = Actor::new(&cfg, actor_id, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM, &controls, &is_down)?;
+        let mut out = |o: Outgoing| {
+            let r = match &o {
+                Outgoing::Transitions(b) => {
+                    steps.store(b.transitions.last().map(|t| t.seq + 1).unwrap_or(0), Ordering::Relaxed);
+                    p_tr.put(encode(b)).wait()
+                }
+                Outgoing::Episode(e) => p_ep.put(encode(e)).wait(),
+                Outgoing::Eval(e) => p_ev.put(encode(e)).wait(),
+            };
+            if let Err(e) = r {
+                tracing::warn!(error = %e, "publish failed");
+            }
+        };
+        Ok(actor.run(&mut env, &mut eval_env, &mut out)?)
+    })?;
+    tracing::info!(steps = total, "actor done");
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    drop((p_tr, p_ep, p_ev));
+    svc.close().await;
+    Ok(())
+}

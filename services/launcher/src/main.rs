@@ -1,0 +1,288 @@
+//! `roved`: the embedded default. `roved train` starts the run's services
+//! as separate processes on loopback, shows progress and writes
+//! `runs/<name>/`; `roved report` plots runs together.
+
+use anyhow::{bail, Context};
+use clap::{Parser, Subcommand};
+use roved_launcher::plan::{loopback, Proc};
+use roved_launcher::rundir::{read_metrics, MetricsCsv, Summary};
+use roved_proto::{EvalResult, Heartbeat, Keys};
+use roved_runtime::config::RunConfig;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::process::{Child, Command};
+
+#[derive(Parser)]
+#[command(name = "roved", about = "ROVED / PEBBLE preference-based RL on Meta-World, as five Zenoh services")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Train: start every service of the run on loopback and follow it.
+    Train {
+        /// Run config (TOML); defaults are the paper's (deploy/roved.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override a config field, e.g. `--set sac.batch_size=256`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
+        /// Run name (shorthand for --set run.name=NAME).
+        #[arg(long)]
+        name: Option<String>,
+        /// Delete an existing run directory of the same name first.
+        #[arg(long)]
+        fresh: bool,
+        /// Where the service binaries are (default: next to this one).
+        #[arg(long)]
+        bin_dir: Option<PathBuf>,
+    },
+    /// Plot eval success of one or more runs into one PNG.
+    Report {
+        /// Run directories (each with a metrics.csv).
+        runs: Vec<PathBuf>,
+        #[arg(long, default_value = "success.png")]
+        out: PathBuf,
+        /// The venv with matplotlib.
+        #[arg(long, default_value = ".venv")]
+        venv: PathBuf,
+    },
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    roved_runtime::service::init_tracing(roved_runtime::args::LogFormat::Human);
+    match Cli::parse().cmd {
+        Cmd::Train { config, mut overrides, name, fresh, bin_dir } => {
+            if let Some(n) = name {
+                overrides.push(format!("run.name={n:?}"));
+            }
+            let cfg = RunConfig::load(config.as_deref(), &overrides)?;
+            let bin_dir = match bin_dir {
+                Some(d) => d,
+                None => std::env::current_exe()?.parent().context("binary directory")?.to_path_buf(),
+            };
+            train(cfg, fresh, &bin_dir).await
+        }
+        Cmd::Report { runs, out, venv } => {
+            let labelled: Vec<(String, PathBuf)> = runs
+                .iter()
+                .map(|r| (r.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), r.join("metrics.csv")))
+                .collect();
+            plot(&venv, &out, &labelled)?;
+            println!("plot: {}", out.display());
+            Ok(())
+        }
+    }
+}
+
+/// Plots with the venv's matplotlib (the script ships in the binary).
+fn plot(venv: &Path, out: &Path, runs: &[(String, PathBuf)]) -> anyhow::Result<()> {
+    for (_, csv) in runs {
+        read_metrics(csv).map_err(anyhow::Error::msg)?;
+    }
+    let script = std::env::temp_dir().join(format!("roved-plot-{}.py", std::process::id()));
+    std::fs::write(&script, include_str!("../python/plot_success.py"))?;
+    let python = venv.join("bin/python");
+    let status = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(out)
+        .args(runs.iter().map(|(l, p)| format!("{l}={}", p.display())))
+        .status()
+        .with_context(|| format!("running {} (make the venv with deploy/setup.sh)", python.display()))?;
+    let _ = std::fs::remove_file(&script);
+    if !status.success() {
+        bail!("plotting failed ({status})");
+    }
+    Ok(())
+}
+
+struct Running {
+    name: String,
+    child: Child,
+}
+
+async fn train(mut cfg: RunConfig, fresh: bool, bin_dir: &Path) -> anyhow::Result<()> {
+    let run_dir = roved_launcher::rundir::run_dir(&cfg.run.runs_dir, &cfg.run.name);
+    if run_dir.exists() {
+        if fresh {
+            std::fs::remove_dir_all(&run_dir)?;
+        } else {
+            bail!("{} already exists: pick another --name, or pass --fresh to delete it", run_dir.display());
+        }
+    }
+    std::fs::create_dir_all(run_dir.join("logs"))?;
+    // Absolute paths, so that services can run from anywhere.
+    cfg.python.venv = std::fs::canonicalize(&cfg.python.venv)
+        .with_context(|| format!("python.venv {:?} does not exist: run deploy/setup.sh", cfg.python.venv))?
+        .display()
+        .to_string();
+    let config_path = run_dir.join("config.toml");
+    std::fs::write(&config_path, cfg.to_toml())?;
+    let keys = Keys::new(&cfg.run.name)?;
+    let procs = loopback(&cfg);
+    let (services, monitor) = procs.split_at(procs.len() - 1);
+
+    // The launcher's own session: eval results and heartbeats.
+    let mut z = cfg.zenoh.clone();
+    z.listen = vec![monitor[0].listen.clone()];
+    z.connect = monitor[0].connect.clone();
+    let session = zenoh::open(roved_runtime::args::zenoh_config(&z)?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let summary = Arc::new(Mutex::new(Summary::default()));
+    let s = summary.clone();
+    let _hb = session
+        .declare_subscriber(keys.status_all())
+        .callback(move |sample| {
+            if let Ok(hb) = roved_proto::decode::<Heartbeat>(&sample.payload().to_bytes()) {
+                s.lock().unwrap().observe(hb);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let evals = session.declare_subscriber(keys.eval()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut csv = MetricsCsv::create(&run_dir.join("metrics.csv"))?;
+
+    let mut running = Vec::new();
+    for p in services {
+        running.push(spawn(bin_dir, p, &config_path, &run_dir)?);
+    }
+    println!("run {} ({:?} on {}): {} services started; logs in {}", cfg.run.name, cfg.run.method, cfg.env.task, running.len(), run_dir.join("logs").display());
+
+    let started = Instant::now();
+    let shutdown = roved_runtime::Shutdown::new();
+    shutdown.on_signals();
+    let mut tick = tokio::time::interval(Duration::from_secs(5));
+    let mut last_eval: Option<EvalResult> = None;
+    let mut last_steps = (0.0, Instant::now());
+    let mut failure = None;
+    let mut exits = BTreeMap::new();
+    loop {
+        tokio::select! {
+            s = evals.recv_async() => {
+                let Ok(s) = s else { break };
+                if let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) {
+                    let used = summary.lock().unwrap().figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
+                    csv.row(&e, used, started.elapsed().as_secs_f64())?;
+                    last_eval = Some(e);
+                }
+            }
+            _ = tick.tick() => {
+                let sm = summary.lock().unwrap();
+                let steps = sm.figure("actor", "env_steps").unwrap_or(0.0);
+                let rate = (steps - last_steps.0) / last_steps.1.elapsed().as_secs_f64().max(1e-9);
+                last_steps = (steps, Instant::now());
+                let eval = last_eval.as_ref().map(|e| format!("{:.2} @{}", e.success_rate, e.env_steps)).unwrap_or_else(|| "-".into());
+                let oracle = match (sm.figure("oracle", "oracle_used"), sm.figure("oracle", "oracle_budget")) {
+                    (Some(u), Some(b)) => format!("{u}/{b}"),
+                    _ => "-".into(),
+                };
+                println!(
+                    "[{:>6.0}s] steps {}/{} | updates {} | eval success {} | oracle labels {} | {:.0} steps/s",
+                    started.elapsed().as_secs_f64(), steps, cfg.run.total_env_steps,
+                    sm.figure("learner", "updates").unwrap_or(0.0), eval, oracle, rate
+                );
+                let done = sm.finished("learner");
+                drop(sm);
+                if let Some(msg) = reap(&mut running, &mut exits) {
+                    failure = Some(msg);
+                    break;
+                }
+                if done && !running.iter().any(|r| r.name == "actor") {
+                    break;
+                }
+            }
+            _ = shutdown.wait() => { println!("interrupted: stopping the services"); break; }
+        }
+    }
+    // Collect the final eval that may still be in flight.
+    while let Ok(Some(s)) = evals.try_recv() {
+        if let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) {
+            let used = summary.lock().unwrap().figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
+            csv.row(&e, used, started.elapsed().as_secs_f64())?;
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(1500)).await; // last heartbeats
+    let exits = stop_all(running, exits).await;
+    let wall = started.elapsed().as_secs_f64();
+    let json = summary.lock().unwrap().to_json(wall, &exits);
+    std::fs::write(run_dir.join("summary.json"), serde_json::to_string_pretty(&json)?)?;
+    let _ = session.close().await;
+    let png = run_dir.join("success.png");
+    match plot(Path::new(&cfg.python.venv), &png, &[(cfg.run.name.clone(), run_dir.join("metrics.csv"))]) {
+        Ok(()) => println!("plot: {}", png.display()),
+        Err(e) => eprintln!("no plot: {e:#}"),
+    }
+    println!("run directory: {} ({wall:.0} s)", run_dir.display());
+    if let Some(f) = failure {
+        bail!(f);
+    }
+    Ok(())
+}
+
+fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path) -> anyhow::Result<Running> {
+    let bin = bin_dir.join(format!("roved-{}", p.name));
+    let log = std::fs::File::create(run_dir.join("logs").join(format!("{}.log", p.name)))?;
+    let child = Command::new(&bin)
+        .arg("--config")
+        .arg(config)
+        .arg("--run-dir")
+        .arg(run_dir)
+        .arg("--instance")
+        .arg(&p.name)
+        .arg("--listen")
+        .arg(&p.listen)
+        .arg("--connect")
+        .arg(p.connect.join(","))
+        .arg("--metrics-addr")
+        .arg(&p.metrics_addr)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .kill_on_drop(true)
+        .spawn()
+        .with_context(|| format!("starting {} (build it: cargo build --release)", bin.display()))?;
+    Ok(Running { name: p.name.clone(), child })
+}
+
+/// Removes services that exited (recording their exit codes); a failed
+/// one is an error message.
+fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>) -> Option<String> {
+    let mut failed = None;
+    running.retain_mut(|r| match r.child.try_wait() {
+        Ok(Some(status)) => {
+            exits.insert(r.name.clone(), status.code());
+            if !status.success() {
+                failed = Some(format!("service {} exited with {status}; see its log", r.name));
+            }
+            false
+        }
+        _ => true,
+    });
+    failed
+}
+
+/// SIGTERM to every service, then wait up to 20 s each before SIGKILL.
+async fn stop_all(running: Vec<Running>, mut exits: BTreeMap<String, Option<i32>>) -> BTreeMap<String, Option<i32>> {
+    for r in &running {
+        if let Some(pid) = r.child.id() {
+            // SAFETY: sending a signal to our own child process.
+            unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+        }
+    }
+    for mut r in running {
+        let code = match tokio::time::timeout(Duration::from_secs(20), r.child.wait()).await {
+            Ok(Ok(s)) => s.code(),
+            _ => {
+                let _ = r.child.kill().await;
+                None
+            }
+        };
+        exits.insert(r.name, code);
+    }
+    exits
+}

@@ -1,0 +1,118 @@
+//! Files of `runs/<name>/`.
+
+use roved_proto::{EvalResult, Heartbeat};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+pub const METRICS_HEADER: &str = "env_steps,eval_success_rate,mean_episode_return,oracle_labels_used,wall_s,policy_version";
+
+/// `metrics.csv`: one row per evaluation.
+pub struct MetricsCsv {
+    file: std::fs::File,
+}
+
+impl MetricsCsv {
+    pub fn create(path: &Path) -> std::io::Result<Self> {
+        let mut file = std::fs::File::create(path)?;
+        writeln!(file, "{METRICS_HEADER}")?;
+        Ok(MetricsCsv { file })
+    }
+
+    pub fn row(&mut self, e: &EvalResult, oracle_used: u64, wall_s: f64) -> std::io::Result<()> {
+        writeln!(self.file, "{},{:.4},{:.3},{},{:.1},{}", e.env_steps, e.success_rate, e.mean_return, oracle_used, wall_s, e.policy_version)?;
+        self.file.flush()
+    }
+}
+
+/// One parsed row of `metrics.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    pub env_steps: u64,
+    pub success: f64,
+    pub mean_return: f64,
+    pub oracle_used: u64,
+    pub wall_s: f64,
+}
+
+pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut lines = text.lines();
+    if lines.next() != Some(METRICS_HEADER) {
+        return Err(format!("{}: not a roved metrics.csv (header differs)", path.display()));
+    }
+    lines
+        .enumerate()
+        .map(|(i, l)| {
+            let f: Vec<&str> = l.split(',').collect();
+            let bad = || format!("{} line {}: {l:?}", path.display(), i + 2);
+            if f.len() < 5 {
+                return Err(bad());
+            }
+            Ok(Row {
+                env_steps: f[0].parse().map_err(|_| bad())?,
+                success: f[1].parse().map_err(|_| bad())?,
+                mean_return: f[2].parse().map_err(|_| bad())?,
+                oracle_used: f[3].parse().map_err(|_| bad())?,
+                wall_s: f[4].parse().map_err(|_| bad())?,
+            })
+        })
+        .collect()
+}
+
+/// The latest heartbeat of each service, as written to `summary.json`.
+#[derive(Default)]
+pub struct Summary {
+    pub latest: BTreeMap<String, Heartbeat>,
+}
+
+impl Summary {
+    pub fn observe(&mut self, hb: Heartbeat) {
+        self.latest.insert(hb.service.clone(), hb);
+    }
+
+    pub fn figure(&self, service: &str, name: &str) -> Option<f64> {
+        self.latest.get(service).and_then(|h| h.figure(name))
+    }
+
+    pub fn finished(&self, service: &str) -> bool {
+        self.latest.get(service).is_some_and(|h| h.finished)
+    }
+
+    pub fn to_json(&self, wall_s: f64, exit: &BTreeMap<String, Option<i32>>) -> serde_json::Value {
+        let mut services = serde_json::Map::new();
+        for (name, hb) in &self.latest {
+            let figures: serde_json::Map<String, serde_json::Value> = hb
+                .figures
+                .iter()
+                .map(|(k, v)| (k.clone(), if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null }))
+                .collect();
+            services.insert(name.clone(), serde_json::json!({ "finished": hb.finished, "figures": figures }));
+        }
+        serde_json::json!({ "wall_s": wall_s, "services": services, "exit_codes": exit })
+    }
+}
+
+/// The run directory of a config.
+pub fn run_dir(runs_dir: &str, name: &str) -> PathBuf {
+    PathBuf::from(runs_dir).join(name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_round_trip() {
+        let dir = std::env::temp_dir().join(format!("roved-rundir-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("metrics.csv");
+        let mut m = MetricsCsv::create(&p).unwrap();
+        let e = EvalResult { actor: 0, env_steps: 10_000, policy_version: 9, episodes: 10, success_rate: 0.8, mean_return: 1234.5 };
+        m.row(&e, 250, 61.0).unwrap();
+        let rows = read_metrics(&p).unwrap();
+        assert_eq!(rows, vec![Row { env_steps: 10_000, success: 0.8, mean_return: 1234.5, oracle_used: 250, wall_s: 61.0 }]);
+        std::fs::write(&p, "x,y\n").unwrap();
+        assert!(read_metrics(&p).unwrap_err().contains("header"));
+    }
+}
