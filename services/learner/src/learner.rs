@@ -345,3 +345,124 @@ enum RewardSource {
     Stored,
     Entropy,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use roved_proto::{Floats, Label, LabelSource, OracleBackend, OracleOutcome, Preference, Transition};
+
+    fn cfg(method: Method) -> RunConfig {
+        let mut c = RunConfig::default();
+        c.run.method = method;
+        c.run.total_env_steps = 1000;
+        c.actor.num_seed_steps = 100;
+        c.actor.max_lead = 50;
+        c.unsup.steps = 100;
+        c.sac.hidden = 16;
+        c.sac.layers = 1;
+        c.sac.batch_size = 8;
+        c.reward.hidden = 16;
+        c.reward.layers = 1;
+        c.reward.segment_len = 5;
+        c.reward.batch_size = 4;
+        c.reward.steps_per_update = 3;
+        c.feedback.initial_pairs = 10;
+        c.feedback.every = 300;
+        c.feedback.pairs_per_round = 8;
+        c.sac.reset_updates = 2;
+        c.oracle.budget = 30;
+        c
+    }
+
+    fn feed(l: &mut Learner, from: u64, to: u64) {
+        let transitions = (from..to)
+            .map(|seq| Transition {
+                seq,
+                episode: seq / 50,
+                t: (seq % 50) as u32,
+                obs: Floats(vec![seq as f32 / 1000.0; 3]),
+                action: Floats(vec![0.5; 2]),
+                next_obs: Floats(vec![(seq + 1) as f32 / 1000.0; 3]),
+                terminated: false,
+                truncated: seq % 50 == 49,
+                gt_reward: 7.0,
+                success: false,
+            })
+            .collect();
+        l.add_transitions(&TransitionBatch { actor: 0, transitions }).unwrap();
+    }
+
+    /// Drives the learner to the end, answering every query "right wins".
+    /// Returns (step of each query, pairs asked).
+    fn drive(l: &mut Learner) -> Vec<(u64, usize)> {
+        let mut queries = Vec::new();
+        let mut used = 0;
+        loop {
+            match l.poll().unwrap() {
+                Work::Finished => return queries,
+                Work::Idle => {
+                    let r = l.received();
+                    assert!(r < 1000, "idle with everything received");
+                    feed(l, r, (r + 37).min(l.allowed_env_steps()).min(1000));
+                }
+                Work::Query(req) => {
+                    queries.push((l.processed(), req.pairs.len()));
+                    assert!(req.pairs.iter().all(|p| p.left.len == 5 && p.right.len == 5));
+                    used += req.pairs.len() as u64;
+                    let labels = req
+                        .pairs
+                        .iter()
+                        .map(|p| Label { pair_id: p.pair_id, preference: Some(Preference::Right), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Right) })
+                        .collect();
+                    let batch = LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 };
+                    assert!(l.apply_labels(&batch).unwrap().is_some());
+                    assert!(l.apply_labels(&batch).unwrap().is_none(), "a batch applies once");
+                }
+                Work::Stepped { .. } => {
+                    assert!(l.allowed_env_steps() <= l.processed() + 50);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pebble_schedule_initial_round_then_every_n_until_budget() {
+        let mut l = Learner::new(&cfg(Method::Pebble), 3, 2).unwrap();
+        let q = drive(&mut l);
+        // Warm-up ends at 100 + 100; then every 300 steps; 10 + 8 + 8 + 4 = 30.
+        assert_eq!(q, vec![(200, 10), (500, 8), (800, 8)], "then the budget (30) allows only 4 more but no round is due before 1000");
+        assert_eq!(l.prefs.len(), 26);
+        // Updates: none in the seed steps, one per step afterwards, plus
+        // the updates right after the critic reset.
+        assert_eq!(l.sac.updates, 900 + 2);
+        assert_eq!(l.reward_history.len(), 3);
+        // The replay was relabelled with the learned reward, never the 7.0 ground truth.
+        assert!(l.replay.rewards().iter().all(|&r| r != 7.0 && r.abs() <= 1.0));
+    }
+
+    #[test]
+    fn budget_caps_the_last_round() {
+        let mut c = cfg(Method::Pebble);
+        c.feedback.every = 200;
+        let mut l = Learner::new(&c, 3, 2).unwrap();
+        let q = drive(&mut l);
+        assert_eq!(q, vec![(200, 10), (400, 8), (600, 8), (800, 4)]);
+    }
+
+    #[test]
+    fn sac_gt_trains_on_the_ground_truth_and_never_queries() {
+        let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
+        assert!(drive(&mut l).is_empty());
+        assert_eq!(l.sac.updates, 900);
+        assert!(l.replay.rewards().iter().all(|&r| r == 7.0));
+    }
+
+    #[test]
+    fn out_of_order_transitions_are_rejected() {
+        let mut l = Learner::new(&cfg(Method::Pebble), 3, 2).unwrap();
+        feed(&mut l, 0, 10);
+        feed(&mut l, 20, 30);
+        feed(&mut l, 10, 12);
+        assert_eq!((l.received(), l.rejected_transitions), (12, 10));
+    }
+}

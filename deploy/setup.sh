@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Everything roved needs on a fresh Debian machine of this kind:
+#   - Debian packages for headless MuJoCo rendering (EGL / OSMesa),
+#   - the Python venv (.venv) with Meta-World,
+#   - the build (release binaries unless --no-build).
+# Idempotent: re-running skips what is already there.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+build=release
+for arg in "$@"; do
+  case "$arg" in
+    --no-build) build=none ;;
+    --debug) build=debug ;;
+    *) echo "usage: deploy/setup.sh [--no-build|--debug]" >&2; exit 2 ;;
+  esac
+done
+
+debs=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6)
+missing=()
+for p in "${debs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing ${missing[*]}"
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+if ! .venv/bin/python -c 'import metaworld, matplotlib' >/dev/null 2>&1; then
+  echo "setup: creating .venv with Meta-World"
+  python3 -m venv .venv
+  .venv/bin/pip install -q --disable-pip-version-check -r deploy/requirements.txt
+fi
+
+# pyo3 links the interpreter the venv was made from.
+PYO3_PYTHON="$(.venv/bin/python -c 'import sys; print(sys._base_executable)')"
+export PYO3_PYTHON
+case "$build" in
+  release) echo "setup: cargo build --release"; cargo build --release --workspace --bins ;;
+  debug) cargo build --workspace --bins ;;
+esac

@@ -1,0 +1,188 @@
+//! End to end: every service as its own process over real Zenoh on
+//! loopback, training PEBBLE on real Meta-World with tiny settings.
+
+use roved_tests::*;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+use zenoh::Wait;
+
+struct Run {
+    dir: tempdir::Dir,
+    base: u16,
+    metrics_base: u16,
+}
+
+mod tempdir {
+    pub struct Dir(pub std::path::PathBuf);
+    impl Dir {
+        pub fn new(name: &str) -> Self {
+            let d = std::env::temp_dir().join(format!("roved-e2e-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&d);
+            std::fs::create_dir_all(&d).unwrap();
+            Dir(d)
+        }
+    }
+    impl Drop for Dir {
+        fn drop(&mut self) {
+            if !std::thread::panicking() {
+                let _ = std::fs::remove_dir_all(&self.0);
+            }
+        }
+    }
+}
+
+fn start(name: &str) -> (Run, std::process::Child) {
+    let dir = tempdir::Dir::new(name);
+    let base = free_ports(10);
+    let metrics_base = base + 5;
+    let child = Command::new(bin_dir().join("roved"))
+        .current_dir(&dir.0)
+        .args(["train", "--config"])
+        .arg(workspace_root().join("tests/tiny.toml"))
+        .args(["--name", name, "--bin-dir"])
+        .arg(bin_dir())
+        .arg("--set")
+        .arg(format!("python.venv={:?}", venv().display().to_string()))
+        .arg("--set")
+        .arg(format!("zenoh.base_port={base}"))
+        .arg("--set")
+        .arg(format!("zenoh.metrics_base_port={metrics_base}"))
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(dir.0.join("launcher.out")).unwrap())
+        .stderr(std::fs::File::create(dir.0.join("launcher.err")).unwrap())
+        .spawn()
+        .expect("start roved train");
+    (Run { dir, base, metrics_base }, child)
+}
+
+/// Garbage on every input topic and queryable of every service.
+fn send_garbage(run: &Run, name: &str) -> Vec<String> {
+    let keys = roved_proto::Keys::new(name).unwrap();
+    let z = roved_runtime::config::ZenohSection {
+        connect: (0..4).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(),
+        ..Default::default()
+    };
+    let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let garbage: &[&[u8]] = &[b"", b"\xff\xfe garbage", &[0x92, 0x63, 0x01], &roved_proto::encode(&42u8)];
+    for g in garbage {
+        for key in [keys.transitions(), keys.control(), keys.policy_weights()] {
+            session.put(key, g.to_vec()).wait().unwrap();
+        }
+    }
+    let mut errors = Vec::new();
+    for key in [keys.router_label(), keys.oracle_query()] {
+        let replies = session.get(key).payload(b"\x00garbage".to_vec()).timeout(Duration::from_secs(5)).wait().unwrap();
+        while let Ok(r) = replies.recv() {
+            if let Err(e) = r.result() {
+                errors.push(roved_proto::decode::<roved_proto::ErrorReply>(&e.payload().to_bytes()).unwrap().message);
+            }
+        }
+    }
+    session.close().wait().unwrap();
+    errors
+}
+
+#[test]
+fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
+    let name = "e2e";
+    let (run, mut child) = start(name);
+    // Services: oracle, router, learner, actor on metrics ports base+0..3.
+    let metrics = |i: u16| format!("127.0.0.1:{}", run.metrics_base + i);
+    assert!(
+        wait_until(Duration::from_secs(60), || (0..4).all(|i| http_get(&metrics(i), "/healthz").is_some())),
+        "services did not come up; see {}",
+        run.dir.0.display()
+    );
+    // Each service counts what it drops, per topic. Services subscribe a
+    // moment after /healthz is up (the actor first starts Meta-World), so
+    // the garbage is repeated until every counter moved.
+    let expect = [
+        (0, "transitions"),
+        (0, "oracle/query"),
+        (1, "router/label"),
+        (2, "transitions"),
+        (3, "control"),
+        (3, "weights/policy"),
+    ];
+    let counted = |i: u16, topic: &str| {
+        let label = format!("topic=\"roved/{name}/{topic}\"");
+        http_get(&metrics(i), "/metrics").and_then(|t| metric(&t, "roved_malformed_messages_total", &label)).is_some_and(|v| v >= 1.0)
+    };
+    let mut errors = Vec::new();
+    let all_counted = wait_until(Duration::from_secs(30), || {
+        errors.extend(send_garbage(&run, name));
+        expect.iter().all(|(i, topic)| counted(*i, topic))
+    });
+    let missing: Vec<_> = expect.iter().filter(|(i, t)| !counted(*i, t)).collect();
+    assert!(all_counted, "garbage not counted on {missing:?}");
+    assert!(errors.len() >= 2, "router and oracle answer a malformed query with an error: {errors:?}");
+    assert!(errors.iter().all(|e| e.contains("malformed")), "{errors:?}");
+
+    // The run still finishes, and finishes right.
+    let status = {
+        let mut status = None;
+        wait_until(Duration::from_secs(300), || {
+            status = child.try_wait().unwrap();
+            status.is_some()
+        });
+        status.unwrap_or_else(|| {
+            let _ = child.kill();
+            panic!("run did not finish in 300 s; see {}", run.dir.0.display())
+        })
+    };
+    let out = std::fs::read_to_string(run.dir.0.join("launcher.out")).unwrap();
+    assert!(status.success(), "roved train failed: {out}\n{}", std::fs::read_to_string(run.dir.0.join("launcher.err")).unwrap());
+    let rd = run.dir.0.join("runs").join(name);
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rd.join("summary.json")).unwrap()).unwrap();
+    let fig = |svc: &str, f: &str| summary["services"][svc]["figures"][f].as_f64().unwrap_or_else(|| panic!("{svc}.{f} in {summary}"));
+    // Every transition reached the learner, in order.
+    assert_eq!(fig("learner", "received"), 3000.0);
+    assert_eq!(fig("learner", "env_steps"), 3000.0);
+    assert_eq!(fig("learner", "rejected_transitions"), 0.0);
+    // Labelled pairs came back and the reward model's loss fell.
+    assert!(fig("learner", "prefs") >= 40.0, "{summary}");
+    assert!(fig("learner", "reward_rounds") >= 4.0);
+    assert!(fig("learner", "reward_last_loss") < fig("learner", "reward_first_loss"), "{summary}");
+    // The oracle budget held exactly: 20 initial + 12 + 12 + 6 = 50.
+    assert_eq!(fig("oracle", "oracle_used"), 50.0);
+    assert_eq!(fig("learner", "oracle_used"), 50.0);
+    let ledger = std::fs::read_to_string(rd.join("oracle-ledger.jsonl")).unwrap();
+    assert_eq!(ledger.lines().count(), 50);
+    // Run directory: config, one metrics row per evaluation, plot, logs, checkpoint.
+    let csv = std::fs::read_to_string(rd.join("metrics.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    assert!(rows[0].starts_with("1500,") && rows[1].starts_with("3000,"), "{csv}");
+    for f in ["config.toml", "success.png", "logs/learner.log", "logs/actor.log", "checkpoints/final/actor.safetensors"] {
+        assert!(rd.join(f).exists(), "{f} missing");
+    }
+    assert!(out.contains("plot: "), "{out}");
+    for (svc, code) in summary["exit_codes"].as_object().unwrap() {
+        assert_eq!(code.as_i64(), Some(0), "{svc} exit code");
+    }
+}
+
+#[test]
+fn bad_config_and_bad_task_stop_at_start_up_with_the_fix() {
+    let out = Command::new(bin_dir().join("roved-learner")).args(["--config", "/nonexistent/run.toml"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/run.toml") && err.contains("--config"), "{err}");
+
+    let out = Command::new(bin_dir().join("roved-oracle")).args(["--set", "teacher.preset=wise"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("wise"));
+
+    let dir = tempdir::Dir::new("badtask");
+    let out = Command::new(bin_dir().join("roved-actor"))
+        .current_dir(&dir.0)
+        .args(["--set", "env.task=\"nope-v3\"", "--venv"])
+        .arg(venv())
+        .args(["--listen", &format!("tcp/127.0.0.1:{}", free_ports(1))])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("nope-v3") && err.contains("Invalid MT env name"), "{err}");
+}
