@@ -260,6 +260,11 @@ pub struct ErrorReply {
 pub struct RunControl {
     /// The actor may take steps while its step count is below this.
     pub allowed_env_steps: u64,
+    /// The step the learner expects next when the actor starts (non-zero
+    /// when a run resumes from a checkpoint).
+    pub start_seq: u64,
+    /// The episode id the actor starts with.
+    pub start_episode: u64,
     /// The run is over: finish and exit.
     pub stop: bool,
 }

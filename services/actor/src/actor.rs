@@ -18,6 +18,9 @@ use std::time::Duration;
 #[derive(Default)]
 pub struct Controls {
     pub allowed_env_steps: AtomicU64,
+    /// Where a resumed run starts (the learner's next step and episode).
+    pub start_seq: AtomicU64,
+    pub start_episode: AtomicU64,
     pub stop: AtomicBool,
     pub weights: Mutex<Option<WeightSnapshot>>,
 }
@@ -120,7 +123,9 @@ impl<'a> Actor<'a> {
         let (cfg, total) = (self.cfg, self.cfg.run.total_env_steps);
         let act_dim = env.action_dim();
         let mut obs = env.reset()?;
-        let (mut seq, mut episode, mut t) = (0u64, 0u64, 0u32);
+        let mut seq = self.controls.start_seq.load(Ordering::Relaxed);
+        let mut episode = self.controls.start_episode.load(Ordering::Relaxed);
+        let mut t = 0u32;
         let (mut ep_return, mut ep_success) = (0f32, false);
         let mut batch: Vec<Transition> = Vec::with_capacity(cfg.actor.transition_batch);
         let actor_id = self.actor_id;
@@ -174,7 +179,7 @@ impl<'a> Actor<'a> {
             }
         }
         flush(&mut batch, out);
-        if seq == total && seq % cfg.actor.eval_every != 0 {
+        if seq == total && seq % cfg.actor.eval_every != 0 && !(self.shutdown)() {
             out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
         }
         Ok(seq)

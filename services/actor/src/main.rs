@@ -56,6 +56,8 @@ async fn main() -> anyhow::Result<()> {
         .callback(move |s| {
             if let Some(rc) = decode_counted::<RunControl>(&malformed, &topic, &s.payload().to_bytes()) {
                 c.allowed_env_steps.fetch_max(rc.allowed_env_steps, Ordering::Relaxed);
+                c.start_seq.store(rc.start_seq, Ordering::Relaxed);
+                c.start_episode.store(rc.start_episode, Ordering::Relaxed);
                 if rc.stop {
                     c.stop.store(true, Ordering::Relaxed);
                 }

@@ -36,8 +36,12 @@ enum Cmd {
         #[arg(long)]
         name: Option<String>,
         /// Delete an existing run directory of the same name first.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "resume")]
         fresh: bool,
+        /// Continue the run of this name from its latest checkpoint (its
+        /// saved config.toml, plus any --set, e.g. more run.total_env_steps).
+        #[arg(long)]
+        resume: bool,
         /// Where the service binaries are (default: next to this one).
         #[arg(long)]
         bin_dir: Option<PathBuf>,
@@ -58,16 +62,21 @@ enum Cmd {
 async fn main() -> anyhow::Result<()> {
     roved_runtime::service::init_tracing(roved_runtime::args::LogFormat::Human);
     match Cli::parse().cmd {
-        Cmd::Train { config, mut overrides, name, fresh, bin_dir } => {
+        Cmd::Train { config, mut overrides, name, fresh, resume, bin_dir } => {
             if let Some(n) = name {
                 overrides.push(format!("run.name={n:?}"));
             }
-            let cfg = RunConfig::load(config.as_deref(), &overrides)?;
+            let mut cfg = RunConfig::load(config.as_deref(), &overrides)?;
+            if resume {
+                let saved = roved_launcher::rundir::run_dir(&cfg.run.runs_dir, &cfg.run.name).join("config.toml");
+                cfg = RunConfig::load(Some(&saved), &overrides).context("--resume reads the run's own config.toml")?;
+            }
+            let mode = if resume { Mode::Resume } else if fresh { Mode::Fresh } else { Mode::New };
             let bin_dir = match bin_dir {
                 Some(d) => d,
                 None => std::env::current_exe()?.parent().context("binary directory")?.to_path_buf(),
             };
-            train(cfg, fresh, &bin_dir).await
+            train(cfg, mode, &bin_dir).await
         }
         Cmd::Report { runs, out, venv } => {
             let labelled: Vec<(String, PathBuf)> = runs
@@ -102,20 +111,37 @@ fn plot(venv: &Path, out: &Path, runs: &[(String, PathBuf)]) -> anyhow::Result<(
     Ok(())
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    New,
+    Fresh,
+    Resume,
+}
+
 struct Running {
     name: String,
     child: Child,
 }
 
-async fn train(mut cfg: RunConfig, fresh: bool, bin_dir: &Path) -> anyhow::Result<()> {
+async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result<()> {
     let run_dir = roved_launcher::rundir::run_dir(&cfg.run.runs_dir, &cfg.run.name);
-    if run_dir.exists() {
-        if fresh {
-            std::fs::remove_dir_all(&run_dir)?;
-        } else {
-            bail!("{} already exists: pick another --name, or pass --fresh to delete it", run_dir.display());
+    match mode {
+        Mode::Resume if !run_dir.join("checkpoints/latest/state.json").exists() => {
+            bail!("{} has no checkpoints/latest to resume from", run_dir.display())
         }
+        Mode::Resume => {}
+        Mode::Fresh if run_dir.exists() => std::fs::remove_dir_all(&run_dir)?,
+        Mode::New if run_dir.exists() => {
+            bail!("{} already exists: pick another --name, --resume it, or pass --fresh to delete it", run_dir.display())
+        }
+        _ => {}
     }
+    // Wall time carries on across resumes.
+    let wall_before = std::fs::read_to_string(run_dir.join("summary.json"))
+        .ok()
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+        .and_then(|v| v["wall_s"].as_f64())
+        .unwrap_or(0.0);
     std::fs::create_dir_all(run_dir.join("logs"))?;
     // Absolute paths, so that services can run from anywhere.
     cfg.python.venv = std::fs::canonicalize(&cfg.python.venv)
@@ -145,15 +171,16 @@ async fn train(mut cfg: RunConfig, fresh: bool, bin_dir: &Path) -> anyhow::Resul
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let evals = session.declare_subscriber(keys.eval()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    let mut csv = MetricsCsv::create(&run_dir.join("metrics.csv"))?;
+    let metrics_path = run_dir.join("metrics.csv");
+    let mut csv = if mode == Mode::Resume && metrics_path.exists() { MetricsCsv::append(&metrics_path)? } else { MetricsCsv::create(&metrics_path)? };
 
     let mut running = Vec::new();
     for p in services {
-        running.push(spawn(bin_dir, p, &config_path, &run_dir)?);
+        running.push(spawn(bin_dir, p, &config_path, &run_dir, mode == Mode::Resume)?);
     }
     println!("run {} ({:?} on {}): {} services started; logs in {}", cfg.run.name, cfg.run.method, cfg.env.task, running.len(), run_dir.join("logs").display());
 
-    let started = Instant::now();
+    let started = Instant::now() - Duration::from_secs_f64(wall_before);
     let shutdown = roved_runtime::Shutdown::new();
     shutdown.on_signals();
     let mut tick = tokio::time::interval(Duration::from_secs(5));
@@ -224,10 +251,14 @@ async fn train(mut cfg: RunConfig, fresh: bool, bin_dir: &Path) -> anyhow::Resul
     Ok(())
 }
 
-fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path) -> anyhow::Result<Running> {
+fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool) -> anyhow::Result<Running> {
     let bin = bin_dir.join(format!("roved-{}", p.name));
-    let log = std::fs::File::create(run_dir.join("logs").join(format!("{}.log", p.name)))?;
-    let child = Command::new(&bin)
+    let log = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("logs").join(format!("{}.log", p.name)))?;
+    let mut cmd = Command::new(&bin);
+    if resume && p.name == "learner" {
+        cmd.arg("--resume");
+    }
+    let child = cmd
         .arg("--config")
         .arg(config)
         .arg("--run-dir")

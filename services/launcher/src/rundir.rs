@@ -19,6 +19,11 @@ impl MetricsCsv {
         Ok(MetricsCsv { file })
     }
 
+    /// Opens an existing file to add rows (a resumed run).
+    pub fn append(path: &Path) -> std::io::Result<Self> {
+        Ok(MetricsCsv { file: std::fs::OpenOptions::new().append(true).open(path)? })
+    }
+
     pub fn row(&mut self, e: &EvalResult, oracle_used: u64, wall_s: f64) -> std::io::Result<()> {
         writeln!(self.file, "{},{:.4},{:.3},{},{:.1},{}", e.env_steps, e.success_rate, e.mean_return, oracle_used, wall_s, e.policy_version)?;
         self.file.flush()

@@ -28,6 +28,8 @@ use roved_runtime::config::{Method, PairSampling, RunConfig};
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
+const RNG_SALT: u64 = 0x1ea2_4e20;
+
 /// What the wiring should do next.
 #[derive(Debug)]
 pub enum Work {
@@ -62,16 +64,16 @@ pub struct Learner {
     pub sac: Sac,
     pub reward: RewardEnsemble,
     pub prefs: PreferenceBuffer,
-    entropy_stats: RunningMeanStd,
-    rng: ChaCha8Rng,
-    received: u64,
-    processed: u64,
-    interact: u64,
-    feedback_at: Option<u64>,
-    reward_trained: bool,
+    pub(crate) entropy_stats: RunningMeanStd,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) received: u64,
+    pub(crate) processed: u64,
+    pub(crate) interact: u64,
+    pub(crate) feedback_at: Option<u64>,
+    pub(crate) reward_trained: bool,
     pending: Option<Pending>,
-    next_pair_id: u64,
-    next_request_id: u64,
+    pub(crate) next_pair_id: u64,
+    pub(crate) next_request_id: u64,
     pub oracle_used: u64,
     pub oracle_budget: u64,
     pub timing: Timing,
@@ -89,7 +91,7 @@ impl Learner {
             reward: RewardEnsemble::new(&cfg.reward, row)?,
             prefs: PreferenceBuffer::new(row, cfg.reward.segment_len as usize),
             entropy_stats: RunningMeanStd::default(),
-            rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ 0x1ea2_4e20),
+            rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ RNG_SALT),
             received: 0,
             processed: 0,
             interact: 0,
@@ -106,6 +108,10 @@ impl Learner {
             rejected_transitions: 0,
             cfg: cfg.clone(),
         })
+    }
+
+    pub(crate) fn rng_seed(&self) -> u64 {
+        self.cfg.run.seed ^ RNG_SALT
     }
 
     pub fn received(&self) -> u64 {
@@ -455,6 +461,45 @@ mod tests {
         assert!(drive(&mut l).is_empty());
         assert_eq!(l.sac.updates, 900);
         assert!(l.replay.rewards().iter().all(|&r| r == 7.0));
+    }
+
+    #[test]
+    fn a_checkpoint_restores_the_run_where_it_stopped() {
+        let c = cfg(Method::Pebble);
+        let mut l = Learner::new(&c, 3, 2).unwrap();
+        // Run to step 600 (past the first round at 200 and one at 500).
+        let mut used = 0u64;
+        while l.processed() < 600 {
+            match l.poll().unwrap() {
+                Work::Idle => {
+                    let (r, allowed) = (l.received(), l.allowed_env_steps());
+                    feed(&mut l, r, (r + 37).min(allowed));
+                }
+                Work::Query(req) => {
+                    used += req.pairs.len() as u64;
+                    let labels = req.pairs.iter().map(|p| Label { pair_id: p.pair_id, preference: Some(Preference::Left), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Left) }).collect();
+                    l.apply_labels(&LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 }).unwrap();
+                }
+                _ => {}
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("roved-ckpt-test-{}", std::process::id()));
+        l.save_checkpoint(&dir).unwrap();
+        let mut back = Learner::new(&c, 3, 2).unwrap();
+        back.load_checkpoint(&dir).unwrap();
+        assert_eq!((back.processed(), back.received(), back.sac.updates, back.oracle_used), (l.processed(), l.received(), l.sac.updates, 18));
+        assert_eq!(back.prefs.len(), 18);
+        assert_eq!(back.replay.rewards(), l.replay.rewards());
+        assert_eq!(back.next_episode(), l.received().div_ceil(50));
+        let obs = candle_core::Tensor::new(&[[0.1f32, 0.2, 0.3]], &candle_core::Device::Cpu).unwrap();
+        let a = |x: &Learner| x.sac.actor.mean_action(&obs).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a(&back), a(&l));
+        assert_eq!(back.reward.predict(&[0.1, 0.2, 0.3, 0.5, 0.5], 1).unwrap(), l.reward.predict(&[0.1, 0.2, 0.3, 0.5, 0.5], 1).unwrap());
+        // The resumed learner goes on with the schedule: the next round is at 800.
+        let q = drive(&mut back);
+        assert_eq!(q.iter().map(|x| x.0).collect::<Vec<_>>(), vec![800]);
+        assert!(Learner::new(&c, 3, 2).unwrap().load_checkpoint(&dir.join("nope")).unwrap_err().to_string().contains("state.json"));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -24,6 +24,9 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 struct Args {
     #[command(flatten)]
     service: ServiceArgs,
+    /// Continue from the run directory's `checkpoints/latest`.
+    #[arg(long)]
+    resume: bool,
 }
 
 type Figures = Arc<Mutex<(Vec<(String, f64)>, bool)>>;
@@ -58,7 +61,8 @@ async fn main() -> anyhow::Result<()> {
     }
     let svc = Arc::new(svc);
     let s2 = svc.clone();
-    let result = tokio::task::spawn_blocking(move || run(&s2, rx, figures)).await?;
+    let resume = args.resume;
+    let result = tokio::task::spawn_blocking(move || run(&s2, rx, figures, resume)).await?;
     if let Err(e) = &result {
         tracing::error!(error = %e, "learner failed");
     }
@@ -70,21 +74,28 @@ async fn main() -> anyhow::Result<()> {
     result
 }
 
-fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures) -> anyhow::Result<()> {
+fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, resume: bool) -> anyhow::Result<()> {
     let cfg = &svc.config;
     let keys = &svc.keys;
     let mut learner = Learner::new(cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?;
+    let checkpoints = svc.run_dir.join("checkpoints");
+    let latest = checkpoints.join("latest");
+    if resume {
+        learner.load_checkpoint(&latest)?;
+        tracing::info!(steps = learner.processed(), updates = learner.sac.updates, prefs = learner.prefs.len(), "resumed from {}", latest.display());
+    }
+    let (start_seq, start_episode) = (learner.received(), learner.next_episode());
     let session = &svc.session;
     let put = |key: String, bytes: Vec<u8>| {
         if let Err(e) = session.put(key, bytes).wait() {
             tracing::warn!(error = %e, "publish failed");
         }
     };
-    let checkpoints = svc.run_dir.join("checkpoints");
     let started = Instant::now();
-    let (mut idle, mut label_wait) = (Duration::ZERO, Duration::ZERO);
+    let mut clock = Clock::default();
     let mut last_control = Instant::now() - Duration::from_secs(1);
-    let mut next_checkpoint = cfg.run.checkpoint_every;
+    let every = cfg.run.checkpoint_every;
+    let mut next_checkpoint = if every > 0 { (learner.processed() / every + 1) * every } else { u64::MAX };
     let mut finished = false;
     let publish_weights = |learner: &Learner| -> anyhow::Result<()> {
         let snap = WeightSnapshot {
@@ -98,13 +109,18 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures) -> 
     };
 
     while !svc.shutdown.is_triggered() {
+        let t = Instant::now();
         while let Ok(b) = rx.try_recv() {
             learner.add_transitions(&b)?;
         }
+        clock.ingest += t.elapsed();
         if last_control.elapsed() > Duration::from_millis(100) {
-            put(keys.control(), encode(&RunControl { allowed_env_steps: learner.allowed_env_steps(), stop: finished }));
+            let t = Instant::now();
+            let control = RunControl { allowed_env_steps: learner.allowed_env_steps(), start_seq, start_episode, stop: finished };
+            put(keys.control(), encode(&control));
+            clock.publish += t.elapsed();
             last_control = Instant::now();
-            update_figures(&figures, &learner, started, idle, label_wait, finished);
+            update_figures(&figures, &learner, started, &clock, finished);
         }
         if finished {
             std::thread::sleep(Duration::from_millis(100));
@@ -113,17 +129,20 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures) -> 
         match learner.poll()? {
             Work::Idle => {
                 let t = Instant::now();
-                if let Ok(b) = rx.recv_timeout(Duration::from_millis(20)) {
+                let got = rx.recv_timeout(Duration::from_millis(20));
+                clock.idle += t.elapsed();
+                if let Ok(b) = got {
+                    let t = Instant::now();
                     learner.add_transitions(&b)?;
+                    clock.ingest += t.elapsed();
                 }
-                idle += t.elapsed();
             }
             Work::Query(req) => {
                 let t = Instant::now();
                 let n = req.pairs.len();
                 match ask_router(svc, &req) {
                     Ok(batch) => {
-                        label_wait += t.elapsed();
+                        clock.label_wait += t.elapsed();
                         let stats = learner.apply_labels(&batch)?;
                         tracing::info!(
                             pairs = n,
@@ -136,7 +155,7 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures) -> 
                         );
                     }
                     Err(e) => {
-                        label_wait += t.elapsed();
+                        clock.label_wait += t.elapsed();
                         tracing::error!(error = %e, "feedback round failed; training goes on");
                         learner.abandon_labels();
                     }
@@ -144,25 +163,29 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures) -> 
             }
             Work::Stepped { updates } => {
                 if updates > 0 && learner.sac.updates % cfg.sac.publish_every < updates {
+                    let t = Instant::now();
                     publish_weights(&learner)?;
+                    clock.publish += t.elapsed();
                 }
-                if cfg.run.checkpoint_every > 0 && learner.processed() >= next_checkpoint {
-                    learner.save_weights(&checkpoints.join(format!("step-{}", learner.processed())))?;
-                    next_checkpoint += cfg.run.checkpoint_every;
+                if learner.processed() >= next_checkpoint {
+                    learner.save_checkpoint(&latest)?;
+                    tracing::info!(steps = learner.processed(), "checkpoint");
+                    next_checkpoint += every;
                 }
             }
             Work::Finished => {
                 publish_weights(&learner)?;
+                learner.save_checkpoint(&latest).context("saving the final checkpoint")?;
                 learner.save_weights(&checkpoints.join("final")).context("saving final weights")?;
                 tracing::info!(steps = learner.processed(), updates = learner.sac.updates, "run finished");
                 finished = true;
-                update_figures(&figures, &learner, started, idle, label_wait, finished);
+                update_figures(&figures, &learner, started, &clock, finished);
             }
         }
     }
-    if !finished {
-        learner.save_weights(&checkpoints.join(format!("interrupted-{}", learner.processed())))?;
-        tracing::info!(steps = learner.processed(), "saved weights on shutdown");
+    if !finished && !learner.awaiting_labels() {
+        learner.save_checkpoint(&latest)?;
+        tracing::info!(steps = learner.processed(), "checkpoint on shutdown; continue with `roved train --resume`");
     }
     Ok(())
 }
@@ -188,7 +211,17 @@ fn ask_router(svc: &Service, req: &roved_proto::LabelRequest) -> anyhow::Result<
     }
 }
 
-fn update_figures(figures: &Figures, l: &Learner, started: Instant, idle: Duration, label_wait: Duration, finished: bool) {
+/// Time of the learner thread outside the algorithm: waiting for
+/// transitions, storing them, publishing, waiting for labels.
+#[derive(Default)]
+struct Clock {
+    idle: Duration,
+    ingest: Duration,
+    publish: Duration,
+    label_wait: Duration,
+}
+
+fn update_figures(figures: &Figures, l: &Learner, started: Instant, c: &Clock, finished: bool) {
     let first_loss = l.reward_history.first().map(|s| s.first_loss as f64).unwrap_or(f64::NAN);
     let last = l.reward_history.last().copied().unwrap_or_default();
     let t = l.timing;
@@ -211,8 +244,10 @@ fn update_figures(figures: &Figures, l: &Learner, started: Instant, idle: Durati
         ("reward_train_s".into(), t.reward_train.as_secs_f64()),
         ("relabel_s".into(), t.relabel.as_secs_f64()),
         ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
-        ("idle_s".into(), idle.as_secs_f64()),
-        ("label_wait_s".into(), label_wait.as_secs_f64()),
+        ("idle_s".into(), c.idle.as_secs_f64()),
+        ("ingest_s".into(), c.ingest.as_secs_f64()),
+        ("publish_s".into(), c.publish.as_secs_f64()),
+        ("label_wait_s".into(), c.label_wait.as_secs_f64()),
     ];
     *figures.lock().unwrap() = (v, finished);
 }

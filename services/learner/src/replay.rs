@@ -20,6 +20,19 @@ pub struct ReplayBuffer {
     next: usize,
 }
 
+/// The buffer's content as flat columns, oldest first.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Columns {
+    pub obs: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub not_done: Vec<f32>,
+    pub actor: Vec<u32>,
+    pub episode: Vec<u64>,
+    pub seq: Vec<u64>,
+}
+
 /// A sampled SAC batch.
 pub struct Batch {
     pub obs: Tensor,
@@ -173,6 +186,47 @@ impl ReplayBuffer {
             start = end;
         }
         Ok(())
+    }
+
+    /// Every stored transition, oldest first, as columns (for checkpoints).
+    pub fn columns(&self) -> Columns {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let mut c = Columns::default();
+        for k in 0..self.len {
+            let i = self.pos(k);
+            c.obs.extend_from_slice(&self.obs[i * o..(i + 1) * o]);
+            c.next_obs.extend_from_slice(&self.next_obs[i * o..(i + 1) * o]);
+            c.actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+            c.rewards.push(self.rewards[i]);
+            c.not_done.push(self.not_done[i]);
+            c.actor.push(self.actor[i]);
+            c.episode.push(self.episode[i]);
+            c.seq.push(self.seq[i]);
+        }
+        c
+    }
+
+    /// Appends columns made by [`ReplayBuffer::columns`].
+    pub fn extend(&mut self, c: &Columns) {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        for k in 0..c.rewards.len() {
+            let i = self.next;
+            self.obs[i * o..(i + 1) * o].copy_from_slice(&c.obs[k * o..(k + 1) * o]);
+            self.next_obs[i * o..(i + 1) * o].copy_from_slice(&c.next_obs[k * o..(k + 1) * o]);
+            self.actions[i * a..(i + 1) * a].copy_from_slice(&c.actions[k * a..(k + 1) * a]);
+            self.rewards[i] = c.rewards[k];
+            self.not_done[i] = c.not_done[k];
+            self.actor[i] = c.actor[k];
+            self.episode[i] = c.episode[k];
+            self.seq[i] = c.seq[k];
+            self.next = (i + 1) % self.capacity;
+            self.len = (self.len + 1).min(self.capacity);
+        }
+    }
+
+    /// The episode id after the newest stored one (0 if empty).
+    pub fn next_episode(&self) -> u64 {
+        if self.len == 0 { 0 } else { self.episode[self.pos(self.len - 1)] + 1 }
     }
 
     pub fn rewards(&self) -> &[f32] {

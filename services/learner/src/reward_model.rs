@@ -14,9 +14,9 @@ pub struct PreferenceBuffer {
     row_dim: usize,
     seg_len: usize,
     /// Per pair: left rows then right rows, `2 * seg_len * row_dim` floats.
-    data: Vec<f32>,
+    pub(crate) data: Vec<f32>,
     /// y(1): the probability mass on the right segment (1, 0 or 0.5).
-    right_mass: Vec<f32>,
+    pub(crate) right_mass: Vec<f32>,
 }
 
 impl PreferenceBuffer {

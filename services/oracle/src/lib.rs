@@ -23,8 +23,8 @@ pub struct Gateway {
 impl Gateway {
     /// `segment_scale` is segment length / episode length, used to turn the
     /// mean episode return into the teacher's margin (B-Pref).
-    pub fn new(teacher: ScriptedTeacher, ledger: Ledger, budget: u64, segment_scale: f64) -> Self {
-        Gateway { teacher, ledger, store: GtStore::default(), budget, segment_scale }
+    pub fn new(teacher: ScriptedTeacher, ledger: Ledger, store: GtStore, budget: u64, segment_scale: f64) -> Self {
+        Gateway { teacher, ledger, store, budget, segment_scale }
     }
 
     pub fn used(&self) -> u64 {

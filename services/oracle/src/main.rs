@@ -3,7 +3,8 @@
 //! in its ledger; reads ground-truth rewards from the transition stream.
 
 use clap::Parser;
-use roved_oracle::{ledger::Ledger, outcome_label, teacher::{ScriptedTeacher, TeacherParams}, Gateway};
+use anyhow::Context;
+use roved_oracle::{ledger::Ledger, store::GtStore, outcome_label, teacher::{ScriptedTeacher, TeacherParams}, Gateway};
 use roved_proto::{encode, ErrorReply, OracleRequest, TransitionBatch};
 use roved_runtime::{service::decode_counted, Service, ServiceArgs};
 use std::sync::{Arc, Mutex};
@@ -28,7 +29,8 @@ async fn main() -> anyhow::Result<()> {
     let ledger = Ledger::open(&ledger_path)?;
     tracing::info!(ledger = %ledger_path.display(), used = ledger.used(), budget = cfg.oracle.budget, ?params, "oracle ready");
     let scale = cfg.reward.segment_len as f64 / EPISODE_LEN;
-    let gateway = Arc::new(Mutex::new(Gateway::new(ScriptedTeacher::new(params, cfg.run.seed), ledger, cfg.oracle.budget, scale)));
+    let store = GtStore::open(&svc.run_dir.join("oracle-gt")).with_context(|| format!("ground-truth store in {}", svc.run_dir.display()))?;
+    let gateway = Arc::new(Mutex::new(Gateway::new(ScriptedTeacher::new(params, cfg.run.seed), ledger, store, cfg.oracle.budget, scale)));
 
     let queries = svc.metrics.counter_vec("oracle_queries_total", "Oracle queries by backend and outcome", &["backend", "outcome"]);
     let used_gauge = svc.metrics.gauge("oracle_budget_used", "Oracle queries spent");

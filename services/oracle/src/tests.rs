@@ -1,5 +1,6 @@
 use super::*;
 use crate::ledger::Ledger;
+use crate::store::GtStore;
 use crate::teacher::{ScriptedTeacher, TeacherLabel, TeacherParams};
 use roved_proto::{Floats, Preference, SegmentPair, SegmentRef, Transition};
 
@@ -122,7 +123,7 @@ fn tmp(name: &str) -> std::path::PathBuf {
 #[test]
 fn budget_is_never_exceeded_even_across_a_restart() {
     let path = tmp("budget");
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), 25, 0.1);
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::default(), 25, 0.1);
     g.observe(&stream(60));
     let (reply, fresh) = g.answer(&OracleRequest { request_id: 0, pairs: pairs(0, 20) }).unwrap();
     assert_eq!((reply.used, fresh.len()), (20, 20));
@@ -132,7 +133,7 @@ fn budget_is_never_exceeded_even_across_a_restart() {
     drop(g);
 
     // Restart: the ledger still holds 20; only 5 more may be asked.
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), 25, 0.1);
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::default(), 25, 0.1);
     g.observe(&stream(60));
     assert_eq!(g.used(), 20);
     let (reply, fresh) = g.answer(&OracleRequest { request_id: 1, pairs: pairs(20, 10) }).unwrap();
@@ -149,7 +150,7 @@ fn budget_is_never_exceeded_even_across_a_restart() {
 
 #[test]
 fn unknown_segments_are_unavailable_and_free() {
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("unavail")).unwrap(), 10, 0.1);
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("unavail")).unwrap(), GtStore::default(), 10, 0.1);
     g.observe(&stream(20));
     let p = SegmentPair { pair_id: 0, left: SegmentRef { actor: 0, start_seq: 18, len: 5 }, right: SegmentRef { actor: 3, start_seq: 0, len: 5 } };
     let (reply, _) = g.answer(&OracleRequest { request_id: 0, pairs: vec![p] }).unwrap();
@@ -164,4 +165,18 @@ fn a_corrupt_ledger_stops_with_its_path() {
     std::fs::write(&path, "{not json\n").unwrap();
     let e = Ledger::open(&path).err().unwrap().to_string();
     assert!(e.contains(&path.display().to_string()) && e.contains("line 1"), "{e}");
+}
+
+#[test]
+fn ground_truth_survives_a_restart() {
+    let dir = tmp("gt").parent().unwrap().join("gt");
+    let seg = SegmentRef { actor: 0, start_seq: 40, len: 5 };
+    {
+        let mut s = GtStore::open(&dir).unwrap();
+        s.observe(&stream(50));
+        assert_eq!(s.segment(&seg), Some(vec![40.0, 41.0, 42.0, 43.0, 44.0]));
+    }
+    let s = GtStore::open(&dir).unwrap();
+    assert_eq!(s.segment(&seg), Some(vec![40.0, 41.0, 42.0, 43.0, 44.0]));
+    assert_eq!(s.segment(&SegmentRef { start_seq: 48, ..seg }), None, "steps 50.. were never seen");
 }

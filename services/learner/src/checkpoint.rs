@@ -1,0 +1,149 @@
+//! Learner checkpoints, so that a long run can be stopped and continued.
+//!
+//! A checkpoint directory holds the networks (safetensors: actor, critic,
+//! critic target, temperature, each reward member), the replay buffer and
+//! the preference buffer (safetensors of their columns) and `state.json`
+//! (step counters, oracle budget seen, entropy statistics). Adam's moment
+//! estimates are not saved (candle's optimizer does not expose them): a
+//! resumed run restarts them, as after a critic reset.
+
+use crate::entropy::RunningMeanStd;
+use crate::learner::Learner;
+use crate::replay::Columns;
+use candle_core::{DType, Device, Tensor};
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("checkpoint {path}: {message}")]
+    Bad { path: String, message: String },
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    received: u64,
+    processed: u64,
+    interact: u64,
+    feedback_at: Option<u64>,
+    reward_trained: bool,
+    next_pair_id: u64,
+    next_request_id: u64,
+    oracle_used: u64,
+    oracle_budget: u64,
+    sac_updates: u64,
+    entropy: (f64, f64, f64),
+}
+
+fn u64s(v: &[u64]) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(v.iter().map(|&x| x as i64).collect::<Vec<_>>(), v.len(), &Device::Cpu)
+}
+
+impl Learner {
+    /// Writes a checkpoint into `dir` atomically (a temporary directory
+    /// renamed over the old one).
+    pub fn save_checkpoint(&self, dir: &Path) -> Result<(), CheckpointError> {
+        let tmp = dir.with_extension("tmp");
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp)?;
+        self.save_weights(&tmp)?;
+        self.sac.target_vars.save(tmp.join("critic-target.safetensors"))?;
+        let c = self.replay.columns();
+        let (o, r) = (self.replay.row_dim() - self.sac.actor.action_dim(), self.replay.row_dim());
+        let n = c.rewards.len();
+        let mut t: HashMap<String, Tensor> = HashMap::new();
+        t.insert("obs".into(), Tensor::from_vec(c.obs, (n, o), &Device::Cpu)?);
+        t.insert("next_obs".into(), Tensor::from_vec(c.next_obs, (n, o), &Device::Cpu)?);
+        t.insert("actions".into(), Tensor::from_vec(c.actions, (n, r - o), &Device::Cpu)?);
+        t.insert("rewards".into(), Tensor::from_vec(c.rewards, n, &Device::Cpu)?);
+        t.insert("not_done".into(), Tensor::from_vec(c.not_done, n, &Device::Cpu)?);
+        t.insert("actor".into(), Tensor::from_vec(c.actor, n, &Device::Cpu)?);
+        t.insert("episode".into(), u64s(&c.episode)?);
+        t.insert("seq".into(), u64s(&c.seq)?);
+        t.insert("log_alpha".into(), self.sac.log_alpha.as_tensor().clone());
+        let p = self.prefs.len();
+        t.insert("pref_data".into(), Tensor::from_vec(self.prefs.data.clone(), self.prefs.data.len(), &Device::Cpu)?);
+        t.insert("pref_right_mass".into(), Tensor::from_vec(self.prefs.right_mass.clone(), p, &Device::Cpu)?);
+        candle_core::safetensors::save(&t, tmp.join("buffers.safetensors"))?;
+        let state = State {
+            received: self.received,
+            processed: self.processed,
+            interact: self.interact,
+            feedback_at: self.feedback_at,
+            reward_trained: self.reward_trained,
+            next_pair_id: self.next_pair_id,
+            next_request_id: self.next_request_id,
+            oracle_used: self.oracle_used,
+            oracle_budget: self.oracle_budget,
+            sac_updates: self.sac.updates,
+            entropy: (self.entropy_stats.mean, self.entropy_stats.var, self.entropy_stats.count),
+        };
+        std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state).expect("state serialises"))?;
+        let _ = std::fs::remove_dir_all(dir);
+        std::fs::rename(&tmp, dir)?;
+        Ok(())
+    }
+
+    /// Restores a checkpoint written by [`Learner::save_checkpoint`] into a
+    /// learner made with the same config.
+    pub fn load_checkpoint(&mut self, dir: &Path) -> Result<(), CheckpointError> {
+        let bad = |message: String| CheckpointError::Bad { path: dir.display().to_string(), message };
+        let text = std::fs::read_to_string(dir.join("state.json"))
+            .map_err(|e| bad(format!("no state.json ({e}); resume needs a checkpoint written by a learner of this run")))?;
+        let s: State = serde_json::from_str(&text).map_err(|e| bad(format!("state.json: {e}")))?;
+        let load = |vm: &candle_nn::VarMap, file: &str| -> Result<(), CheckpointError> {
+            let mut vm = vm.clone();
+            vm.load(dir.join(file)).map_err(|e| bad(format!("{file}: {e} (was it written with the same network sizes?)")))
+        };
+        load(&self.sac.actor_vars, "actor.safetensors")?;
+        load(&self.sac.critic_vars, "critic.safetensors")?;
+        load(&self.sac.target_vars, "critic-target.safetensors")?;
+        for (i, vm) in self.reward.vars().iter().enumerate() {
+            load(vm, &format!("reward-{i}.safetensors"))?;
+        }
+        let t = candle_core::safetensors::load(dir.join("buffers.safetensors"), &Device::Cpu)?;
+        let get = |k: &str| t.get(k).ok_or_else(|| bad(format!("buffers.safetensors lacks {k}")));
+        let f32s = |k: &str| -> Result<Vec<f32>, CheckpointError> { Ok(get(k)?.flatten_all()?.to_vec1::<f32>()?) };
+        let i64s = |k: &str| -> Result<Vec<u64>, CheckpointError> {
+            Ok(get(k)?.to_dtype(DType::I64)?.to_vec1::<i64>()?.into_iter().map(|x| x as u64).collect())
+        };
+        let columns = Columns {
+            obs: f32s("obs")?,
+            next_obs: f32s("next_obs")?,
+            actions: f32s("actions")?,
+            rewards: f32s("rewards")?,
+            not_done: f32s("not_done")?,
+            actor: get("actor")?.to_vec1::<u32>()?,
+            episode: i64s("episode")?,
+            seq: i64s("seq")?,
+        };
+        self.replay.extend(&columns);
+        self.sac.log_alpha.set(get("log_alpha")?)?;
+        self.prefs.data = f32s("pref_data")?;
+        self.prefs.right_mass = f32s("pref_right_mass")?;
+        self.received = s.received;
+        self.processed = s.processed;
+        self.interact = s.interact;
+        self.feedback_at = s.feedback_at;
+        self.reward_trained = s.reward_trained;
+        self.next_pair_id = s.next_pair_id;
+        self.next_request_id = s.next_request_id;
+        self.oracle_used = s.oracle_used;
+        self.oracle_budget = s.oracle_budget;
+        self.sac.updates = s.sac_updates;
+        self.entropy_stats = RunningMeanStd { mean: s.entropy.0, var: s.entropy.1, count: s.entropy.2 };
+        self.rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.rng_seed() ^ s.processed);
+        Ok(())
+    }
+
+    /// The episode id the actor should continue with.
+    pub fn next_episode(&self) -> u64 {
+        self.replay.next_episode()
+    }
+}
