@@ -34,13 +34,22 @@ mod tempdir {
 fn start(name: &str) -> (Run, std::process::Child) {
     let dir = tempdir::Dir::new(name);
     let base = free_ports(10);
-    let metrics_base = base + 5;
-    let child = Command::new(bin_dir().join("roved"))
+    let run = Run { dir, base, metrics_base: base + 5 };
+    let child = train(&run, name, &[]);
+    (run, child)
+}
+
+/// `roved train` of the tiny config in the run's directory, on its ports.
+fn train(run: &Run, name: &str, extra: &[&str]) -> std::process::Child {
+    let (dir, base, metrics_base) = (&run.dir, run.base, run.metrics_base);
+    let n = std::fs::read_dir(&dir.0).map(|d| d.count()).unwrap_or(0);
+    Command::new(bin_dir().join("roved"))
         .current_dir(&dir.0)
         .args(["train", "--config"])
         .arg(workspace_root().join("tests/tiny.toml"))
         .args(["--name", name, "--bin-dir"])
         .arg(bin_dir())
+        .args(extra)
         .arg("--set")
         .arg(format!("python.venv={:?}", venv().display().to_string()))
         .arg("--set")
@@ -48,11 +57,39 @@ fn start(name: &str) -> (Run, std::process::Child) {
         .arg("--set")
         .arg(format!("zenoh.metrics_base_port={metrics_base}"))
         .stdin(Stdio::null())
-        .stdout(std::fs::File::create(dir.0.join("launcher.out")).unwrap())
-        .stderr(std::fs::File::create(dir.0.join("launcher.err")).unwrap())
+        .stdout(std::fs::File::create(dir.0.join(format!("launcher{n}.out"))).unwrap())
+        .stderr(std::fs::File::create(dir.0.join(format!("launcher{n}.err"))).unwrap())
         .spawn()
-        .expect("start roved train");
-    (Run { dir, base, metrics_base }, child)
+        .expect("start roved train")
+}
+
+/// Waits for `roved train` to end; returns its stdout.
+fn finish(run: &Run, mut child: std::process::Child) -> String {
+    let mut status = None;
+    wait_until(Duration::from_secs(300), || {
+        status = child.try_wait().unwrap();
+        status.is_some()
+    });
+    let Some(status) = status else {
+        let _ = child.kill();
+        panic!("run did not finish in 300 s; see {}", run.dir.0.display())
+    };
+    let mut outs: Vec<_> = std::fs::read_dir(&run.dir.0).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "out")).collect();
+    outs.sort();
+    let out_path = outs.pop().unwrap();
+    let out = std::fs::read_to_string(&out_path).unwrap();
+    let err = std::fs::read_to_string(out_path.with_extension("err")).unwrap();
+    assert!(status.success(), "roved train failed: {out}\n{err}");
+    out
+}
+
+fn summary(run: &Run, name: &str) -> serde_json::Value {
+    let rd = run.dir.0.join("runs").join(name);
+    serde_json::from_str(&std::fs::read_to_string(rd.join("summary.json")).unwrap()).unwrap()
+}
+
+fn fig(summary: &serde_json::Value, svc: &str, f: &str) -> f64 {
+    summary["services"][svc]["figures"][f].as_f64().unwrap_or_else(|| panic!("{svc}.{f} in {summary}"))
 }
 
 /// Garbage on every input topic and queryable of every service.
@@ -86,7 +123,7 @@ fn send_garbage(run: &Run, name: &str) -> Vec<String> {
 #[test]
 fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
     let name = "e2e";
-    let (run, mut child) = start(name);
+    let (run, child) = start(name);
     // Services: oracle, router, learner, actor on metrics ports base+0..3.
     let metrics = |i: u16| format!("127.0.0.1:{}", run.metrics_base + i);
     assert!(
@@ -120,22 +157,10 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
     assert!(errors.iter().all(|e| e.contains("malformed")), "{errors:?}");
 
     // The run still finishes, and finishes right.
-    let status = {
-        let mut status = None;
-        wait_until(Duration::from_secs(300), || {
-            status = child.try_wait().unwrap();
-            status.is_some()
-        });
-        status.unwrap_or_else(|| {
-            let _ = child.kill();
-            panic!("run did not finish in 300 s; see {}", run.dir.0.display())
-        })
-    };
-    let out = std::fs::read_to_string(run.dir.0.join("launcher.out")).unwrap();
-    assert!(status.success(), "roved train failed: {out}\n{}", std::fs::read_to_string(run.dir.0.join("launcher.err")).unwrap());
+    let out = finish(&run, child);
     let rd = run.dir.0.join("runs").join(name);
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rd.join("summary.json")).unwrap()).unwrap();
-    let fig = |svc: &str, f: &str| summary["services"][svc]["figures"][f].as_f64().unwrap_or_else(|| panic!("{svc}.{f} in {summary}"));
+    let summary = summary(&run, name);
+    let fig = |svc: &str, f: &str| fig(&summary, svc, f);
     // Every transition reached the learner, in order.
     assert_eq!(fig("learner", "received"), 3000.0);
     assert_eq!(fig("learner", "env_steps"), 3000.0);
@@ -161,6 +186,38 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
     for (svc, code) in summary["exit_codes"].as_object().unwrap() {
         assert_eq!(code.as_i64(), Some(0), "{svc} exit code");
     }
+}
+
+#[test]
+fn a_stopped_run_resumes_from_its_checkpoint() {
+    let name = "resume";
+    let dir = tempdir::Dir::new(name);
+    let base = free_ports(10);
+    let run = Run { dir, base, metrics_base: base + 5 };
+    // First half: 1500 of the 3000 steps (one feedback round after warm-up at 500, one at 1100).
+    finish(&run, train(&run, name, &["--set", "run.total_env_steps=1500"]));
+    let first = summary(&run, name);
+    assert_eq!(fig(&first, "learner", "env_steps"), 1500.0);
+    assert_eq!(fig(&first, "oracle", "oracle_used"), 32.0);
+    // Second half, resumed with the run's own config and a longer horizon.
+    let out = finish(&run, train(&run, name, &["--resume", "--set", "run.total_env_steps=3000"]));
+    assert!(out.contains("plot: "), "{out}");
+    let s = summary(&run, name);
+    assert_eq!(fig(&s, "learner", "received"), 3000.0, "the actor went on at step 1500");
+    assert_eq!(fig(&s, "learner", "rejected_transitions"), 0.0);
+    assert!(fig(&s, "learner", "prefs") >= 40.0, "old preferences were kept and new rounds labelled: {s}");
+    assert_eq!(fig(&s, "oracle", "oracle_used"), 50.0, "the budget holds across the restart");
+    let rd = run.dir.0.join("runs").join(name);
+    assert_eq!(std::fs::read_to_string(rd.join("oracle-ledger.jsonl")).unwrap().lines().count(), 50);
+    let csv = std::fs::read_to_string(rd.join("metrics.csv")).unwrap();
+    let steps: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(steps, ["1500", "3000"], "{csv}");
+    let log = std::fs::read_to_string(rd.join("logs/learner.log")).unwrap();
+    assert!(log.contains("resumed from"), "{log}");
+    // Nothing to resume is a clear error.
+    let out = Command::new(bin_dir().join("roved")).current_dir(&run.dir.0).args(["train", "--resume", "--name", "nothing"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("config.toml"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]
