@@ -55,6 +55,9 @@ enum Cmd {
         /// The venv with matplotlib.
         #[arg(long, default_value = ".venv")]
         venv: PathBuf,
+        /// Success rate the table reports the first crossing of.
+        #[arg(long, default_value_t = 0.8)]
+        threshold: f64,
     },
 }
 
@@ -78,11 +81,16 @@ async fn main() -> anyhow::Result<()> {
             };
             train(cfg, mode, &bin_dir).await
         }
-        Cmd::Report { runs, out, venv } => {
+        Cmd::Report { runs, out, venv, threshold } => {
             let labelled: Vec<(String, PathBuf)> = runs
                 .iter()
                 .map(|r| (r.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), r.join("metrics.csv")))
                 .collect();
+            println!("{}", roved_launcher::rundir::REPORT_HEADER);
+            for (name, csv) in &labelled {
+                let rows = read_metrics(csv).map_err(anyhow::Error::msg)?;
+                println!("{}", roved_launcher::rundir::report_line(name, &rows, threshold));
+            }
             plot(&venv, &out, &labelled)?;
             println!("plot: {}", out.display());
             Ok(())

@@ -65,6 +65,23 @@ pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
         .collect()
 }
 
+/// One line of `roved report`'s table: what a run reached and at what cost.
+pub fn report_line(name: &str, rows: &[Row], threshold: f64) -> String {
+    let last = rows.last();
+    let best = rows.iter().map(|r| r.success).fold(f64::NAN, f64::max);
+    let reached = rows.iter().find(|r| r.success >= threshold);
+    let fmt_reached = reached.map(|r| format!("{} steps / {:.0} s / {} labels", r.env_steps, r.wall_s, r.oracle_used)).unwrap_or_else(|| "not reached".into());
+    match last {
+        None => format!("| {name} | no evaluations | | | |"),
+        Some(l) => format!(
+            "| {name} | {} | {:.2} | {:.2} | {fmt_reached} | {} | {:.0} |",
+            l.env_steps, l.success, best, l.oracle_used, l.wall_s
+        ),
+    }
+}
+
+pub const REPORT_HEADER: &str = "| run | env steps | final success | best success | first >= threshold (steps / wall / labels) | oracle labels | wall s |\n| --- | --- | --- | --- | --- | --- | --- |";
+
 /// The latest heartbeat of each service, as written to `summary.json`.
 #[derive(Default)]
 pub struct Summary {
@@ -117,6 +134,9 @@ mod tests {
         m.row(&e, 250, 61.0).unwrap();
         let rows = read_metrics(&p).unwrap();
         assert_eq!(rows, vec![Row { env_steps: 10_000, success: 0.8, mean_return: 1234.5, oracle_used: 250, wall_s: 61.0 }]);
+        let line = report_line("a", &rows, 0.8);
+        assert_eq!(line, "| a | 10000 | 0.80 | 0.80 | 10000 steps / 61 s / 250 labels | 250 | 61 |");
+        assert!(report_line("b", &rows, 0.9).contains("not reached"));
         std::fs::write(&p, "x,y\n").unwrap();
         assert!(read_metrics(&p).unwrap_err().contains("header"));
     }
