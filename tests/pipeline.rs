@@ -100,7 +100,7 @@ fn send_garbage(run: &Run, name: &str) -> Vec<String> {
         ..Default::default()
     };
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
-    std::thread::sleep(Duration::from_millis(500));
+    std::thread::sleep(Duration::from_millis(300));
     let garbage: &[&[u8]] = &[b"", b"\xff\xfe garbage", &[0x92, 0x63, 0x01], &roved_proto::encode(&42u8)];
     for g in garbage {
         for key in [keys.transitions(), keys.control(), keys.policy_weights()] {
@@ -109,7 +109,7 @@ fn send_garbage(run: &Run, name: &str) -> Vec<String> {
     }
     let mut errors = Vec::new();
     for key in [keys.router_label(), keys.oracle_query()] {
-        let replies = session.get(key).payload(b"\x00garbage".to_vec()).timeout(Duration::from_secs(5)).wait().unwrap();
+        let replies = session.get(key).payload(b"\x00garbage".to_vec()).timeout(Duration::from_secs(2)).wait().unwrap();
         while let Ok(r) = replies.recv() {
             if let Err(e) = r.result() {
                 errors.push(roved_proto::decode::<roved_proto::ErrorReply>(&e.payload().to_bytes()).unwrap().message);
@@ -146,12 +146,19 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
         let label = format!("topic=\"roved/{name}/{topic}\"");
         http_get(&metrics(i), "/metrics").and_then(|t| metric(&t, "roved_malformed_messages_total", &label)).is_some_and(|v| v >= 1.0)
     };
+    // A counter once seen stays seen: the tiny run may end soon after.
     let mut errors = Vec::new();
-    let all_counted = wait_until(Duration::from_secs(30), || {
+    let mut seen = std::collections::HashSet::new();
+    let all_counted = wait_until(Duration::from_secs(40), || {
         errors.extend(send_garbage(&run, name));
-        expect.iter().all(|(i, topic)| counted(*i, topic))
+        for (i, topic) in &expect {
+            if counted(*i, topic) {
+                seen.insert((*i, *topic));
+            }
+        }
+        seen.len() == expect.len()
     });
-    let missing: Vec<_> = expect.iter().filter(|(i, t)| !counted(*i, t)).collect();
+    let missing: Vec<_> = expect.iter().filter(|e| !seen.contains(e)).collect();
     assert!(all_counted, "garbage not counted on {missing:?}");
     assert!(errors.len() >= 2, "router and oracle answer a malformed query with an error: {errors:?}");
     assert!(errors.iter().all(|e| e.contains("malformed")), "{errors:?}");
