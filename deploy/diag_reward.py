@@ -1,0 +1,49 @@
+"""How well a run's learned reward matches the simulator's.
+
+usage: .venv/bin/python deploy/diag_reward.py runs/<name>
+
+Reads the learner's checkpoint (checkpoints/latest: replay buffer and reward
+ensemble, safetensors) and the oracle gateway's ground truth (oracle-gt/),
+recomputes the ensemble-mean reward of every stored (s, a) with numpy, and
+prints its correlation with the ground-truth reward, the check that it equals
+the relabelled rewards stored in the replay buffer, and how often it ranks
+random 50-step segment pairs of one episode the way the ground truth does.
+Needs only numpy (the safetensors format is parsed here).
+"""
+import json, struct, numpy as np, sys
+run = sys.argv[1]
+def load(p):
+    b = open(p,'rb').read(); n = struct.unpack('<Q', b[:8])[0]; h = json.loads(b[8:8+n]); d = b[8+n:]
+    out = {}
+    for k, v in h.items():
+        if k == '__metadata__': continue
+        s, e = v['data_offsets']; dt = {'F32': np.float32, 'I64': np.int64, 'U32': np.uint32}[v['dtype']]
+        out[k] = np.frombuffer(d[s:e], dtype=dt).reshape(v['shape'])
+    return out
+buf = load(f'{run}/checkpoints/latest/buffers.safetensors')
+x = np.concatenate([buf['obs'], buf['actions']], 1)
+seq = buf['seq']
+gt = np.fromfile(f'{run}/oracle-gt/gt-rewards-0.f32', dtype='<f4')[seq]
+preds = []
+for i in range(3):
+    w = load(f'{run}/checkpoints/latest/reward-{i}.safetensors')
+    h = x
+    L = len([k for k in w if k.endswith('.weight')])
+    for l in range(L):
+        h = h @ w[f'l{l}.weight'].T + w[f'l{l}.bias']
+        h = np.tanh(h) if l == L-1 else np.where(h > 0, h, 0.01*h)
+    preds.append(h[:, 0])
+r = np.mean(preds, 0)
+def rank(a): return np.argsort(np.argsort(a))
+print('rows', len(r), 'pearson', np.corrcoef(r, gt)[0,1], 'spearman', np.corrcoef(rank(r), rank(gt))[0,1])
+print('stored reward vs recomputed max diff', np.abs(buf['rewards'] - r).max())
+# segment-level agreement on random 50-step segment pairs
+rng = np.random.default_rng(0); ep = buf['episode']; agree = 0; n = 0
+for _ in range(2000):
+    a, b = rng.integers(0, len(r)-50, 2)
+    if ep[a] != ep[a+49] or ep[b] != ep[b+49]: continue
+    ga, gb = gt[a:a+50].sum(), gt[b:b+50].sum(); ra, rb = r[a:a+50].sum(), r[b:b+50].sum()
+    if ga == gb: continue
+    n += 1; agree += (ga > gb) == (ra > rb)
+print('segment-pair agreement with GT', agree / n, 'of', n)
+print('gt mean by quarter of buffer', [round(float(q.mean()),3) for q in np.array_split(gt, 4)])
