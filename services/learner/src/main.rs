@@ -8,10 +8,10 @@ use clap::Parser;
 use roved_learner::{Learner, Work};
 use roved_nn::snapshot;
 use roved_proto::{
-    encode, ErrorReply, LabelBatch, ModelKind, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
+    encode, LabelBatch, ModelKind, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
     META_WORLD_OBS_DIM,
 };
-use roved_runtime::{service::decode_counted, Service, ServiceArgs};
+use roved_runtime::{service::{decode_counted, decode_reply}, Service, ServiceArgs};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -200,15 +200,7 @@ fn ask_router(svc: &Service, req: &roved_proto::LabelRequest) -> anyhow::Result<
         .wait()
         .map_err(|e| anyhow::anyhow!("query router: {e}"))?;
     let reply = replies.recv().map_err(|_| anyhow::anyhow!("no reply from the router within {timeout:?}"))?;
-    match reply.result() {
-        Ok(sample) => Ok(roved_proto::decode::<LabelBatch>(&sample.payload().to_bytes())?),
-        Err(err) => {
-            let msg = roved_proto::decode::<ErrorReply>(&err.payload().to_bytes())
-                .map(|e| e.message)
-                .unwrap_or_else(|_| "unreadable error reply".into());
-            anyhow::bail!("router error: {msg}")
-        }
-    }
+    decode_reply::<LabelBatch>(&reply).map_err(|e| anyhow::anyhow!("router: {e}"))
 }
 
 /// Time of the learner thread outside the algorithm: waiting for

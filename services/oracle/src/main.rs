@@ -65,16 +65,7 @@ async fn main() -> anyhow::Result<()> {
     });
 
     let topic = svc.keys.oracle_query();
-    loop {
-        let query = tokio::select! {
-            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
-            _ = svc.shutdown.wait() => break,
-        };
-        let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-        let Some(req) = svc.decode::<OracleRequest>(&topic, &payload) else {
-            let _ = query.reply_err(encode(&ErrorReply { message: "malformed OracleRequest".into() })).await;
-            continue;
-        };
+    while let Some((query, req)) = svc.next_request::<OracleRequest>(&queryable, &topic).await {
         let answered = gateway.lock().unwrap().answer(&req);
         match answered {
             Ok((reply, fresh)) => {

@@ -5,7 +5,7 @@
 use clap::Parser;
 use roved_proto::{encode, ErrorReply, LabelRequest, OracleReply};
 use roved_router::Plan;
-use roved_runtime::{Service, ServiceArgs};
+use roved_runtime::{service::decode_reply, Service, ServiceArgs};
 use std::time::Duration;
 
 #[derive(Parser)]
@@ -29,16 +29,7 @@ async fn main() -> anyhow::Result<()> {
     svc.spawn_heartbeat(|| (vec![], false));
     let topic = svc.keys.router_label();
     let timeout = Duration::from_secs_f64(svc.config.feedback.label_timeout_s);
-    loop {
-        let query = tokio::select! {
-            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
-            _ = svc.shutdown.wait() => break,
-        };
-        let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-        let Some(req) = svc.decode::<LabelRequest>(&topic, &payload) else {
-            let _ = query.reply_err(encode(&ErrorReply { message: "malformed LabelRequest".into() })).await;
-            continue;
-        };
+    while let Some((query, req)) = svc.next_request::<LabelRequest>(&queryable, &topic).await {
         let plan = Plan::oracle_only(&req);
         for (_, d) in &plan.decisions {
             routed.with_label_values(&[d.as_str()]).inc();
@@ -72,11 +63,5 @@ async fn ask_oracle(svc: &Service, plan: &Plan, request_id: u64, timeout: Durati
         .await
         .map_err(|e| anyhow::anyhow!("query: {e}"))?;
     let reply = replies.recv_async().await.map_err(|_| anyhow::anyhow!("no oracle reply within {timeout:?}"))?;
-    match reply.result() {
-        Ok(sample) => Ok(roved_proto::decode::<OracleReply>(&sample.payload().to_bytes())?),
-        Err(err) => {
-            let msg = roved_proto::decode::<ErrorReply>(&err.payload().to_bytes()).map(|e| e.message).unwrap_or_else(|_| "unreadable error".into());
-            anyhow::bail!("{msg}")
-        }
-    }
+    decode_reply::<OracleReply>(&reply).map_err(anyhow::Error::msg)
 }

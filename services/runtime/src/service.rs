@@ -3,7 +3,7 @@
 
 use crate::{args::zenoh_config, metrics::Metrics, RunConfig, ServiceArgs, Shutdown, StartError};
 use prometheus::IntCounterVec;
-use roved_proto::{DecodeError, Heartbeat, Keys};
+use roved_proto::{DecodeError, ErrorReply, Heartbeat, Keys};
 use serde::de::DeserializeOwned;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -125,6 +125,26 @@ impl Service {
         true
     }
 
+    /// The next well-formed request on `queryable` (declared on `topic`),
+    /// or `None` at shutdown or when the queryable closes. A malformed
+    /// request is counted, logged and answered with an [`ErrorReply`].
+    pub async fn next_request<T: DeserializeOwned>(&self, queryable: &Queryable, topic: &str) -> Option<(zenoh::query::Query, T)> {
+        loop {
+            let query = tokio::select! {
+                q = queryable.recv_async() => q.ok()?,
+                _ = self.shutdown.wait() => return None,
+            };
+            let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+            match self.decode::<T>(topic, &payload) {
+                Some(req) => return Some((query, req)),
+                None => {
+                    let message = format!("malformed {}", std::any::type_name::<T>().rsplit("::").next().unwrap_or("request"));
+                    let _ = query.reply_err(roved_proto::encode(&ErrorReply { message })).await;
+                }
+            }
+        }
+    }
+
     pub fn uptime(&self) -> Duration {
         self.started.elapsed()
     }
@@ -137,6 +157,19 @@ impl Service {
             tracing::warn!(error = %e, "zenoh session close");
         }
         tracing::info!(service = name, "stopped");
+    }
+}
+
+/// A queryable with the default FIFO handler.
+pub type Queryable = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
+
+/// The decoded body of a query reply, or the message of its error reply.
+pub fn decode_reply<T: DeserializeOwned>(reply: &zenoh::query::Reply) -> Result<T, String> {
+    match reply.result() {
+        Ok(sample) => roved_proto::decode::<T>(&sample.payload().to_bytes()).map_err(|e| e.to_string()),
+        Err(err) => Err(roved_proto::decode::<ErrorReply>(&err.payload().to_bytes())
+            .map(|e| e.message)
+            .unwrap_or_else(|_| "unreadable error reply".into())),
     }
 }
 
