@@ -71,7 +71,7 @@ async fn main() -> anyhow::Result<()> {
             }
             let mut cfg = RunConfig::load(config.as_deref(), &overrides)?;
             if resume {
-                let saved = roved_launcher::rundir::run_dir(&cfg.run.runs_dir, &cfg.run.name).join("config.toml");
+                let saved = cfg.run_dir().join("config.toml");
                 cfg = RunConfig::load(Some(&saved), &overrides).context("--resume reads the run's own config.toml")?;
             }
             let mode = if resume { Mode::Resume } else if fresh { Mode::Fresh } else { Mode::New };
@@ -132,7 +132,7 @@ struct Running {
 }
 
 async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result<()> {
-    let run_dir = roved_launcher::rundir::run_dir(&cfg.run.runs_dir, &cfg.run.name);
+    let run_dir = cfg.run_dir();
     match mode {
         Mode::Resume if !run_dir.join("checkpoints/latest/state.json").exists() => {
             bail!("{} has no checkpoints/latest to resume from", run_dir.display())
@@ -200,9 +200,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         tokio::select! {
             s = evals.recv_async() => {
                 let Ok(s) = s else { break };
-                if let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) {
-                    let used = summary.lock().unwrap().figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
-                    csv.row(&e, used, started.elapsed().as_secs_f64())?;
+                if let Some(e) = record_eval(&s, &mut csv, &summary, started)? {
                     last_eval = Some(e);
                 }
             }
@@ -236,10 +234,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     }
     // Collect the final eval that may still be in flight.
     while let Ok(Some(s)) = evals.try_recv() {
-        if let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) {
-            let used = summary.lock().unwrap().figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
-            csv.row(&e, used, started.elapsed().as_secs_f64())?;
-        }
+        record_eval(&s, &mut csv, &summary, started)?;
     }
     tokio::time::sleep(Duration::from_millis(1500)).await; // last heartbeats
     let exits = stop_all(running, exits).await;
@@ -257,6 +252,15 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         bail!(f);
     }
     Ok(())
+}
+
+/// Writes an evaluation sample as a `metrics.csv` row, with the oracle
+/// labels used so far; an undecodable sample is skipped.
+fn record_eval(s: &zenoh::sample::Sample, csv: &mut MetricsCsv, summary: &Mutex<Summary>, started: Instant) -> anyhow::Result<Option<EvalResult>> {
+    let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) else { return Ok(None) };
+    let used = summary.lock().unwrap().figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
+    csv.row(&e, used, started.elapsed().as_secs_f64())?;
+    Ok(Some(e))
 }
 
 fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool) -> anyhow::Result<Running> {

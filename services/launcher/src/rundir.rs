@@ -3,7 +3,7 @@
 use roved_proto::{EvalResult, Heartbeat};
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 pub const METRICS_HEADER: &str = "env_steps,eval_success_rate,mean_episode_return,oracle_labels_used,wall_s,policy_version";
 
@@ -113,11 +113,6 @@ impl Summary {
         }
         serde_json::json!({ "wall_s": wall_s, "services": services, "exit_codes": exit })
     }
-}
-
-/// The run directory of a config.
-pub fn run_dir(runs_dir: &str, name: &str) -> PathBuf {
-    PathBuf::from(runs_dir).join(name)
 }
 
 #[cfg(test)]

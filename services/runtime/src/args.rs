@@ -66,7 +66,7 @@ impl ServiceArgs {
     }
 
     pub fn run_dir(&self, config: &RunConfig) -> PathBuf {
-        self.run_dir.clone().unwrap_or_else(|| PathBuf::from(&config.run.runs_dir).join(&config.run.name))
+        self.run_dir.clone().unwrap_or_else(|| config.run_dir())
     }
 }
 

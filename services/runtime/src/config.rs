@@ -341,6 +341,11 @@ impl RunConfig {
         Ok(config)
     }
 
+    /// `runs_dir/name`: where the run's files go.
+    pub fn run_dir(&self) -> std::path::PathBuf {
+        Path::new(&self.run.runs_dir).join(&self.run.name)
+    }
+
     /// The config as TOML (what the launcher writes into the run directory).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
