@@ -1,11 +1,13 @@
 //! Learner checkpoints, so that a long run can be stopped and continued.
 //!
-//! A checkpoint directory holds the networks (safetensors: actor, critic,
-//! critic target, temperature, each reward member), the replay buffer and
-//! the preference buffer (safetensors of their columns) and `state.json`
-//! (step counters, oracle budget seen, entropy statistics). Adam's moment
-//! estimates are not saved (candle's optimizer does not expose them): a
-//! resumed run restarts them, as after a critic reset.
+//! A checkpoint directory holds `networks.safetensors` (actor, critics,
+//! critic targets, temperature, each reward member and, for the fused
+//! engine, every optimizer's moments and step count), the same weights per
+//! network for inspection (`actor`, `critic`, `reward-{i}.safetensors`),
+//! the replay buffer and the preference buffer (safetensors of their
+//! columns) and `state.json` (step counters, oracle budget seen, entropy
+//! statistics). candle's optimizer does not expose its moments, so a run of
+//! engine `candle` restarts them on resume, as after a critic reset.
 
 use crate::entropy::RunningMeanStd;
 use crate::learner::Learner;
@@ -53,9 +55,9 @@ impl Learner {
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp)?;
         self.save_weights(&tmp)?;
-        self.sac.target_vars.save(tmp.join("critic-target.safetensors"))?;
+        candle_core::safetensors::save(&self.network_tensors()?, tmp.join("networks.safetensors"))?;
         let c = self.replay.columns();
-        let (o, r) = (self.replay.row_dim() - self.sac.actor.action_dim(), self.replay.row_dim());
+        let (o, r) = (self.replay.obs_dim(), self.replay.row_dim());
         let n = c.rewards.len();
         let mut t: HashMap<String, Tensor> = HashMap::new();
         t.insert("obs".into(), Tensor::from_vec(c.obs, (n, o), &Device::Cpu)?);
@@ -66,7 +68,6 @@ impl Learner {
         t.insert("actor".into(), Tensor::from_vec(c.actor, n, &Device::Cpu)?);
         t.insert("episode".into(), u64s(&c.episode)?);
         t.insert("seq".into(), u64s(&c.seq)?);
-        t.insert("log_alpha".into(), self.sac.log_alpha.as_tensor().clone());
         let p = self.prefs.len();
         t.insert("pref_data".into(), Tensor::from_vec(self.prefs.data.clone(), self.prefs.data.len(), &Device::Cpu)?);
         t.insert("pref_right_mass".into(), Tensor::from_vec(self.prefs.right_mass.clone(), p, &Device::Cpu)?);
@@ -81,7 +82,7 @@ impl Learner {
             next_request_id: self.next_request_id,
             oracle_used: self.oracle_used,
             oracle_budget: self.oracle_budget,
-            sac_updates: self.sac.updates,
+            sac_updates: self.sac.updates(),
             entropy: (self.entropy_stats.mean, self.entropy_stats.var, self.entropy_stats.count),
         };
         std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state).expect("state serialises"))?;
@@ -97,16 +98,11 @@ impl Learner {
         let text = std::fs::read_to_string(dir.join("state.json"))
             .map_err(|e| bad(format!("no state.json ({e}); resume needs a checkpoint written by a learner of this run")))?;
         let s: State = serde_json::from_str(&text).map_err(|e| bad(format!("state.json: {e}")))?;
-        let load = |vm: &candle_nn::VarMap, file: &str| -> Result<(), CheckpointError> {
-            let mut vm = vm.clone();
-            vm.load(dir.join(file)).map_err(|e| bad(format!("{file}: {e} (was it written with the same network sizes?)")))
-        };
-        load(&self.sac.actor_vars, "actor.safetensors")?;
-        load(&self.sac.critic_vars, "critic.safetensors")?;
-        load(&self.sac.target_vars, "critic-target.safetensors")?;
-        for (i, vm) in self.reward.vars().iter().enumerate() {
-            load(vm, &format!("reward-{i}.safetensors"))?;
-        }
+        let nets = candle_core::safetensors::load(dir.join("networks.safetensors"), &Device::Cpu)
+            .map_err(|e| bad(format!("networks.safetensors: {e}")))?;
+        let sized = |e: candle_core::Error| bad(format!("networks.safetensors: {e} (was it written with the same network sizes?)"));
+        self.sac.set_tensors(&nets).map_err(sized)?;
+        self.reward.set_tensors(&nets).map_err(sized)?;
         let t = candle_core::safetensors::load(dir.join("buffers.safetensors"), &Device::Cpu)?;
         let get = |k: &str| t.get(k).ok_or_else(|| bad(format!("buffers.safetensors lacks {k}")));
         let f32s = |k: &str| -> Result<Vec<f32>, CheckpointError> { Ok(get(k)?.flatten_all()?.to_vec1::<f32>()?) };
@@ -124,7 +120,6 @@ impl Learner {
             seq: i64s("seq")?,
         };
         self.replay.extend(&columns);
-        self.sac.log_alpha.set(get("log_alpha")?)?;
         self.prefs.data = f32s("pref_data")?;
         self.prefs.right_mass = f32s("pref_right_mass")?;
         self.received = s.received;
@@ -136,7 +131,7 @@ impl Learner {
         self.next_request_id = s.next_request_id;
         self.oracle_used = s.oracle_used;
         self.oracle_budget = s.oracle_budget;
-        self.sac.updates = s.sac_updates;
+        self.sac.set_updates(s.sac_updates);
         self.entropy_stats = RunningMeanStd { mean: s.entropy.0, var: s.entropy.1, count: s.entropy.2 };
         self.rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.rng_seed() ^ s.processed);
         Ok(())

@@ -3,7 +3,7 @@
 //! nearest neighbour among all stored states, divided by a running standard
 //! deviation of those distances.
 
-use candle_core::{Result, Tensor};
+use candle_core::Result;
 
 /// Distance from each row of `batch` (`n x d`) to its k-th nearest
 /// neighbour among the rows of `all` (`m x d`). As in B-Pref, the point
@@ -68,12 +68,11 @@ impl RunningMeanStd {
 
 /// The intrinsic reward of a batch: k-NN distances / running std (the stats
 /// are updated with this batch first, as B-Pref does).
-pub fn intrinsic_reward(obs: &[f32], all: &[f32], d: usize, k: usize, stats: &mut RunningMeanStd) -> Result<Tensor> {
+pub fn intrinsic_reward(obs: &[f32], all: &[f32], d: usize, k: usize, stats: &mut RunningMeanStd) -> Result<Vec<f32>> {
     let dist = knn_distances(obs, all, d, k)?;
     stats.update(&dist);
     let std = stats.std().max(1e-8) as f32;
-    let n = dist.len();
-    roved_nn::matrix(dist.into_iter().map(|x| x / std).collect(), n, 1)
+    Ok(dist.into_iter().map(|x| x / std).collect())
 }
 
 #[cfg(test)]

@@ -87,8 +87,8 @@ impl Learner {
         let row = obs_dim + act_dim;
         Ok(Learner {
             replay: ReplayBuffer::new(obs_dim, act_dim, cfg.sac.replay_capacity),
-            sac: Sac::new(&cfg.sac, obs_dim, act_dim)?,
-            reward: RewardEnsemble::new(&cfg.reward, row)?,
+            sac: Sac::new(&cfg.sac, &cfg.compute, obs_dim, act_dim)?,
+            reward: RewardEnsemble::new(&cfg.reward, &cfg.compute, row)?,
             prefs: PreferenceBuffer::new(row, cfg.reward.segment_len as usize),
             entropy_stats: RunningMeanStd::default(),
             rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ RNG_SALT),
@@ -237,17 +237,18 @@ impl Learner {
     }
 
     fn one_update(&mut self, source: RewardSource) -> Result<()> {
-        let batch = self.replay.sample(&mut self.rng, self.cfg.sac.batch_size)?;
+        let batch = self.replay.sample(&mut self.rng, self.cfg.sac.batch_size);
+        let entropy_reward;
         let reward = match source {
-            RewardSource::Stored => batch.reward.clone(),
+            RewardSource::Stored => &batch.reward,
             RewardSource::Entropy => {
-                let obs: Vec<f32> = batch.obs.flatten_all()?.to_vec1()?;
-                let d = batch.obs.dim(1)?;
+                let d = self.replay.obs_dim();
                 let k = self.cfg.unsup.k.min(self.replay.len() - 1);
-                intrinsic_reward(&obs, self.replay.all_obs(), d, k, &mut self.entropy_stats)?
+                entropy_reward = intrinsic_reward(&batch.obs, self.replay.all_obs(), d, k, &mut self.entropy_stats)?;
+                &entropy_reward
             }
         };
-        self.last_update = self.sac.update(&batch, &reward, &mut self.rng)?;
+        self.last_update = self.sac.update(&batch, reward, &mut self.rng)?;
         Ok(())
     }
 
@@ -334,13 +335,26 @@ impl Learner {
         Ok(())
     }
 
-    /// Saves actor, critic and reward-model weights (safetensors) into `dir`.
+    /// Every network's parameters (and the fused engine's optimizer state):
+    /// [`Sac::tensors`] and [`RewardEnsemble::tensors`] in one map.
+    pub fn network_tensors(&self) -> Result<HashMap<String, candle_core::Tensor>> {
+        let mut all = self.sac.tensors()?;
+        all.extend(self.reward.tensors()?);
+        Ok(all)
+    }
+
+    /// Saves actor, critic and reward-model weights into `dir`, one
+    /// safetensors file per network with [`roved_nn::Mlp`]'s names
+    /// (`actor`, `critic` with `q1.`/`q2.`, `reward-{i}`).
     pub fn save_weights(&self, dir: &std::path::Path) -> Result<()> {
         std::fs::create_dir_all(dir)?;
-        self.sac.actor_vars.save(dir.join("actor.safetensors"))?;
-        self.sac.critic_vars.save(dir.join("critic.safetensors"))?;
-        for (i, vm) in self.reward.vars().iter().enumerate() {
-            vm.save(dir.join(format!("reward-{i}.safetensors")))?;
+        let all = self.network_tensors()?;
+        let mut files = vec![("actor.".to_string(), "actor.safetensors".to_string()), ("critic.".into(), "critic.safetensors".into())];
+        files.extend((0..self.cfg.reward.ensemble).map(|i| (format!("reward.{i}."), format!("reward-{i}.safetensors"))));
+        for (prefix, file) in files {
+            let part: HashMap<String, candle_core::Tensor> =
+                all.iter().filter_map(|(k, t)| k.strip_prefix(prefix.as_str()).map(|name| (name.to_string(), t.clone()))).collect();
+            candle_core::safetensors::save(&part, dir.join(file))?;
         }
         Ok(())
     }
@@ -440,7 +454,7 @@ mod tests {
         assert_eq!(l.prefs.len(), 26);
         // Updates: none in the seed steps, one per step afterwards, plus
         // the updates right after the critic reset.
-        assert_eq!(l.sac.updates, 900 + 2);
+        assert_eq!(l.sac.updates(), 900 + 2);
         assert_eq!(l.reward_history.len(), 3);
         // The replay was relabelled with the learned reward, never the 7.0 ground truth.
         assert!(l.replay.rewards().iter().all(|&r| r != 7.0 && r.abs() <= 1.0));
@@ -459,7 +473,7 @@ mod tests {
     fn sac_gt_trains_on_the_ground_truth_and_never_queries() {
         let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
         assert!(drive(&mut l).is_empty());
-        assert_eq!(l.sac.updates, 900);
+        assert_eq!(l.sac.updates(), 900);
         assert!(l.replay.rewards().iter().all(|&r| r == 7.0));
     }
 
@@ -487,13 +501,16 @@ mod tests {
         l.save_checkpoint(&dir).unwrap();
         let mut back = Learner::new(&c, 3, 2).unwrap();
         back.load_checkpoint(&dir).unwrap();
-        assert_eq!((back.processed(), back.received(), back.sac.updates, back.oracle_used), (l.processed(), l.received(), l.sac.updates, 18));
+        assert_eq!((back.processed(), back.received(), back.sac.updates(), back.oracle_used), (l.processed(), l.received(), l.sac.updates(), 18));
         assert_eq!(back.prefs.len(), 18);
         assert_eq!(back.replay.rewards(), l.replay.rewards());
         assert_eq!(back.next_episode(), l.received().div_ceil(50));
-        let obs = candle_core::Tensor::new(&[[0.1f32, 0.2, 0.3]], &candle_core::Device::Cpu).unwrap();
-        let a = |x: &Learner| x.sac.actor.mean_action(&obs).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(a(&back), a(&l));
+        let (ta, tb) = (l.network_tensors().unwrap(), back.network_tensors().unwrap());
+        assert_eq!(ta.len(), tb.len());
+        for (k, t) in &ta {
+            let v = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_dtype(candle_core::DType::F64).unwrap().to_vec1::<f64>().unwrap();
+            assert_eq!(v(t), v(&tb[k]), "{k} (networks and optimizer state)");
+        }
         assert_eq!(back.reward.predict(&[0.1, 0.2, 0.3, 0.5, 0.5], 1).unwrap(), l.reward.predict(&[0.1, 0.2, 0.3, 0.5, 0.5], 1).unwrap());
         // The resumed learner goes on with the schedule: the next round is at 800.
         let q = drive(&mut back);

@@ -2,6 +2,7 @@
 //! pre-training and the preference-trained reward ensemble. Plain library
 //! code, tested without Zenoh; `main.rs` wires it to the other services.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod entropy;
 pub mod learner;

@@ -6,7 +6,6 @@
 use anyhow::Context;
 use clap::Parser;
 use roved_learner::{Learner, Work};
-use roved_nn::snapshot;
 use roved_proto::{
     encode, LabelBatch, ModelKind, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
     META_WORLD_OBS_DIM,
@@ -77,12 +76,13 @@ async fn main() -> anyhow::Result<()> {
 fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, resume: bool) -> anyhow::Result<()> {
     let cfg = &svc.config;
     let keys = &svc.keys;
+    roved_nn::set_threads(cfg.compute.threads);
     let mut learner = Learner::new(cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?;
     let checkpoints = svc.run_dir.join("checkpoints");
     let latest = checkpoints.join("latest");
     if resume {
         learner.load_checkpoint(&latest)?;
-        tracing::info!(steps = learner.processed(), updates = learner.sac.updates, prefs = learner.prefs.len(), "resumed from {}", latest.display());
+        tracing::info!(steps = learner.processed(), updates = learner.sac.updates(), prefs = learner.prefs.len(), "resumed from {}", latest.display());
     }
     let (start_seq, start_episode) = (learner.received(), learner.next_episode());
     let session = &svc.session;
@@ -100,9 +100,9 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, res
     let publish_weights = |learner: &Learner| -> anyhow::Result<()> {
         let snap = WeightSnapshot {
             kind: ModelKind::Policy,
-            version: learner.sac.updates,
+            version: learner.sac.updates(),
             env_steps: learner.processed(),
-            tensors: snapshot::export(&learner.sac.actor_vars)?,
+            tensors: learner.sac.actor_snapshot()?,
         };
         put(keys.policy_weights(), encode(&snap));
         Ok(())
@@ -162,7 +162,7 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, res
                 }
             }
             Work::Stepped { updates } => {
-                if updates > 0 && learner.sac.updates % cfg.sac.publish_every < updates {
+                if updates > 0 && learner.sac.updates() % cfg.sac.publish_every < updates {
                     let t = Instant::now();
                     publish_weights(&learner)?;
                     clock.publish += t.elapsed();
@@ -177,7 +177,7 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, res
                 publish_weights(&learner)?;
                 learner.save_checkpoint(&latest).context("saving the final checkpoint")?;
                 learner.save_weights(&checkpoints.join("final")).context("saving final weights")?;
-                tracing::info!(steps = learner.processed(), updates = learner.sac.updates, "run finished");
+                tracing::info!(steps = learner.processed(), updates = learner.sac.updates(), "run finished");
                 finished = true;
                 update_figures(&figures, &learner, started, &clock, finished);
             }
@@ -220,7 +220,7 @@ fn update_figures(figures: &Figures, l: &Learner, started: Instant, c: &Clock, f
     let v = vec![
         ("env_steps".to_string(), l.processed() as f64),
         ("received".into(), l.received() as f64),
-        ("updates".into(), l.sac.updates as f64),
+        ("updates".into(), l.sac.updates() as f64),
         ("prefs".into(), l.prefs.len() as f64),
         ("oracle_used".into(), l.oracle_used as f64),
         ("oracle_budget".into(), l.oracle_budget as f64),

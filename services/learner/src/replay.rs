@@ -1,6 +1,6 @@
 //! The replay buffer: a ring of transitions in flat `f32` columns.
 
-use candle_core::{Result, Tensor};
+use candle_core::Result;
 use rand::Rng;
 use roved_proto::{SegmentRef, Transition};
 
@@ -33,13 +33,20 @@ pub struct Columns {
     pub seq: Vec<u64>,
 }
 
-/// A sampled SAC batch.
+/// A sampled SAC batch of `n` transitions, row-major columns.
+#[derive(Debug, Clone)]
 pub struct Batch {
-    pub obs: Tensor,
-    pub action: Tensor,
-    pub reward: Tensor,
-    pub next_obs: Tensor,
-    pub not_done: Tensor,
+    pub n: usize,
+    /// `n x obs_dim`.
+    pub obs: Vec<f32>,
+    /// `n x act_dim`.
+    pub action: Vec<f32>,
+    /// `n`.
+    pub reward: Vec<f32>,
+    /// `n x obs_dim`.
+    pub next_obs: Vec<f32>,
+    /// `n`: 0 where the episode ended at this transition (not at a time limit).
+    pub not_done: Vec<f32>,
 }
 
 /// A segment's `(s, a)` rows, `len x (obs_dim + act_dim)`, and where it
@@ -81,6 +88,10 @@ impl ReplayBuffer {
         self.obs_dim + self.act_dim
     }
 
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
     /// Adds a transition with the reward SAC will use for it. Returns
     /// false (and stores nothing) if its dimensions are wrong.
     pub fn push(&mut self, actor: u32, t: &Transition, reward: f32) -> bool {
@@ -103,12 +114,12 @@ impl ReplayBuffer {
     }
 
     /// A uniform random batch of `n` transitions.
-    pub fn sample(&self, rng: &mut impl Rng, n: usize) -> Result<Batch> {
+    pub fn sample(&self, rng: &mut impl Rng, n: usize) -> Batch {
         let idx: Vec<usize> = (0..n).map(|_| rng.gen_range(0..self.len)).collect();
         self.batch(&idx)
     }
 
-    pub fn batch(&self, idx: &[usize]) -> Result<Batch> {
+    pub fn batch(&self, idx: &[usize]) -> Batch {
         let (o, a, n) = (self.obs_dim, self.act_dim, idx.len());
         let gather = |src: &[f32], w: usize| -> Vec<f32> {
             let mut out = Vec::with_capacity(n * w);
@@ -117,13 +128,14 @@ impl ReplayBuffer {
             }
             out
         };
-        Ok(Batch {
-            obs: roved_nn::matrix(gather(&self.obs, o), n, o)?,
-            action: roved_nn::matrix(gather(&self.actions, a), n, a)?,
-            reward: roved_nn::matrix(gather(&self.rewards, 1), n, 1)?,
-            next_obs: roved_nn::matrix(gather(&self.next_obs, o), n, o)?,
-            not_done: roved_nn::matrix(gather(&self.not_done, 1), n, 1)?,
-        })
+        Batch {
+            n,
+            obs: gather(&self.obs, o),
+            action: gather(&self.actions, a),
+            reward: gather(&self.rewards, 1),
+            next_obs: gather(&self.next_obs, o),
+            not_done: gather(&self.not_done, 1),
+        }
     }
 
     /// All stored observations, `len x obs_dim` (for the k-NN entropy).

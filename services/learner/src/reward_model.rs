@@ -2,11 +2,18 @@
 //! Bradley-Terry preference model (paper Eq. 1) and its cross-entropy loss
 //! (Eq. 2), as PEBBLE.
 
+//!
+//! Two engines train it (`compute.engine`): the fused CPU MLPs of
+//! [`roved_nn::fused`] with the loss gradient written out, and candle's
+//! autograd over [`bt_loss`]; a test checks they agree step by step.
+
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::Rng;
+use roved_nn::fused::{Adam, FusedMlp, Tape};
 use roved_nn::{Activation, Mlp};
-use roved_runtime::config::RewardConfig;
+use roved_runtime::config::{ComputeSection, Engine, RewardConfig};
+use std::collections::HashMap;
 
 /// Labelled pairs kept for reward training. Segment rows are copied in, so
 /// a pair outlives the replay entries it was drawn from.
@@ -40,16 +47,15 @@ impl PreferenceBuffer {
         self.right_mass.push(right_mass);
     }
 
-    /// Rows `[batch * 2 * seg_len, row_dim]` and targets `[batch]` of pairs `idx`.
-    fn gather(&self, idx: &[usize]) -> Result<(Tensor, Tensor)> {
+    /// Rows `batch * 2 * seg_len x row_dim` (row-major) and targets y(1)
+    /// (`batch`) of pairs `idx`.
+    fn gather(&self, idx: &[usize]) -> (Vec<f32>, Vec<f32>) {
         let per = 2 * self.seg_len * self.row_dim;
         let mut rows = Vec::with_capacity(idx.len() * per);
         for &i in idx {
             rows.extend_from_slice(&self.data[i * per..(i + 1) * per]);
         }
-        let x = roved_nn::matrix(rows, idx.len() * 2 * self.seg_len, self.row_dim)?;
-        let y = Tensor::from_vec(idx.iter().map(|&i| self.right_mass[i]).collect(), idx.len(), &Device::Cpu)?;
-        Ok((x, y))
+        (rows, idx.iter().map(|&i| self.right_mass[i]).collect())
     }
 }
 
@@ -71,11 +77,15 @@ pub fn prob_right(returns: &Tensor) -> Result<Tensor> {
     candle_nn::ops::softmax(returns, D::Minus1)?.narrow(1, 1, 1)?.squeeze(1)
 }
 
+/// The ensemble's members on one engine (`compute.engine`).
+enum Members {
+    Fused { nets: Vec<FusedMlp>, opts: Vec<Adam>, tape: Tape, grads: Vec<f32>, d_r: Vec<f32> },
+    Candle { device: Device, vars: Vec<VarMap>, nets: Vec<Mlp>, opts: Vec<AdamW> },
+}
+
 pub struct RewardEnsemble {
     cfg: RewardConfig,
-    vars: Vec<VarMap>,
-    members: Vec<Mlp>,
-    opts: Vec<AdamW>,
+    members: Members,
     row_dim: usize,
 }
 
@@ -87,34 +97,47 @@ pub struct RewardTrainStats {
     pub accuracy: f32,
 }
 
+/// Segment returns `[batch, 2]` (row-major) of per-row rewards `r` of
+/// stacked pairs `[left L rows, right L rows]`.
+fn segment_returns(r: &[f32], seg_len: usize) -> Vec<f32> {
+    r.chunks_exact(seg_len).map(|s| s.iter().sum()).collect()
+}
+
 impl RewardEnsemble {
-    pub fn new(cfg: &RewardConfig, row_dim: usize) -> Result<Self> {
-        let mut vars = Vec::new();
-        let mut members = Vec::new();
-        let mut opts = Vec::new();
+    pub fn new(cfg: &RewardConfig, compute: &ComputeSection, row_dim: usize) -> Result<Self> {
+        let device = crate::sac::device(compute)?;
+        let dims = FusedMlp::dims(row_dim, cfg.hidden, cfg.layers, 1);
+        let (mut vars, mut nets) = (Vec::new(), Vec::new());
         for _ in 0..cfg.ensemble {
             let vm = VarMap::new();
-            let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-            members.push(Mlp::new(vb, row_dim, cfg.hidden, cfg.layers, 1, Activation::LeakyRelu, Activation::Tanh)?);
-            let params = ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
-            opts.push(AdamW::new(vm.all_vars(), params)?);
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &device);
+            nets.push(Mlp::new(vb, row_dim, cfg.hidden, cfg.layers, 1, Activation::LeakyRelu, Activation::Tanh)?);
             vars.push(vm);
         }
-        Ok(RewardEnsemble { cfg: cfg.clone(), vars, members, opts, row_dim })
+        let members = match compute.engine {
+            Engine::Fused => {
+                let nets = vars
+                    .iter()
+                    .map(|vm| FusedMlp::from_varmap(vm, "", &dims, Activation::LeakyRelu, Activation::Tanh))
+                    .collect::<Result<Vec<_>>>()?;
+                let opts = nets.iter().map(|n| Adam::new(n.params.len(), cfg.lr)).collect();
+                Members::Fused { nets, opts, tape: Tape::default(), grads: Vec::new(), d_r: Vec::new() }
+            }
+            Engine::Candle => {
+                let params = ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
+                let opts = vars.iter().map(|vm| AdamW::new(vm.all_vars(), params.clone())).collect::<Result<Vec<_>>>()?;
+                Members::Candle { device, vars, nets, opts }
+            }
+        };
+        Ok(RewardEnsemble { cfg: cfg.clone(), members, row_dim })
     }
 
-    pub fn vars(&self) -> &[VarMap] {
-        &self.vars
+    fn len(&self) -> usize {
+        self.cfg.ensemble
     }
 
-    /// Segment returns `[batch, 2]` of one member for stacked rows
-    /// `[batch * 2 * seg_len, row_dim]`.
-    fn returns(&self, member: usize, x: &Tensor, batch: usize) -> Result<Tensor> {
-        let r = self.members[member].forward(x)?; // [batch*2*L, 1]
-        r.reshape((batch, 2, self.cfg.segment_len as usize))?.sum(2)
-    }
-
-    /// `steps` gradient steps; each member draws its own batches (B-Pref).
+    /// `steps` gradient steps on the Bradley-Terry loss (Eq. 2) averaged
+    /// over members; each member draws its own batches (B-Pref).
     pub fn train(&mut self, prefs: &PreferenceBuffer, steps: usize, rng: &mut impl Rng) -> Result<RewardTrainStats> {
         let mut stats = RewardTrainStats::default();
         if prefs.is_empty() {
@@ -122,61 +145,177 @@ impl RewardEnsemble {
         }
         let b = self.cfg.batch_size.min(prefs.len());
         for step in 0..steps {
-            let mut total = Tensor::zeros((), DType::F32, &Device::Cpu)?;
-            let (mut correct, mut counted) = (0usize, 0usize);
-            for m in 0..self.members.len() {
-                let idx: Vec<usize> = (0..b).map(|_| rng.gen_range(0..prefs.len())).collect();
-                let (x, y) = prefs.gather(&idx)?;
-                let ret = self.returns(m, &x, b)?;
-                total = (total + bt_loss(&ret, &y)?)?;
-                if step + 1 == steps {
-                    let p: Vec<f32> = prob_right(&ret)?.to_vec1()?;
-                    let y: Vec<f32> = y.to_vec1()?;
-                    for (p, y) in p.iter().zip(&y) {
+            let batches = (0..self.len())
+                .map(|_| {
+                    let idx: Vec<usize> = (0..b).map(|_| rng.gen_range(0..prefs.len())).collect();
+                    prefs.gather(&idx)
+                })
+                .collect::<Vec<_>>();
+            let (loss, probs) = self.step(&batches)?;
+            if step == 0 {
+                stats.first_loss = loss;
+            }
+            stats.last_loss = loss;
+            if step + 1 == steps {
+                let (mut correct, mut counted) = (0usize, 0usize);
+                for (p, (_, y)) in probs.iter().zip(&batches) {
+                    for (p, y) in p.iter().zip(y) {
                         if *y != 0.5 {
                             counted += 1;
                             correct += usize::from((*p > 0.5) == (*y > 0.5));
                         }
                     }
                 }
-            }
-            let loss = (total / self.members.len() as f64)?;
-            let value: f32 = loss.to_scalar()?;
-            if step == 0 {
-                stats.first_loss = value;
-            }
-            stats.last_loss = value;
-            if step + 1 == steps {
                 stats.accuracy = if counted > 0 { correct as f32 / counted as f32 } else { 0.0 };
-            }
-            let grads = loss.backward()?;
-            for opt in &mut self.opts {
-                opt.step(&grads)?;
             }
         }
         Ok(stats)
     }
 
+    /// One gradient step of every member on its batch (`rows`, `y(1)`);
+    /// returns the mean loss and each member's P[right > left] per pair.
+    fn step(&mut self, batches: &[(Vec<f32>, Vec<f32>)]) -> Result<(f32, Vec<Vec<f32>>)> {
+        let (seg_len, row_dim, m) = (self.cfg.segment_len as usize, self.row_dim, self.len());
+        match &mut self.members {
+            Members::Fused { nets, opts, tape, grads, d_r } => {
+                let mut total = 0.0f64;
+                let mut probs = Vec::with_capacity(m);
+                for ((net, opt), (x, y)) in nets.iter_mut().zip(opts.iter_mut()).zip(batches) {
+                    let (b, rows) = (y.len(), x.len() / row_dim);
+                    let ret = segment_returns(net.forward(x, rows, tape), seg_len);
+                    // Eq. 2 with P = softmax(R0, R1) (Eq. 1); dloss/dRk = (Pk - yk) / (b m).
+                    let scale = 1.0 / (b * m) as f32;
+                    let (mut loss, mut p_right) = (0.0f64, Vec::with_capacity(b));
+                    d_r.clear();
+                    for (r, &y1) in ret.chunks_exact(2).zip(y) {
+                        let top = r[0].max(r[1]);
+                        let lse = top + ((r[0] - top).exp() + (r[1] - top).exp()).ln();
+                        let (lp0, lp1) = (r[0] - lse, r[1] - lse);
+                        loss -= ((1.0 - y1) * lp0 + y1 * lp1) as f64;
+                        let p1 = lp1.exp();
+                        p_right.push(p1);
+                        let (d0, d1) = (((1.0 - p1) - (1.0 - y1)) * scale, (p1 - y1) * scale);
+                        d_r.extend(std::iter::repeat_n(d0, seg_len));
+                        d_r.extend(std::iter::repeat_n(d1, seg_len));
+                    }
+                    total += loss / b as f64;
+                    probs.push(p_right);
+                    grads.resize(net.params.len(), 0.0);
+                    net.backward(x, tape, d_r, Some(grads), None);
+                    opt.step(&mut net.params, grads);
+                }
+                Ok(((total / m as f64) as f32, probs))
+            }
+            Members::Candle { device, nets, opts, .. } => {
+                let mut total = Tensor::zeros((), DType::F32, device)?;
+                let mut probs = Vec::with_capacity(m);
+                for (net, (x, y)) in nets.iter().zip(batches) {
+                    let b = y.len();
+                    let xt = Tensor::from_slice(x, (x.len() / row_dim, row_dim), device)?;
+                    let yt = Tensor::from_slice(y, b, device)?;
+                    let ret = net.forward(&xt)?.reshape((b, 2, seg_len))?.sum(2)?;
+                    total = (total + bt_loss(&ret, &yt)?)?;
+                    probs.push(prob_right(&ret)?.to_vec1()?);
+                }
+                let loss = (total / m as f64)?;
+                let grads = loss.backward()?;
+                for opt in opts.iter_mut() {
+                    opt.step(&grads)?;
+                }
+                Ok((loss.to_scalar()?, probs))
+            }
+        }
+    }
+
+    /// Each member's reward of `n` rows.
+    fn member_rewards(&self, rows: &[f32], n: usize) -> Result<Vec<Vec<f32>>> {
+        match &self.members {
+            Members::Fused { nets, .. } => Ok(nets.iter().map(|net| net.predict(rows, n)).collect()),
+            Members::Candle { device, nets, .. } => {
+                let x = Tensor::from_slice(rows, (n, self.row_dim), device)?;
+                nets.iter().map(|net| net.forward(&x)?.flatten_all()?.to_vec1()).collect()
+            }
+        }
+    }
+
     /// Ensemble-mean reward of `n` rows (used to relabel the replay buffer).
     pub fn predict(&self, rows: &[f32], n: usize) -> Result<Vec<f32>> {
-        let x = roved_nn::matrix(rows.to_vec(), n, self.row_dim)?;
-        let mut sum = Tensor::zeros((n, 1), DType::F32, &Device::Cpu)?;
-        for m in &self.members {
-            sum = (sum + m.forward(&x)?)?;
-        }
-        (sum / self.members.len() as f64)?.flatten_all()?.to_vec1()
+        let per = self.member_rewards(rows, n)?;
+        let k = per.len() as f32;
+        Ok((0..n).map(|i| per.iter().map(|r| r[i]).sum::<f32>() / k).collect())
     }
 
     /// Per member, P[right > left] of each pair; `pairs` are (left, right)
     /// row blocks of one segment each.
     pub fn pair_probs(&self, pairs: &[(&[f32], &[f32])]) -> Result<Vec<Vec<f32>>> {
-        let mut rows = Vec::with_capacity(pairs.len() * 2 * self.cfg.segment_len as usize * self.row_dim);
+        let seg_len = self.cfg.segment_len as usize;
+        let mut rows = Vec::with_capacity(pairs.len() * 2 * seg_len * self.row_dim);
         for (l, r) in pairs {
             rows.extend_from_slice(l);
             rows.extend_from_slice(r);
         }
-        let x = roved_nn::matrix(rows, pairs.len() * 2 * self.cfg.segment_len as usize, self.row_dim)?;
-        (0..self.members.len()).map(|m| prob_right(&self.returns(m, &x, pairs.len())?)?.to_vec1()).collect()
+        let per = self.member_rewards(&rows, pairs.len() * 2 * seg_len)?;
+        Ok(per
+            .iter()
+            .map(|r| segment_returns(r, seg_len).chunks_exact(2).map(|p| 1.0 / (1.0 + (p[0] - p[1]).exp())).collect())
+            .collect())
+    }
+
+    /// Every member's parameters, `reward.{i}.l{j}.weight/bias`, and for the
+    /// fused engine its optimizer state (`adam.reward.{i}.*`).
+    pub fn tensors(&self) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        match &self.members {
+            Members::Fused { nets, opts, .. } => {
+                for (i, (net, opt)) in nets.iter().zip(opts).enumerate() {
+                    out.extend(net.tensors(&format!("reward.{i}."))?);
+                    out.extend(opt.tensors(&format!("adam.reward.{i}."))?);
+                }
+            }
+            Members::Candle { vars, .. } => {
+                for (i, vm) in vars.iter().enumerate() {
+                    for (k, v) in vm.data().lock().expect("varmap lock").iter() {
+                        out.insert(format!("reward.{i}.{k}"), v.as_tensor().to_device(&Device::Cpu)?);
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Restores [`RewardEnsemble::tensors`]; optimizer state where present.
+    pub fn set_tensors(&mut self, t: &HashMap<String, Tensor>) -> Result<()> {
+        match &mut self.members {
+            Members::Fused { nets, opts, .. } => {
+                let mut next = nets.clone();
+                for (i, net) in next.iter_mut().enumerate() {
+                    net.set_tensors(&format!("reward.{i}."), t)?;
+                }
+                *nets = next;
+                for (i, opt) in opts.iter_mut().enumerate() {
+                    if t.contains_key(&format!("adam.reward.{i}.m")) {
+                        opt.set_tensors(&format!("adam.reward.{i}."), t)?;
+                    }
+                }
+            }
+            Members::Candle { device, vars, .. } => {
+                let mut sets = Vec::new();
+                for (i, vm) in vars.iter().enumerate() {
+                    for (k, v) in vm.data().lock().expect("varmap lock").iter() {
+                        let key = format!("reward.{i}.{k}");
+                        let src = t.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("no tensor {key}")))?;
+                        if src.dims() != v.dims() {
+                            return Err(candle_core::Error::Msg(format!("tensor {key}: shape {:?}, network wants {:?}", src.dims(), v.dims())));
+                        }
+                        sets.push((v.clone(), src.to_device(device)?));
+                    }
+                }
+                for (var, src) in sets {
+                    var.set(&src)?;
+                }
+            }
+        }
+        Ok(())
     }
 }
 
@@ -225,11 +364,54 @@ mod tests {
             let ret = |s: &[f32]| s.chunks(3).map(|c| c[0]).sum::<f32>();
             prefs.push(&l, &r, if ret(&r) > ret(&l) { 1.0 } else { 0.0 });
         }
-        let mut ens = RewardEnsemble::new(&cfg, 3).unwrap();
-        let s = ens.train(&prefs, 150, &mut rng).unwrap();
-        assert!(s.last_loss < 0.5 * s.first_loss, "{s:?}");
-        assert!(s.accuracy > 0.85, "{s:?}");
-        let r = ens.predict(&[0.9, 0.0, 0.0, -0.9, 0.0, 0.0], 2).unwrap();
-        assert!(r[0] > r[1]);
+        for engine in [Engine::Fused, Engine::Candle] {
+            let mut ens = RewardEnsemble::new(&cfg, &ComputeSection { engine, ..Default::default() }, 3).unwrap();
+            let s = ens.train(&prefs, 150, &mut rng).unwrap();
+            assert!(s.last_loss < 0.5 * s.first_loss, "{engine:?}: {s:?}");
+            assert!(s.accuracy > 0.85, "{engine:?}: {s:?}");
+            let r = ens.predict(&[0.9, 0.0, 0.0, -0.9, 0.0, 0.0], 2).unwrap();
+            assert!(r[0] > r[1], "{engine:?}");
+        }
+    }
+
+    fn prefs_of(rng: &mut impl Rng, n: usize, row: usize, len: usize) -> PreferenceBuffer {
+        let mut prefs = PreferenceBuffer::new(row, len);
+        for i in 0..n {
+            let l: Vec<f32> = (0..row * len).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let r: Vec<f32> = (0..row * len).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            prefs.push(&l, &r, [0.0, 1.0, 0.5][i % 3]);
+        }
+        prefs
+    }
+
+    /// Same weights, same batches: the fused and candle engines give the
+    /// same losses at every step, the same probabilities and the same
+    /// relabelled rewards after training. Bound: relative 1e-4 on losses,
+    /// 1e-3 on rewards after 20 Adam steps (f32, different summation order).
+    #[test]
+    fn fused_and_candle_engines_agree() {
+        let cfg = RewardConfig { hidden: 48, segment_len: 6, batch_size: 16, ..Default::default() };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let prefs = prefs_of(&mut rng, 40, 5, 6);
+        let mut f = RewardEnsemble::new(&cfg, &ComputeSection { engine: Engine::Fused, ..Default::default() }, 5).unwrap();
+        let mut c = RewardEnsemble::new(&cfg, &ComputeSection { engine: Engine::Candle, ..Default::default() }, 5).unwrap();
+        c.set_tensors(&f.tensors().unwrap()).unwrap();
+        for step in 0..20 {
+            let (mut r1, mut r2) = (rand_chacha::ChaCha8Rng::seed_from_u64(step), rand_chacha::ChaCha8Rng::seed_from_u64(step));
+            let (sf, sc) = (f.train(&prefs, 1, &mut r1).unwrap(), c.train(&prefs, 1, &mut r2).unwrap());
+            assert!((sf.last_loss - sc.last_loss).abs() <= 1e-4 * sc.last_loss.abs(), "step {step}: {sf:?} vs {sc:?}");
+            assert_eq!(sf.accuracy, sc.accuracy, "step {step}");
+        }
+        let rows: Vec<f32> = (0..50).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let (pf, pc) = (f.predict(&rows, 10).unwrap(), c.predict(&rows, 10).unwrap());
+        for (a, b) in pf.iter().zip(&pc) {
+            assert!((a - b).abs() < 1e-3 * b.abs().max(0.1), "{pf:?} vs {pc:?}");
+        }
+        let seg = |k: usize| &prefs.data[k * 60..(k + 1) * 60];
+        let pairs = [(&seg(0)[..30], &seg(0)[30..]), (&seg(1)[..30], &seg(1)[30..])];
+        let (qf, qc) = (f.pair_probs(&pairs).unwrap(), c.pair_probs(&pairs).unwrap());
+        for (a, b) in qf.iter().flatten().zip(qc.iter().flatten()) {
+            assert!((a - b).abs() < 1e-3, "{qf:?} vs {qc:?}");
+        }
     }
 }

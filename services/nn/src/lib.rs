@@ -1,15 +1,19 @@
 //! Neural-network pieces shared by the learner and the actor.
 //!
 //! - [`Mlp`]: a plain multi-layer perceptron;
+//! - [`fused`]: the same MLPs with hand-fused CPU forward/backward passes
+//!   and an in-place Adam (the learner's fast path);
 //! - [`GaussianPolicy`]: SAC's tanh-squashed diagonal Gaussian actor;
 //! - [`snapshot`]: model weights to and from the wire's
 //!   [`roved_proto::WeightSnapshot`].
 
+pub mod fused;
 pub mod mlp;
 pub mod policy;
 pub mod snapshot;
 
 pub use candle_core::{DType, Device, Result, Tensor};
+pub use fused::{Adam, FusedMlp, Tape};
 pub use mlp::{Activation, Mlp};
 pub use policy::GaussianPolicy;
 
@@ -21,6 +25,21 @@ pub fn matrix(data: Vec<f32>, rows: usize, cols: usize) -> Result<Tensor> {
 /// Standard normal noise from a seeded generator (candle's own RNG cannot
 /// be seeded per stream, so every random draw of roved comes from here).
 pub fn randn(rng: &mut impl rand::Rng, rows: usize, cols: usize) -> Result<Tensor> {
-    let data: Vec<f32> = (0..rows * cols).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)).collect();
-    matrix(data, rows, cols)
+    matrix(randn_vec(rng, rows * cols), rows, cols)
+}
+
+/// `n` standard normal draws, in the order [`randn`] makes them.
+pub fn randn_vec(rng: &mut impl rand::Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)).collect()
+}
+
+/// Uses `threads` threads (0: one per core) for the numeric work of this
+/// process: the rayon pool of the fused MLP, and candle's CPU kernels
+/// (which read `RAYON_NUM_THREADS`). Call once, before any such work.
+pub fn set_threads(threads: usize) {
+    if threads > 0 {
+        std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    }
+    // An already-built pool (a second call) keeps its size.
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(threads).build_global();
 }

@@ -39,6 +39,7 @@ pub struct RunConfig {
     pub oracle: OracleConfig,
     pub python: PythonSection,
     pub zenoh: ZenohSection,
+    pub compute: ComputeSection,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -273,6 +274,50 @@ impl Default for OracleConfig {
     }
 }
 
+/// How the learner computes its network updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Engine {
+    /// Hand-fused CPU forward/backward passes and in-place Adam
+    /// (`roved_nn::fused`), the default: several times faster on CPU.
+    Fused,
+    /// candle's autograd and optimizer, on `compute.device` (the only
+    /// engine that runs on a GPU).
+    Candle,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ComputeSection {
+    pub engine: Engine,
+    /// `cpu`, or `cuda` / `cuda:N` (engine `candle`, a learner built with
+    /// `--features cuda`).
+    pub device: String,
+    /// Threads for the learner's numeric work; 0: one per core.
+    pub threads: usize,
+}
+
+impl Default for ComputeSection {
+    fn default() -> Self {
+        ComputeSection { engine: Engine::Fused, device: "cpu".into(), threads: 0 }
+    }
+}
+
+impl ComputeSection {
+    /// The CUDA ordinal of `device`, `None` for the CPU.
+    pub fn cuda_ordinal(&self) -> Result<Option<usize>, String> {
+        match self.device.as_str() {
+            "cpu" => Ok(None),
+            "cuda" => Ok(Some(0)),
+            d => d
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Some)
+                .ok_or_else(|| format!("compute.device {d:?} must be \"cpu\", \"cuda\" or \"cuda:N\"")),
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PythonSection {
@@ -385,6 +430,9 @@ impl RunConfig {
         }
         if self.sac.replay_capacity < self.sac.batch_size {
             return Err("sac.replay_capacity must hold at least one batch".into());
+        }
+        if self.compute.cuda_ordinal()?.is_some() && self.compute.engine == Engine::Fused {
+            return Err("compute.device: the fused engine runs on the CPU only; set compute.engine = \"candle\" for a GPU".into());
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
             return Err(format!("zenoh.mode {:?} must be \"peer\" or \"client\"", self.zenoh.mode));

@@ -1,13 +1,15 @@
-//! Soft Actor-Critic (Haarnoja et al.), as PEBBLE/B-Pref run it: double Q
-//! critics with a Polyak-averaged target, a tanh-Gaussian actor and a
-//! learned temperature with target entropy `-|A|`.
+//! SAC on candle's autograd and optimizer (engine `candle`): the reference
+//! implementation, and the one that runs on a GPU. The losses are written
+//! as tensor formulas and tested by hand below.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::Rng;
 use roved_nn::{Activation, GaussianPolicy, Mlp};
 use roved_runtime::config::SacConfig;
+use std::collections::HashMap;
 
+use super::UpdateStats;
 use crate::replay::Batch;
 
 /// Two Q networks over `[obs, action]`.
@@ -51,15 +53,9 @@ pub fn alpha_loss(log_alpha: &Tensor, log_prob: &Tensor, target_entropy: f64) ->
     log_alpha.exp()?.broadcast_mul(&bracket)?.mean_all()
 }
 
-#[derive(Debug, Clone, Copy, Default)]
-pub struct UpdateStats {
-    pub critic_loss: f32,
-    pub actor_loss: f32,
-    pub alpha: f32,
-}
-
-pub struct Sac {
+pub struct CandleSac {
     cfg: SacConfig,
+    device: Device,
     obs_dim: usize,
     act_dim: usize,
     pub actor_vars: VarMap,
@@ -81,9 +77,9 @@ fn adam(vars: Vec<Var>, lr: f64) -> Result<AdamW> {
     AdamW::new(vars, ParamsAdamW { lr, weight_decay: 0.0, ..Default::default() })
 }
 
-impl Sac {
-    pub fn new(cfg: &SacConfig, obs_dim: usize, act_dim: usize) -> Result<Self> {
-        let dev = Device::Cpu;
+impl CandleSac {
+    pub fn new(cfg: &SacConfig, obs_dim: usize, act_dim: usize, device: &Device) -> Result<Self> {
+        let dev = device.clone();
         let actor_vars = VarMap::new();
         let actor = GaussianPolicy::new(
             VarBuilder::from_varmap(&actor_vars, DType::F32, &dev),
@@ -94,9 +90,10 @@ impl Sac {
             cfg.log_std_min,
             cfg.log_std_max,
         )?;
-        let (critic_vars, critic, target_vars, target, critic_opt) = Self::fresh_critic(cfg, obs_dim, act_dim)?;
+        let (critic_vars, critic, target_vars, target, critic_opt) = Self::fresh_critic(cfg, obs_dim, act_dim, &dev)?;
         let log_alpha = Var::from_tensor(&Tensor::new(&[cfg.init_alpha.ln() as f32], &dev)?)?;
-        Ok(Sac {
+        Ok(CandleSac {
+            device: dev,
             actor_opt: adam(actor_vars.all_vars(), cfg.actor_lr)?,
             alpha_opt: adam(vec![log_alpha.clone()], cfg.alpha_lr)?,
             cfg: cfg.clone(),
@@ -116,12 +113,11 @@ impl Sac {
     }
 
     #[allow(clippy::type_complexity)]
-    fn fresh_critic(cfg: &SacConfig, obs_dim: usize, act_dim: usize) -> Result<(VarMap, DoubleQ, VarMap, DoubleQ, AdamW)> {
-        let dev = Device::Cpu;
+    fn fresh_critic(cfg: &SacConfig, obs_dim: usize, act_dim: usize, dev: &Device) -> Result<(VarMap, DoubleQ, VarMap, DoubleQ, AdamW)> {
         let critic_vars = VarMap::new();
-        let critic = DoubleQ::new(VarBuilder::from_varmap(&critic_vars, DType::F32, &dev), obs_dim, act_dim, cfg)?;
+        let critic = DoubleQ::new(VarBuilder::from_varmap(&critic_vars, DType::F32, dev), obs_dim, act_dim, cfg)?;
         let target_vars = VarMap::new();
-        let target = DoubleQ::new(VarBuilder::from_varmap(&target_vars, DType::F32, &dev), obs_dim, act_dim, cfg)?;
+        let target = DoubleQ::new(VarBuilder::from_varmap(&target_vars, DType::F32, dev), obs_dim, act_dim, cfg)?;
         polyak(&target_vars, &critic_vars, 1.0)?;
         let opt = adam(critic_vars.all_vars(), cfg.critic_lr)?;
         Ok((critic_vars, critic, target_vars, target, opt))
@@ -131,7 +127,7 @@ impl Sac {
     /// unsupervised phase ends, since its Q values were for the entropy
     /// reward).
     pub fn reset_critic(&mut self) -> Result<()> {
-        let (cv, c, tv, t, opt) = Self::fresh_critic(&self.cfg, self.obs_dim, self.act_dim)?;
+        let (cv, c, tv, t, opt) = Self::fresh_critic(&self.cfg, self.obs_dim, self.act_dim, &self.device)?;
         (self.critic_vars, self.critic, self.target_vars, self.target, self.critic_opt) = (cv, c, tv, t, opt);
         Ok(())
     }
@@ -140,22 +136,35 @@ impl Sac {
         Ok(self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0] as f64)
     }
 
-    /// One SAC update on `batch`, with `reward` (`[batch, 1]`) as the reward.
-    pub fn update(&mut self, batch: &Batch, reward: &Tensor, rng: &mut impl Rng) -> Result<UpdateStats> {
-        let n = batch.obs.dim(0)?;
+    fn matrix(&self, data: &[f32], rows: usize, cols: usize) -> Result<Tensor> {
+        Tensor::from_slice(data, (rows, cols), &self.device)
+    }
+
+    fn noise(&self, rng: &mut impl Rng, n: usize) -> Result<Tensor> {
+        self.matrix(&roved_nn::randn_vec(rng, n * self.act_dim), n, self.act_dim)
+    }
+
+    /// One SAC update on `batch`, with `reward` (`n` values) as the reward.
+    pub fn update(&mut self, batch: &Batch, reward: &[f32], rng: &mut impl Rng) -> Result<UpdateStats> {
+        let n = batch.n;
+        let obs = self.matrix(&batch.obs, n, self.obs_dim)?;
+        let next_obs = self.matrix(&batch.next_obs, n, self.obs_dim)?;
+        let action = self.matrix(&batch.action, n, self.act_dim)?;
+        let not_done = self.matrix(&batch.not_done, n, 1)?;
+        let reward = self.matrix(reward, n, 1)?;
         let alpha = self.alpha()?;
         // Critic.
-        let next = self.actor.sample(&batch.next_obs, &roved_nn::randn(rng, n, self.act_dim)?)?;
-        let (tq1, tq2) = self.target.forward(&batch.next_obs, &next.action)?;
-        let y = td_target(reward, &batch.not_done, &tq1, &tq2, &next.log_prob, alpha, self.cfg.gamma)?.detach();
-        let (q1, q2) = self.critic.forward(&batch.obs, &batch.action)?;
+        let next = self.actor.sample(&next_obs, &self.noise(rng, n)?)?;
+        let (tq1, tq2) = self.target.forward(&next_obs, &next.action)?;
+        let y = td_target(&reward, &not_done, &tq1, &tq2, &next.log_prob, alpha, self.cfg.gamma)?.detach();
+        let (q1, q2) = self.critic.forward(&obs, &action)?;
         let closs = critic_loss(&q1, &q2, &y)?;
         self.critic_opt.backward_step(&closs)?;
         let mut stats = UpdateStats { critic_loss: closs.to_scalar()?, alpha: alpha as f32, ..Default::default() };
         // Actor and temperature.
         if self.updates % self.cfg.actor_update_every == 0 {
-            let s = self.actor.sample(&batch.obs, &roved_nn::randn(rng, n, self.act_dim)?)?;
-            let (q1, q2) = self.critic.forward(&batch.obs, &s.action)?;
+            let s = self.actor.sample(&obs, &self.noise(rng, n)?)?;
+            let (q1, q2) = self.critic.forward(&obs, &s.action)?;
             let aloss = actor_loss(&s.log_prob, &q1, &q2, alpha)?;
             // Only the actor's variables are stepped; the critic's gradients
             // from this loss are discarded.
@@ -171,10 +180,36 @@ impl Sac {
         Ok(stats)
     }
 
-    /// A stochastic action for each observation row (used in tests).
-    pub fn act(&self, obs: &Tensor, rng: &mut impl Rng) -> Result<Tensor> {
-        let n = obs.dim(0)?;
-        Ok(self.actor.sample(obs, &roved_nn::randn(rng, n, self.act_dim)?)?.action)
+    /// Every parameter: `actor.*`, `critic.*`, `target.*` and `log_alpha`.
+    pub fn tensors(&self) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for (prefix, vm) in [("actor.", &self.actor_vars), ("critic.", &self.critic_vars), ("target.", &self.target_vars)] {
+            for (k, v) in vm.data().lock().expect("varmap lock").iter() {
+                out.insert(format!("{prefix}{k}"), v.as_tensor().to_device(&Device::Cpu)?);
+            }
+        }
+        out.insert("log_alpha".into(), self.log_alpha.as_tensor().to_device(&Device::Cpu)?);
+        Ok(out)
+    }
+
+    /// Sets every parameter from [`CandleSac::tensors`]' names (other names
+    /// are ignored); a missing name or a wrong shape is an error.
+    pub fn set_tensors(&mut self, t: &HashMap<String, Tensor>) -> Result<()> {
+        let get = |k: &str| t.get(k).ok_or_else(|| candle_core::Error::Msg(format!("no tensor {k}")));
+        let mut sets = Vec::new();
+        for (prefix, vm) in [("actor.", &self.actor_vars), ("critic.", &self.critic_vars), ("target.", &self.target_vars)] {
+            for (k, v) in vm.data().lock().expect("varmap lock").iter() {
+                let src = get(&format!("{prefix}{k}"))?;
+                if src.dims() != v.dims() {
+                    return Err(candle_core::Error::Msg(format!("tensor {prefix}{k}: shape {:?}, network wants {:?}", src.dims(), v.dims())));
+                }
+                sets.push((v.clone(), src.to_device(&self.device)?));
+            }
+        }
+        for (var, src) in sets {
+            var.set(&src)?;
+        }
+        self.log_alpha.set(&get("log_alpha")?.to_device(&self.device)?)
     }
 }
 
@@ -193,7 +228,6 @@ pub fn polyak(target: &VarMap, source: &VarMap, tau: f64) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
 
     fn t(v: &[f32]) -> Tensor {
         Tensor::from_vec(v.to_vec(), (v.len(), 1), &Device::Cpu).unwrap()
@@ -237,32 +271,18 @@ mod tests {
     }
 
     #[test]
-    fn sac_learns_a_one_step_bandit() {
-        // Reward = -(a - 0.5)^2 on a 1-d action, no bootstrapping: the mean
-        // action should move towards 0.5 and the critic loss should fall.
-        let cfg = SacConfig { hidden: 32, layers: 2, actor_lr: 3e-3, critic_lr: 3e-3, alpha_lr: 3e-3, ..Default::default() };
-        let mut sac = Sac::new(&cfg, 2, 1).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let n = 128;
-        let obs = Tensor::ones((n, 2), DType::F32, &Device::Cpu).unwrap();
-        let mut first = None;
-        let mut last = 0.0;
-        for _ in 0..400 {
-            let action = sac.act(&obs, &mut rng).unwrap().detach();
-            let reward = ((&action - 0.5).unwrap().sqr().unwrap() * -1.0).unwrap();
-            let batch = Batch {
-                obs: obs.clone(),
-                action,
-                reward: reward.clone(),
-                next_obs: obs.clone(),
-                not_done: Tensor::zeros((n, 1), DType::F32, &Device::Cpu).unwrap(),
-            };
-            let s = sac.update(&batch, &reward, &mut rng).unwrap();
-            first.get_or_insert(s.critic_loss);
-            last = s.critic_loss;
+    fn tensors_round_trip() {
+        let cfg = SacConfig { hidden: 8, layers: 2, ..Default::default() };
+        let a = CandleSac::new(&cfg, 3, 2, &Device::Cpu).unwrap();
+        let mut b = CandleSac::new(&cfg, 3, 2, &Device::Cpu).unwrap();
+        b.set_tensors(&a.tensors().unwrap()).unwrap();
+        let (ta, tb) = (a.tensors().unwrap(), b.tensors().unwrap());
+        assert_eq!(ta.len(), tb.len());
+        for (k, v) in &ta {
+            assert_eq!(v.flatten_all().unwrap().to_vec1::<f32>().unwrap(), tb[k].flatten_all().unwrap().to_vec1::<f32>().unwrap(), "{k}");
         }
-        let mean: f32 = sac.actor.mean_action(&obs.narrow(0, 0, 1).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap()[0];
-        assert!((mean - 0.5).abs() < 0.15, "mean action {mean}");
-        assert!(last < first.unwrap(), "critic loss {first:?} -> {last}");
+        let mut partial = ta.clone();
+        partial.remove("critic.q2.l1.bias");
+        assert!(b.set_tensors(&partial).unwrap_err().to_string().contains("critic.q2.l1.bias"));
     }
 }

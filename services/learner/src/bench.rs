@@ -1,0 +1,162 @@
+//! The learner benchmark's workloads and their floating-point work
+//! (`roved-learner-bench`, see BENCHMARKS.md). Each workload is exactly
+//! what the learner runs, built from the paper's sizes:
+//!
+//! - one SAC update: batch 512, actor `39-256-256-256-8`, twin critics
+//!   `43-256-256-256-1`, targets, temperature, Adam;
+//! - one reward-ensemble step: 3 members `43-256-256-256-1` over 128 pairs
+//!   of two 50-step segments (12,800 rows), Bradley-Terry loss, Adam;
+//! - relabelling 100,000 transitions with the ensemble mean (forward only).
+
+use crate::replay::Batch;
+use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
+use crate::sac::Sac;
+use candle_core::Result;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use roved_nn::FusedMlp;
+use roved_runtime::config::{ComputeSection, Engine, RewardConfig, SacConfig};
+use std::time::Instant;
+
+pub const OBS_DIM: usize = roved_proto::META_WORLD_OBS_DIM;
+pub const ACT_DIM: usize = roved_proto::META_WORLD_ACTION_DIM;
+pub const RELABEL_ROWS: usize = 100_000;
+/// The learner relabels in chunks of this many rows.
+pub const RELABEL_CHUNK: usize = 10_000;
+
+/// Multiply-adds of one forward pass per row.
+fn forward_macs(dims: &[usize]) -> u64 {
+    dims.windows(2).map(|w| (w[0] * w[1]) as u64).sum()
+}
+
+/// Multiply-adds of one backward pass per row: weight gradients of every
+/// layer if `weights`, input gradients of every layer but the first unless
+/// `input` (then all).
+fn backward_macs(dims: &[usize], weights: bool, input: bool) -> u64 {
+    let per_layer: Vec<u64> = dims.windows(2).map(|w| (w[0] * w[1]) as u64).collect();
+    let dw: u64 = if weights { per_layer.iter().sum() } else { 0 };
+    let dx: u64 = per_layer.iter().skip(usize::from(!input)).sum();
+    dw + dx
+}
+
+/// Floating-point operations (2 per multiply-add, matrix products only) of
+/// one SAC update with the actor and temperature step.
+pub fn sac_flops(cfg: &SacConfig, batch: usize) -> f64 {
+    let actor = FusedMlp::dims(OBS_DIM, cfg.hidden, cfg.layers, 2 * ACT_DIM);
+    let critic = FusedMlp::dims(OBS_DIM + ACT_DIM, cfg.hidden, cfg.layers, 1);
+    let (af, cf) = (forward_macs(&actor), forward_macs(&critic));
+    let critic_step = af + 2 * cf + 2 * (cf + backward_macs(&critic, true, false));
+    let actor_step = af + 2 * cf + 2 * backward_macs(&critic, false, true) + backward_macs(&actor, true, false);
+    2.0 * batch as f64 * (critic_step + actor_step) as f64
+}
+
+/// Floating-point operations of one reward-ensemble step.
+pub fn reward_flops(cfg: &RewardConfig, row_dim: usize) -> f64 {
+    let dims = FusedMlp::dims(row_dim, cfg.hidden, cfg.layers, 1);
+    let rows = cfg.batch_size * 2 * cfg.segment_len as usize;
+    2.0 * (cfg.ensemble * rows) as f64 * (forward_macs(&dims) + backward_macs(&dims, true, false)) as f64
+}
+
+/// Floating-point operations of relabelling `rows` transitions.
+pub fn relabel_flops(cfg: &RewardConfig, row_dim: usize, rows: usize) -> f64 {
+    let dims = FusedMlp::dims(row_dim, cfg.hidden, cfg.layers, 1);
+    2.0 * (cfg.ensemble * rows) as f64 * forward_macs(&dims) as f64
+}
+
+/// Seconds per call of `f`: `warmup` untimed calls, then the median of
+/// `reps` timed ones.
+pub fn time_it(warmup: usize, reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    for _ in 0..warmup {
+        f()?;
+    }
+    let mut times = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+fn random(rng: &mut impl Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect()
+}
+
+/// A SAC batch of random transitions.
+pub fn random_batch(rng: &mut impl Rng, n: usize) -> Batch {
+    Batch {
+        n,
+        obs: random(rng, n * OBS_DIM),
+        action: random(rng, n * ACT_DIM),
+        reward: random(rng, n),
+        next_obs: random(rng, n * OBS_DIM),
+        not_done: vec![1.0; n],
+    }
+}
+
+/// Seconds per SAC update of `engine`.
+pub fn sac_update(engine: Engine, cfg: &SacConfig, reps: usize) -> Result<f64> {
+    let mut sac = Sac::new(cfg, &ComputeSection { engine, ..Default::default() }, OBS_DIM, ACT_DIM)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let batches: Vec<Batch> = (0..4).map(|_| random_batch(&mut rng, cfg.batch_size)).collect();
+    let mut i = 0;
+    time_it(3, reps, || {
+        let b = &batches[i % batches.len()];
+        i += 1;
+        sac.update(b, &b.reward, &mut rng).map(|_| ())
+    })
+}
+
+fn preferences(rng: &mut impl Rng, cfg: &RewardConfig, pairs: usize) -> PreferenceBuffer {
+    let (row, len) = (OBS_DIM + ACT_DIM, cfg.segment_len as usize);
+    let mut prefs = PreferenceBuffer::new(row, len);
+    for _ in 0..pairs {
+        prefs.push(&random(rng, row * len), &random(rng, row * len), rng.gen_range(0..2) as f32);
+    }
+    prefs
+}
+
+/// Seconds per reward-ensemble training step of `engine` (sampling the
+/// batch from a buffer of 1,000 labelled pairs included, as in training).
+pub fn reward_step(engine: Engine, cfg: &RewardConfig, reps: usize) -> Result<f64> {
+    let mut ens = RewardEnsemble::new(cfg, &ComputeSection { engine, ..Default::default() }, OBS_DIM + ACT_DIM)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let prefs = preferences(&mut rng, cfg, 1000);
+    time_it(1, reps, || ens.train(&prefs, 1, &mut rng).map(|_| ()))
+}
+
+/// Seconds to relabel [`RELABEL_ROWS`] transitions with `engine`.
+pub fn relabel(engine: Engine, cfg: &RewardConfig, reps: usize) -> Result<f64> {
+    let ens = RewardEnsemble::new(cfg, &ComputeSection { engine, ..Default::default() }, OBS_DIM + ACT_DIM)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let rows = random(&mut rng, RELABEL_ROWS * (OBS_DIM + ACT_DIM));
+    time_it(1, reps, || {
+        for chunk in rows.chunks(RELABEL_CHUNK * (OBS_DIM + ACT_DIM)) {
+            ens.predict(chunk, chunk.len() / (OBS_DIM + ACT_DIM))?;
+        }
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flop_counts_by_hand() {
+        // Critic 43-256-256-256-1: 11008 + 65536 + 65536 + 256 = 142336 MACs.
+        let critic = FusedMlp::dims(43, 256, 3, 1);
+        assert_eq!(forward_macs(&critic), 142_336);
+        // Backward with weights, no first-layer input gradient: 142336 + 131328.
+        assert_eq!(backward_macs(&critic, true, false), 142_336 + 131_328);
+        assert_eq!(backward_macs(&critic, false, true), 142_336);
+        // Reward step: 3 members x 12,800 rows x (fwd + bwd) x 2.
+        let f = reward_flops(&RewardConfig::default(), 43);
+        assert_eq!(f, 2.0 * 3.0 * 12_800.0 * (142_336.0 + 142_336.0 + 131_328.0));
+        // The SAC update is about 2.3 GFLOP at batch 512 (issue 3 says ~2.7
+        // counting the critics' unused weight gradients in the actor step).
+        let s = sac_flops(&SacConfig::default(), 512);
+        assert!((2.2e9..2.5e9).contains(&s), "{s}");
+    }
+}

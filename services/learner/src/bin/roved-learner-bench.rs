@@ -1,0 +1,211 @@
+//! `roved-learner-bench`: times the learner's three workloads (one SAC
+//! update, one reward-ensemble step, relabelling 100k transitions) with
+//! both engines and, given a Python with PyTorch, the same workloads in
+//! `services/learner/bench/reference_torch.py`, all on the same thread
+//! count; prints ms per operation, GFLOP/s, the machine's measured peak
+//! and the roved / PyTorch ratios, as text and JSON.
+
+use anyhow::Context;
+use clap::Parser;
+use roved_learner::bench;
+use roved_runtime::config::{Engine, RewardConfig, SacConfig};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(about = "Benchmark the learner's SAC update, reward step and relabelling against PyTorch")]
+struct Args {
+    /// Compute threads for every engine (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Timed repetitions per workload (median reported).
+    #[arg(long, default_value_t = 20)]
+    reps: usize,
+    /// Engines to time.
+    #[arg(long, value_delimiter = ',', default_value = "fused,candle")]
+    engines: Vec<String>,
+    /// A Python interpreter with PyTorch: also run the PyTorch reference.
+    #[arg(long)]
+    torch: Option<PathBuf>,
+    /// The PyTorch reference script.
+    #[arg(long, default_value = "services/learner/bench/reference_torch.py")]
+    torch_script: PathBuf,
+    /// Also write the results here as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// Peak f32 FLOP/s of one core: a loop of independent 512-bit (or 256-bit)
+/// fused multiply-adds, as many in flight as the core can issue.
+#[cfg(target_arch = "x86_64")]
+fn fma_peak_one_thread() -> (f64, &'static str) {
+    const ITERS: u64 = 100_000_000;
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        let t = Instant::now();
+        // SAFETY: the CPU has AVX-512F (checked above).
+        let sink = unsafe { fma_avx512(ITERS) };
+        std::hint::black_box(sink);
+        (ITERS as f64 * 16.0 * 16.0 * 2.0 / t.elapsed().as_secs_f64(), "avx512f")
+    } else if std::arch::is_x86_feature_detected!("fma") {
+        let t = Instant::now();
+        // SAFETY: the CPU has AVX2 + FMA (checked above).
+        let sink = unsafe { fma_avx2(ITERS) };
+        std::hint::black_box(sink);
+        (ITERS as f64 * 16.0 * 8.0 * 2.0 / t.elapsed().as_secs_f64(), "avx2+fma")
+    } else {
+        (0.0, "no fma")
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn fma_peak_one_thread() -> (f64, &'static str) {
+    (0.0, "not x86_64")
+}
+
+/// `$n` independent FMA chains (named locals, so they stay in registers):
+/// enough to cover the FMA latency on both ports.
+macro_rules! fma_chains {
+    ($fma:ident, $set1:ident, $add:ident, $iters:expr, $($acc:ident),+) => {{
+        let (a, b) = ($set1(0.999_999), $set1(1e-7));
+        $(let mut $acc = $set1(1.0);)+
+        for _ in 0..$iters {
+            $($acc = $fma($acc, a, b);)+
+        }
+        let mut sum = $set1(0.0);
+        $(sum = $add(sum, $acc);)+
+        sum
+    }};
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_avx512(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let sum = fma_chains!(_mm512_fmadd_ps, _mm512_set1_ps, _mm512_add_ps, iters, a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15);
+    _mm512_reduce_add_ps(sum)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_avx2(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let sum = fma_chains!(_mm256_fmadd_ps, _mm256_set1_ps, _mm256_add_ps, iters, a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15);
+    let mut out = [0f32; 8];
+    _mm256_storeu_ps(out.as_mut_ptr(), sum);
+    out.iter().sum()
+}
+
+/// Peak over `threads` threads running the FMA loop at once.
+fn fma_peak(threads: usize) -> (f64, &'static str) {
+    let results: Vec<(f64, &str)> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..threads).map(|_| s.spawn(fma_peak_one_thread)).collect();
+        hs.into_iter().map(|h| h.join().expect("fma thread")).collect()
+    });
+    (results.iter().map(|r| r.0).sum(), results[0].1)
+}
+
+/// FLOP/s of one large matrix product (2048^3) with the gemm kernels over
+/// the rayon pool: what matrix multiply reaches here.
+fn gemm_peak() -> f64 {
+    let n = 2048;
+    let a = vec![0.5f32; n * n];
+    let b = vec![0.25f32; n * n];
+    let mut c = vec![0f32; n * n];
+    let mut best = f64::MAX;
+    for _ in 0..3 {
+        let t = Instant::now();
+        roved_nn::fused::matmul(n, n, n, &mut c, roved_nn::fused::View::rows(&a, n), roved_nn::fused::View::rows(&b, n), false, |_, _| {});
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    2.0 * (n as f64).powi(3) / best
+}
+
+fn engine(name: &str) -> anyhow::Result<Engine> {
+    match name {
+        "fused" => Ok(Engine::Fused),
+        "candle" => Ok(Engine::Candle),
+        other => anyhow::bail!("unknown engine {other:?} (fused, candle)"),
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    roved_nn::set_threads(args.threads);
+    let threads = rayon::current_num_threads();
+    let (sac_cfg, reward_cfg) = (SacConfig::default(), RewardConfig::default());
+    let row = bench::OBS_DIM + bench::ACT_DIM;
+    let flops = [
+        ("sac_update", bench::sac_flops(&sac_cfg, sac_cfg.batch_size)),
+        ("reward_step", bench::reward_flops(&reward_cfg, row)),
+        ("relabel_100k", bench::relabel_flops(&reward_cfg, row, bench::RELABEL_ROWS)),
+    ];
+
+    eprintln!("measuring the machine's peak on {threads} thread(s)...");
+    let (fma1, isa) = fma_peak(1);
+    let (fma_n, _) = fma_peak(threads);
+    let gemm = gemm_peak();
+
+    let mut results: Vec<(String, [f64; 3])> = Vec::new();
+    for name in &args.engines {
+        let e = engine(name)?;
+        eprintln!("timing engine {name}...");
+        // The reward workloads are long (candle's longest): fewer repetitions.
+        let slow = if e == Engine::Candle { 2 } else { 1 };
+        let ms = [
+            bench::sac_update(e, &sac_cfg, args.reps)? * 1e3,
+            bench::reward_step(e, &reward_cfg, (args.reps / (2 * slow)).max(2))? * 1e3,
+            bench::relabel(e, &reward_cfg, (args.reps / (4 * slow)).max(2))? * 1e3,
+        ];
+        results.push((format!("roved-{name}"), ms));
+    }
+    let mut torch_meta = serde_json::Value::Null;
+    if let Some(py) = &args.torch {
+        eprintln!("timing the PyTorch reference...");
+        let out = std::process::Command::new(py)
+            .arg(&args.torch_script)
+            .args(["--threads", &threads.to_string(), "--reps", &args.reps.to_string()])
+            .output()
+            .with_context(|| format!("running {} {}", py.display(), args.torch_script.display()))?;
+        anyhow::ensure!(out.status.success(), "PyTorch reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("PyTorch reference output is not JSON")?;
+        let get = |k: &str| v[k].as_f64().with_context(|| format!("PyTorch reference output lacks {k}"));
+        results.push(("pytorch".into(), [get("sac_update_ms")?, get("reward_step_ms")?, get("relabel_100k_ms")?]));
+        torch_meta = v;
+    }
+
+    // Text report.
+    println!("learner benchmark, {threads} thread(s); peak: FMA loop {:.0} GFLOP/s on 1 thread ({isa}), {:.0} on {threads}; 2048^3 gemm {:.0} GFLOP/s", fma1 / 1e9, fma_n / 1e9, gemm / 1e9);
+    println!("{:<14} {:>14} {:>10} {:>9} {:>9}", "workload", "implementation", "ms/op", "GFLOP/s", "% peak");
+    for (w, (wname, f)) in flops.iter().enumerate() {
+        for (impl_name, ms) in &results {
+            let gf = f / (ms[w] / 1e3) / 1e9;
+            println!("{wname:<14} {impl_name:>14} {:>10.2} {gf:>9.1} {:>8.0}%", ms[w], 100.0 * gf * 1e9 / fma_n);
+        }
+    }
+    let torch = results.iter().find(|r| r.0 == "pytorch").map(|r| r.1);
+    if let Some(t) = torch {
+        println!("ratio roved / PyTorch (below 1: roved faster)");
+        for (impl_name, ms) in results.iter().filter(|r| r.0 != "pytorch") {
+            let r: Vec<String> = (0..3).map(|w| format!("{}={:.2}", flops[w].0, ms[w] / t[w])).collect();
+            println!("  {impl_name:<14} {}", r.join("  "));
+        }
+    }
+    let report = json!({
+        "threads": threads,
+        "peak": { "fma_1_thread_gflops": fma1 / 1e9, "fma_all_threads_gflops": fma_n / 1e9, "isa": isa, "gemm_2048_gflops": gemm / 1e9 },
+        "flops": flops.iter().map(|(k, f)| (k.to_string(), json!(f))).collect::<serde_json::Map<_, _>>(),
+        "ms": results.iter().map(|(k, ms)| (k.clone(), json!({ "sac_update": ms[0], "reward_step": ms[1], "relabel_100k": ms[2] }))).collect::<serde_json::Map<_, _>>(),
+        "ratio_to_pytorch": torch.map(|t| results.iter().filter(|r| r.0 != "pytorch").map(|(k, ms)| (k.clone(), json!({ "sac_update": ms[0] / t[0], "reward_step": ms[1] / t[1], "relabel_100k": ms[2] / t[2] }))).collect::<serde_json::Map<_, _>>()),
+        "pytorch": torch_meta,
+    });
+    let text = serde_json::to_string_pretty(&report)?;
+    println!("{text}");
+    if let Some(p) = &args.json {
+        std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
