@@ -4,6 +4,8 @@
 //! deviation of those distances.
 
 use candle_core::Result;
+use rayon::prelude::*;
+use roved_nn::fused::{matmul, View};
 
 /// Distance from each row of `batch` (`n x d`) to its k-th nearest
 /// neighbour among the rows of `all` (`m x d`). As in B-Pref, the point
@@ -12,18 +14,20 @@ use candle_core::Result;
 pub fn knn_distances(batch: &[f32], all: &[f32], d: usize, k: usize) -> Result<Vec<f32>> {
     let (n, m) = (batch.len() / d, all.len() / d);
     assert!(m > k, "need more than k={k} stored states, have {m}");
-    let b = roved_nn::matrix(batch.to_vec(), n, d)?;
-    let a = roved_nn::matrix(all.to_vec(), m, d)?;
-    // |x - y|^2 = |x|^2 + |y|^2 - 2 x.y, one matrix multiply.
-    let bb = b.sqr()?.sum_keepdim(1)?;
-    let aa = a.sqr()?.sum_keepdim(1)?.t()?;
-    let cross = b.matmul(&a.t()?)?;
-    let d2 = ((cross * -2.0)?.broadcast_add(&bb)?.broadcast_add(&aa))?;
-    let d2: Vec<f32> = d2.flatten_all()?.to_vec1()?;
+    // |x - y|^2 = |x|^2 + |y|^2 - 2 x.y: one matrix product, then each
+    // row's k-th smallest, rows in parallel.
+    let sq = |r: &[f32]| r.iter().map(|x| x * x).sum::<f32>();
+    let all_sq: Vec<f32> = all.chunks_exact(d).map(sq).collect();
+    let mut d2 = vec![0.0f32; n * m];
+    matmul(n, m, d, &mut d2, View::rows(batch, d), View::transposed(all, d), false, |_, _| {});
     Ok(d2
-        .chunks_exact(m)
-        .map(|row| {
-            let mut row = row.to_vec();
+        .par_chunks_mut(m)
+        .zip(batch.par_chunks(d))
+        .map(|(row, x)| {
+            let x_sq = sq(x);
+            for (v, a) in row.iter_mut().zip(&all_sq) {
+                *v = x_sq + a - 2.0 * *v;
+            }
             let (_, kth, _) = row.select_nth_unstable_by(k, |x, y| x.total_cmp(y));
             kth.max(0.0).sqrt()
         })

@@ -46,7 +46,10 @@ pub enum Work {
 /// Where the learner's time went.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Timing {
+    /// SAC updates (without the entropy reward's k-NN search).
     pub sac: Duration,
+    /// The k-NN state-entropy reward of the unsupervised phase.
+    pub entropy: Duration,
     pub reward_train: Duration,
     pub relabel: Duration,
     pub pair_sampling: Duration,
@@ -228,11 +231,9 @@ impl Learner {
         if self.replay.len() < 2 {
             return Ok(0);
         }
-        let start = Instant::now();
         for _ in 0..self.cfg.sac.updates_per_step {
             self.one_update(source)?;
         }
-        self.timing.sac += start.elapsed();
         Ok(self.cfg.sac.updates_per_step)
     }
 
@@ -242,13 +243,17 @@ impl Learner {
         let reward = match source {
             RewardSource::Stored => &batch.reward,
             RewardSource::Entropy => {
+                let start = Instant::now();
                 let d = self.replay.obs_dim();
                 let k = self.cfg.unsup.k.min(self.replay.len() - 1);
                 entropy_reward = intrinsic_reward(&batch.obs, self.replay.all_obs(), d, k, &mut self.entropy_stats)?;
+                self.timing.entropy += start.elapsed();
                 &entropy_reward
             }
         };
+        let start = Instant::now();
         self.last_update = self.sac.update(&batch, reward, &mut self.rng)?;
+        self.timing.sac += start.elapsed();
         Ok(())
     }
 
@@ -306,11 +311,9 @@ impl Learner {
         self.relabel()?;
         if pending.first {
             self.sac.reset_critic()?;
-            let start = Instant::now();
             for _ in 0..self.cfg.sac.reset_updates {
                 self.one_update(RewardSource::Stored)?;
             }
-            self.timing.sac += start.elapsed();
         }
         self.interact = 0;
         Ok(Some(stats))

@@ -233,6 +233,7 @@ fn update_figures(figures: &Figures, l: &Learner, started: Instant, c: &Clock, f
         ("rejected_transitions".into(), l.rejected_transitions as f64),
         ("wall_s".into(), started.elapsed().as_secs_f64()),
         ("sac_s".into(), t.sac.as_secs_f64()),
+        ("entropy_s".into(), t.entropy.as_secs_f64()),
         ("reward_train_s".into(), t.reward_train.as_secs_f64()),
         ("relabel_s".into(), t.relabel.as_secs_f64()),
         ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
