@@ -33,6 +33,27 @@ use std::collections::HashMap;
 
 /// Products smaller than this many multiply-adds run on one thread.
 const PAR_MIN_MACS: usize = 1 << 18;
+/// ... and so do products with a shorter inner dimension than this (e.g. a
+/// first layer over 43 inputs): packing dominates them, and splitting
+/// their rows measured 2x slower at batch 512.
+const PAR_MIN_K: usize = 64;
+
+thread_local! {
+    static SERIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `a` and `b` at once on the rayon pool, each computing its matrix
+/// products on its own thread (two independent networks, e.g. SAC's twin
+/// critics: two one-thread products beat two split ones in turn).
+pub fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
+    fn serial<R>(f: impl FnOnce() -> R) -> R {
+        let before = SERIAL.with(|s| s.replace(true));
+        let r = f();
+        SERIAL.with(|s| s.set(before));
+        r
+    }
+    rayon::join(|| serial(a), || serial(b))
+}
 
 /// A matrix operand: `data[r * rs + c * cs]` is element `(r, c)`.
 #[derive(Clone, Copy)]
@@ -119,7 +140,7 @@ pub fn matmul(
         epilogue(row0, out);
     };
     let threads = rayon::current_num_threads();
-    if threads <= 1 || m < 2 || m * n * k < PAR_MIN_MACS {
+    if threads <= 1 || m < 2 || k < PAR_MIN_K || m * n * k < PAR_MIN_MACS || SERIAL.with(|s| s.get()) {
         block(0, c);
     } else {
         let per = m.div_ceil(threads.min(m));
@@ -403,11 +424,19 @@ impl Adam {
         let c1 = 1.0 / (1.0 - self.beta1.powi(self.t as i32)) as f32;
         let c2 = 1.0 / (1.0 - self.beta2.powi(self.t as i32)) as f32;
         let (lr, eps) = (self.lr as f32, self.eps as f32);
-        for (((p, g), m), v) in params.iter_mut().zip(grads).zip(&mut self.m).zip(&mut self.v) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= lr * (*m * c1) / ((*v * c2).sqrt() + eps);
-        }
+        const CHUNK: usize = 1 << 15;
+        params
+            .par_chunks_mut(CHUNK)
+            .zip(grads.par_chunks(CHUNK))
+            .zip(self.m.par_chunks_mut(CHUNK))
+            .zip(self.v.par_chunks_mut(CHUNK))
+            .for_each(|(((p, g), m), v)| {
+                for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *p -= lr * (*m * c1) / ((*v * c2).sqrt() + eps);
+                }
+            });
     }
 
     /// Moments and step count as tensors `{prefix}m`, `{prefix}v`, `{prefix}t`

@@ -19,7 +19,7 @@ use super::UpdateStats;
 use crate::replay::Batch;
 use candle_core::{Result, Tensor};
 use rand::Rng;
-use roved_nn::fused::{polyak, Adam, FusedMlp, Tape};
+use roved_nn::fused::{join, polyak, Adam, FusedMlp, Tape};
 use roved_nn::Activation;
 use roved_runtime::config::SacConfig;
 use std::collections::HashMap;
@@ -87,6 +87,23 @@ fn concat(obs: &[f32], action: &[f32], obs_dim: usize, act_dim: usize, x: &mut V
         x.extend_from_slice(o);
         x.extend_from_slice(a);
     }
+}
+
+/// One critic's regression step on the TD targets `y`: forward, loss
+/// `mean (Q - y)^2`, gradient `2 (Q - y) / n`, backward, Adam. Returns the loss.
+fn critic_step(net: &mut FusedMlp, opt: &mut Adam, x: &[f32], y: &[f32], tape: &mut Tape, d_q: &mut Vec<f32>, grads: &mut Vec<f32>) -> f64 {
+    let n = y.len();
+    let q = net.forward(x, n, tape);
+    d_q.clear();
+    let mut sq = 0.0f64;
+    for (q, y) in q.iter().zip(y) {
+        sq += ((q - y) as f64).powi(2);
+        d_q.push(2.0 * (q - y) / n as f32);
+    }
+    grads.resize(net.params.len(), 0.0);
+    net.backward(x, tape, d_q, Some(grads), None);
+    opt.step(&mut net.params, grads);
+    sq / n as f64
 }
 
 /// Reused buffers, so that a warm update allocates nothing.
@@ -199,8 +216,9 @@ impl FusedSac {
         let out = self.actor.forward(&batch.next_obs, n, &mut s.actor_tape);
         self.squash.sample(out, &eps, &mut s.action, &mut s.log_prob);
         concat(&batch.next_obs, &s.action, o, a_dim, &mut s.x);
-        let tq1 = self.q1_target.forward(&s.x, n, &mut s.q1_tape);
-        let tq2 = self.q2_target.forward(&s.x, n, &mut s.q2_tape);
+        // The twin critics are independent: each on its own thread.
+        let (x, q1t, q2t) = (&s.x, &self.q1_target, &self.q2_target);
+        let (tq1, tq2) = join(|| q1t.forward(x, n, &mut s.q1_tape), || q2t.forward(x, n, &mut s.q2_tape));
         s.target.clear();
         for r in 0..n {
             let v = tq1[r].min(tq2[r]) - alpha * s.log_prob[r];
@@ -208,23 +226,12 @@ impl FusedSac {
         }
         // loss = mean (Q1 - y)^2 + mean (Q2 - y)^2; dloss/dQi = 2 (Qi - y) / n.
         concat(&batch.obs, &batch.action, o, a_dim, &mut s.x);
-        let mut critic_loss = 0.0f64;
-        for (net, tape, d_q, grads, opt) in [
-            (&mut self.q1, &mut s.q1_tape, &mut s.d_q1, &mut s.q1_grads, &mut self.q1_opt),
-            (&mut self.q2, &mut s.q2_tape, &mut s.d_q2, &mut s.q2_grads, &mut self.q2_opt),
-        ] {
-            let q = net.forward(&s.x, n, tape);
-            d_q.clear();
-            let mut sq = 0.0f64;
-            for (q, y) in q.iter().zip(&s.target) {
-                sq += ((q - y) as f64).powi(2);
-                d_q.push(2.0 * (q - y) / n as f32);
-            }
-            critic_loss += sq / n as f64;
-            grads.resize(net.params.len(), 0.0);
-            net.backward(&s.x, tape, d_q, Some(grads), None);
-            opt.step(&mut net.params, grads);
-        }
+        let (x, y) = (&s.x, &s.target);
+        let (l1, l2) = join(
+            || critic_step(&mut self.q1, &mut self.q1_opt, x, y, &mut s.q1_tape, &mut s.d_q1, &mut s.q1_grads),
+            || critic_step(&mut self.q2, &mut self.q2_opt, x, y, &mut s.q2_tape, &mut s.d_q2, &mut s.q2_grads),
+        );
+        let critic_loss = l1 + l2;
         let mut stats = UpdateStats { critic_loss: critic_loss as f32, alpha, ..Default::default() };
 
         if self.updates % self.cfg.actor_update_every == 0 {
@@ -234,8 +241,8 @@ impl FusedSac {
             let out = self.actor.forward(&batch.obs, n, &mut s.actor_tape);
             self.squash.sample(out, &eps, &mut s.action, &mut s.log_prob);
             concat(&batch.obs, &s.action, o, a_dim, &mut s.x);
-            let q1 = self.q1.forward(&s.x, n, &mut s.q1_tape);
-            let q2 = self.q2.forward(&s.x, n, &mut s.q2_tape);
+            let (x, q1n, q2n) = (&s.x, &self.q1, &self.q2);
+            let (q1, q2) = join(|| q1n.forward(x, n, &mut s.q1_tape), || q2n.forward(x, n, &mut s.q2_tape));
             let (mut loss, inv_n) = (0.0f64, 1.0 / n as f32);
             s.d_q1.clear();
             s.d_q2.clear();
@@ -254,8 +261,11 @@ impl FusedSac {
             let w = o + a_dim;
             s.d_x1.resize(n * w, 0.0);
             s.d_x2.resize(n * w, 0.0);
-            self.q1.backward(&s.x, &mut s.q1_tape, &s.d_q1, None, Some(&mut s.d_x1));
-            self.q2.backward(&s.x, &mut s.q2_tape, &s.d_q2, None, Some(&mut s.d_x2));
+            let (x, q1n, q2n) = (&s.x, &self.q1, &self.q2);
+            join(
+                || q1n.backward(x, &mut s.q1_tape, &s.d_q1, None, Some(&mut s.d_x1)),
+                || q2n.backward(x, &mut s.q2_tape, &s.d_q2, None, Some(&mut s.d_x2)),
+            );
             s.d_action.clear();
             for r in 0..n {
                 for j in 0..a_dim {
