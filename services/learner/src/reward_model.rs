@@ -10,7 +10,8 @@
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::Rng;
-use roved_nn::fused::{Adam, FusedMlp, Tape};
+use rayon::prelude::*;
+use roved_nn::fused::{self, Adam, FusedMlp, Tape};
 use roved_nn::{Activation, Mlp};
 use roved_runtime::config::{ComputeSection, Engine, RewardConfig};
 use std::collections::HashMap;
@@ -48,14 +49,15 @@ impl PreferenceBuffer {
     }
 
     /// Rows `batch * 2 * seg_len x row_dim` (row-major) and targets y(1)
-    /// (`batch`) of pairs `idx`.
-    fn gather(&self, idx: &[usize]) -> (Vec<f32>, Vec<f32>) {
+    /// (`batch`) of pairs `idx`, into reused buffers.
+    fn gather_into(&self, idx: &[usize], rows: &mut Vec<f32>, y: &mut Vec<f32>) {
         let per = 2 * self.seg_len * self.row_dim;
-        let mut rows = Vec::with_capacity(idx.len() * per);
+        rows.clear();
         for &i in idx {
             rows.extend_from_slice(&self.data[i * per..(i + 1) * per]);
         }
-        (rows, idx.iter().map(|&i| self.right_mass[i]).collect())
+        y.clear();
+        y.extend(idx.iter().map(|&i| self.right_mass[i]));
     }
 }
 
@@ -79,7 +81,14 @@ pub fn prob_right(returns: &Tensor) -> Result<Tensor> {
 
 /// The ensemble's members on one engine (`compute.engine`).
 enum Members {
-    Fused { nets: Vec<FusedMlp>, opts: Vec<Adam>, tape: Tape, grads: Vec<f32>, d_r: Vec<f32> },
+    Fused {
+        nets: Vec<FusedMlp>,
+        opts: Vec<Adam>,
+        /// Training scratch per (member, block of pairs) task.
+        parts: Vec<Part>,
+        /// Inference scratch per pool thread (predict takes `&self`).
+        infer: Vec<std::sync::Mutex<Tape>>,
+    },
     Candle { device: Device, vars: Vec<VarMap>, nets: Vec<Mlp>, opts: Vec<AdamW> },
 }
 
@@ -87,6 +96,32 @@ pub struct RewardEnsemble {
     cfg: RewardConfig,
     members: Members,
     row_dim: usize,
+}
+
+/// One training task of the fused engine: a member's forward and backward
+/// pass over one block of its batch's pairs.
+#[derive(Default)]
+struct Part {
+    member: usize,
+    /// First pair and number of pairs of the block.
+    pairs: (usize, usize),
+    /// The block's rows, gathered from the preference buffer.
+    x: Vec<f32>,
+    tape: Tape,
+    d_r: Vec<f32>,
+    grads: Vec<f32>,
+}
+
+/// Rows per inference task.
+const INFER_BLOCK_ROWS: usize = 2048;
+
+/// Blocks of pairs per member and pool thread in a training step.
+const TRAIN_BLOCKS_PER_THREAD: usize = 2;
+
+/// Blocks per member: enough tasks (members x blocks) to keep every pool
+/// thread busy without waiting on each other.
+fn blocks_per_member() -> usize {
+    TRAIN_BLOCKS_PER_THREAD * rayon::current_num_threads().max(1)
 }
 
 /// Outcome of one reward update.
@@ -121,7 +156,9 @@ impl RewardEnsemble {
                     .map(|vm| FusedMlp::from_varmap(vm, "", &dims, Activation::LeakyRelu, Activation::Tanh))
                     .collect::<Result<Vec<_>>>()?;
                 let opts = nets.iter().map(|n| Adam::new(n.params.len(), cfg.lr)).collect();
-                Members::Fused { nets, opts, tape: Tape::default(), grads: Vec::new(), d_r: Vec::new() }
+                let parts = (0..cfg.ensemble * blocks_per_member()).map(|i| Part { member: i / blocks_per_member(), ..Default::default() }).collect();
+                let infer = (0..rayon::current_num_threads()).map(|_| Default::default()).collect();
+                Members::Fused { nets, opts, parts, infer }
             }
             Engine::Candle => {
                 let params = ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
@@ -145,24 +182,19 @@ impl RewardEnsemble {
         }
         let b = self.cfg.batch_size.min(prefs.len());
         for step in 0..steps {
-            let batches = (0..self.len())
-                .map(|_| {
-                    let idx: Vec<usize> = (0..b).map(|_| rng.gen_range(0..prefs.len())).collect();
-                    prefs.gather(&idx)
-                })
-                .collect::<Vec<_>>();
-            let (loss, probs) = self.step(&batches)?;
+            let idx: Vec<Vec<usize>> = (0..self.len()).map(|_| (0..b).map(|_| rng.gen_range(0..prefs.len())).collect()).collect();
+            let (loss, probs) = self.step(prefs, &idx)?;
             if step == 0 {
                 stats.first_loss = loss;
             }
             stats.last_loss = loss;
             if step + 1 == steps {
                 let (mut correct, mut counted) = (0usize, 0usize);
-                for (p, (_, y)) in probs.iter().zip(&batches) {
-                    for (p, y) in p.iter().zip(y) {
-                        if *y != 0.5 {
+                for (p, idx) in probs.iter().zip(&idx) {
+                    for (p, y) in p.iter().zip(idx.iter().map(|&i| prefs.right_mass[i])) {
+                        if y != 0.5 {
                             counted += 1;
-                            correct += usize::from((*p > 0.5) == (*y > 0.5));
+                            correct += usize::from((*p > 0.5) == (y > 0.5));
                         }
                     }
                 }
@@ -172,47 +204,78 @@ impl RewardEnsemble {
         Ok(stats)
     }
 
-    /// One gradient step of every member on its batch (`rows`, `y(1)`);
-    /// returns the mean loss and each member's P[right > left] per pair.
-    fn step(&mut self, batches: &[(Vec<f32>, Vec<f32>)]) -> Result<(f32, Vec<Vec<f32>>)> {
+    /// One gradient step of every member on its batch (pairs `idx[member]`
+    /// of `prefs`); returns the mean loss and each member's P[right > left]
+    /// per pair.
+    fn step(&mut self, prefs: &PreferenceBuffer, idx: &[Vec<usize>]) -> Result<(f32, Vec<Vec<f32>>)> {
         let (seg_len, row_dim, m) = (self.cfg.segment_len as usize, self.row_dim, self.len());
         match &mut self.members {
-            Members::Fused { nets, opts, tape, grads, d_r } => {
+            Members::Fused { nets, opts, parts, .. } => {
+                // Members are independent and their loss is a sum over
+                // pairs: every (member, block of pairs) is its own task,
+                // forward and backward with one-thread products, spread over
+                // the pool; block gradients are summed per member.
+                let blocks = parts.len() / m;
+                for (i, part) in parts.iter_mut().enumerate() {
+                    let b = idx[part.member].len();
+                    let per = b.div_ceil(blocks);
+                    let first = ((i % blocks) * per).min(b);
+                    part.pairs = (first, per.min(b - first));
+                }
+                let nets_ref: &Vec<FusedMlp> = nets;
+                parts.par_iter_mut().for_each(|part| {
+                    let (first, count) = part.pairs;
+                    let mut y = Vec::new();
+                    prefs.gather_into(&idx[part.member][first..first + count], &mut part.x, &mut y);
+                    let Part { x, tape, .. } = part;
+                    fused::on_this_thread(|| nets_ref[part.member].forward(x, x.len() / row_dim, tape));
+                });
+                // Eq. 2 with P = softmax(R0, R1) (Eq. 1); dloss/dRk = (Pk - yk) / (b m).
                 let mut total = 0.0f64;
-                let mut probs = Vec::with_capacity(m);
-                for ((net, opt), (x, y)) in nets.iter_mut().zip(opts.iter_mut()).zip(batches) {
-                    let (b, rows) = (y.len(), x.len() / row_dim);
-                    let ret = segment_returns(net.forward(x, rows, tape), seg_len);
-                    // Eq. 2 with P = softmax(R0, R1) (Eq. 1); dloss/dRk = (Pk - yk) / (b m).
+                let mut probs = vec![Vec::new(); m];
+                for part in parts.iter_mut() {
+                    let b = idx[part.member].len();
                     let scale = 1.0 / (b * m) as f32;
-                    let (mut loss, mut p_right) = (0.0f64, Vec::with_capacity(b));
-                    d_r.clear();
-                    for (r, &y1) in ret.chunks_exact(2).zip(y) {
+                    let ret = segment_returns(part.tape.output(), seg_len);
+                    part.d_r.clear();
+                    let own = &idx[part.member][part.pairs.0..part.pairs.0 + part.pairs.1];
+                    for (r, y1) in ret.chunks_exact(2).zip(own.iter().map(|&i| prefs.right_mass[i])) {
                         let top = r[0].max(r[1]);
                         let lse = top + ((r[0] - top).exp() + (r[1] - top).exp()).ln();
                         let (lp0, lp1) = (r[0] - lse, r[1] - lse);
-                        loss -= ((1.0 - y1) * lp0 + y1 * lp1) as f64;
+                        total -= ((1.0 - y1) * lp0 + y1 * lp1) as f64 / b as f64;
                         let p1 = lp1.exp();
-                        p_right.push(p1);
+                        probs[part.member].push(p1);
                         let (d0, d1) = (((1.0 - p1) - (1.0 - y1)) * scale, (p1 - y1) * scale);
-                        d_r.extend(std::iter::repeat_n(d0, seg_len));
-                        d_r.extend(std::iter::repeat_n(d1, seg_len));
+                        part.d_r.extend(std::iter::repeat_n(d0, seg_len));
+                        part.d_r.extend(std::iter::repeat_n(d1, seg_len));
                     }
-                    total += loss / b as f64;
-                    probs.push(p_right);
-                    grads.resize(net.params.len(), 0.0);
-                    net.backward(x, tape, d_r, Some(grads), None);
-                    opt.step(&mut net.params, grads);
+                }
+                parts.par_iter_mut().for_each(|part| {
+                    let net = &nets_ref[part.member];
+                    part.grads.resize(net.params.len(), 0.0);
+                    let Part { x, tape, d_r, grads, .. } = part;
+                    fused::on_this_thread(|| net.backward(x, tape, d_r, Some(grads), None));
+                });
+                for (member, (net, opt)) in nets.iter_mut().zip(opts.iter_mut()).enumerate() {
+                    let mut own = parts.iter_mut().filter(|p| p.member == member);
+                    let first = own.next().expect("a block per member");
+                    for other in own {
+                        first.grads.iter_mut().zip(&other.grads).for_each(|(g, o)| *g += o);
+                    }
+                    opt.step(&mut net.params, &first.grads);
                 }
                 Ok(((total / m as f64) as f32, probs))
             }
             Members::Candle { device, nets, opts, .. } => {
                 let mut total = Tensor::zeros((), DType::F32, device)?;
                 let mut probs = Vec::with_capacity(m);
-                for (net, (x, y)) in nets.iter().zip(batches) {
-                    let b = y.len();
-                    let xt = Tensor::from_slice(x, (x.len() / row_dim, row_dim), device)?;
-                    let yt = Tensor::from_slice(y, b, device)?;
+                for (net, idx) in nets.iter().zip(idx) {
+                    let b = idx.len();
+                    let (mut x, mut y) = (Vec::new(), Vec::new());
+                    prefs.gather_into(idx, &mut x, &mut y);
+                    let xt = Tensor::from_slice(&x, (x.len() / row_dim, row_dim), device)?;
+                    let yt = Tensor::from_slice(&y, b, device)?;
                     let ret = net.forward(&xt)?.reshape((b, 2, seg_len))?.sum(2)?;
                     total = (total + bt_loss(&ret, &yt)?)?;
                     probs.push(prob_right(&ret)?.to_vec1()?);
@@ -230,7 +293,25 @@ impl RewardEnsemble {
     /// Each member's reward of `n` rows.
     fn member_rewards(&self, rows: &[f32], n: usize) -> Result<Vec<Vec<f32>>> {
         match &self.members {
-            Members::Fused { nets, .. } => Ok(nets.iter().map(|net| net.predict(rows, n)).collect()),
+            Members::Fused { nets, infer, .. } => {
+                // Tasks of (member, block of rows), one-thread products, over the pool.
+                let blocks = n.div_ceil(INFER_BLOCK_ROWS).max(1);
+                let per = n.div_ceil(blocks);
+                let mut out = vec![vec![0.0f32; n]; nets.len()];
+                let mut tasks: Vec<(usize, usize, &mut [f32])> = Vec::new();
+                for (member, o) in out.iter_mut().enumerate() {
+                    for (block, chunk) in o.chunks_mut(per.max(1)).enumerate() {
+                        tasks.push((member, block * per, chunk));
+                    }
+                }
+                tasks.into_par_iter().for_each(|(member, first, chunk)| {
+                    let slot = rayon::current_thread_index().unwrap_or(0) % infer.len();
+                    let mut tape = infer[slot].lock().expect("inference tape");
+                    let x = &rows[first * self.row_dim..(first + chunk.len()) * self.row_dim];
+                    chunk.copy_from_slice(fused::on_this_thread(|| nets[member].forward(x, chunk.len(), &mut tape)));
+                });
+                Ok(out)
+            }
             Members::Candle { device, nets, .. } => {
                 let x = Tensor::from_slice(rows, (n, self.row_dim), device)?;
                 nets.iter().map(|net| net.forward(&x)?.flatten_all()?.to_vec1()).collect()
@@ -392,26 +473,33 @@ mod tests {
     fn fused_and_candle_engines_agree() {
         let cfg = RewardConfig { hidden: 48, segment_len: 6, batch_size: 16, ..Default::default() };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let prefs = prefs_of(&mut rng, 40, 5, 6);
-        let mut f = RewardEnsemble::new(&cfg, &ComputeSection { engine: Engine::Fused, ..Default::default() }, 5).unwrap();
-        let mut c = RewardEnsemble::new(&cfg, &ComputeSection { engine: Engine::Candle, ..Default::default() }, 5).unwrap();
-        c.set_tensors(&f.tensors().unwrap()).unwrap();
-        for step in 0..20 {
-            let (mut r1, mut r2) = (rand_chacha::ChaCha8Rng::seed_from_u64(step), rand_chacha::ChaCha8Rng::seed_from_u64(step));
-            let (sf, sc) = (f.train(&prefs, 1, &mut r1).unwrap(), c.train(&prefs, 1, &mut r2).unwrap());
-            assert!((sf.last_loss - sc.last_loss).abs() <= 1e-4 * sc.last_loss.abs(), "step {step}: {sf:?} vs {sc:?}");
-            assert_eq!(sf.accuracy, sc.accuracy, "step {step}");
-        }
-        let rows: Vec<f32> = (0..50).map(|_| rng.gen_range(-1.0..1.0)).collect();
-        let (pf, pc) = (f.predict(&rows, 10).unwrap(), c.predict(&rows, 10).unwrap());
-        for (a, b) in pf.iter().zip(&pc) {
-            assert!((a - b).abs() < 1e-3 * b.abs().max(0.1), "{pf:?} vs {pc:?}");
-        }
-        let seg = |k: usize| &prefs.data[k * 60..(k + 1) * 60];
-        let pairs = [(&seg(0)[..30], &seg(0)[30..]), (&seg(1)[..30], &seg(1)[30..])];
-        let (qf, qc) = (f.pair_probs(&pairs).unwrap(), c.pair_probs(&pairs).unwrap());
-        for (a, b) in qf.iter().flatten().zip(qc.iter().flatten()) {
-            assert!((a - b).abs() < 1e-3, "{qf:?} vs {qc:?}");
+        // One pair (fewer pairs than the fused engine's blocks), then 40.
+        for n_pairs in [1, 40] {
+            let prefs = prefs_of(&mut rng, n_pairs, 5, 6);
+            let mut f = RewardEnsemble::new(&cfg, &ComputeSection { engine: Engine::Fused, ..Default::default() }, 5).unwrap();
+            let mut c = RewardEnsemble::new(&cfg, &ComputeSection { engine: Engine::Candle, ..Default::default() }, 5).unwrap();
+            c.set_tensors(&f.tensors().unwrap()).unwrap();
+            for step in 0..20 {
+                let (mut r1, mut r2) = (rand_chacha::ChaCha8Rng::seed_from_u64(step), rand_chacha::ChaCha8Rng::seed_from_u64(step));
+                let (sf, sc) = (f.train(&prefs, 1, &mut r1).unwrap(), c.train(&prefs, 1, &mut r2).unwrap());
+                assert!((sf.last_loss - sc.last_loss).abs() <= 1e-4 * sc.last_loss.abs(), "{n_pairs} pairs, step {step}: {sf:?} vs {sc:?}");
+                assert_eq!(sf.accuracy, sc.accuracy, "{n_pairs} pairs, step {step}");
+            }
+            if n_pairs == 1 {
+                continue;
+            }
+            // More rows than one inference block (several tasks per member).
+            let rows: Vec<f32> = (0..5000 * 5).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let (pf, pc) = (f.predict(&rows, 5000).unwrap(), c.predict(&rows, 5000).unwrap());
+            for (a, b) in pf.iter().zip(&pc) {
+                assert!((a - b).abs() < 1e-3 * b.abs().max(0.1), "{pf:?} vs {pc:?}");
+            }
+            let seg = |k: usize| &prefs.data[k * 60..(k + 1) * 60];
+            let pairs = [(&seg(0)[..30], &seg(0)[30..]), (&seg(1)[..30], &seg(1)[30..])];
+            let (qf, qc) = (f.pair_probs(&pairs).unwrap(), c.pair_probs(&pairs).unwrap());
+            for (a, b) in qf.iter().flatten().zip(qc.iter().flatten()) {
+                assert!((a - b).abs() < 1e-3, "{qf:?} vs {qc:?}");
+            }
         }
     }
 }

@@ -37,6 +37,46 @@ const PAR_MIN_MACS: usize = 1 << 18;
 /// first layer over 43 inputs): packing dominates them, and splitting
 /// their rows measured 2x slower at batch 512.
 const PAR_MIN_K: usize = 64;
+const PAR_SMALL_K_MACS: usize = 1 << 24;
+/// Products with at least this many rows are split in 4 blocks per thread.
+const TALL_ROWS: usize = 4096;
+
+/// Whether work may be split over the pool here (more than one thread,
+/// and not inside [`join`]).
+fn parallel() -> bool {
+    rayon::current_num_threads() > 1 && !SERIAL.with(|s| s.get())
+}
+
+/// Column sums of `g` (`rows x cols`) into `out`, rows split over the pool
+/// when there are many.
+fn column_sums(g: &[f32], cols: usize, out: &mut [f32]) {
+    let sum_rows = |chunk: &[f32], acc: &mut [f32]| {
+        for row in chunk.chunks_exact(cols) {
+            for (s, v) in acc.iter_mut().zip(row) {
+                *s += v;
+            }
+        }
+    };
+    out.fill(0.0);
+    let rows = g.len() / cols;
+    if !parallel() || rows * cols < PAR_MIN_MACS {
+        sum_rows(g, out);
+        return;
+    }
+    let per = rows.div_ceil(rayon::current_num_threads());
+    let partial = g
+        .par_chunks(per * cols)
+        .map(|chunk| {
+            let mut acc = vec![0.0f32; cols];
+            sum_rows(chunk, &mut acc);
+            acc
+        })
+        .reduce(|| vec![0.0f32; cols], |mut a, b| {
+            a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+            a
+        });
+    out.copy_from_slice(&partial);
+}
 
 thread_local! {
     static SERIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
@@ -46,13 +86,17 @@ thread_local! {
 /// products on its own thread (two independent networks, e.g. SAC's twin
 /// critics: two one-thread products beat two split ones in turn).
 pub fn join<A: Send, B: Send>(a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
-    fn serial<R>(f: impl FnOnce() -> R) -> R {
-        let before = SERIAL.with(|s| s.replace(true));
-        let r = f();
-        SERIAL.with(|s| s.set(before));
-        r
-    }
-    rayon::join(|| serial(a), || serial(b))
+    rayon::join(|| on_this_thread(a), || on_this_thread(b))
+}
+
+/// Runs `f` with every matrix product on the calling thread: for tasks that
+/// are themselves spread over the pool (members x row blocks of an
+/// ensemble), where one-thread products without barriers beat split ones.
+pub fn on_this_thread<R>(f: impl FnOnce() -> R) -> R {
+    let before = SERIAL.with(|s| s.replace(true));
+    let r = f();
+    SERIAL.with(|s| s.set(before));
+    r
 }
 
 /// A matrix operand: `data[r * rs + c * cs]` is element `(r, c)`.
@@ -140,10 +184,13 @@ pub fn matmul(
         epilogue(row0, out);
     };
     let threads = rayon::current_num_threads();
-    if threads <= 1 || m < 2 || k < PAR_MIN_K || m * n * k < PAR_MIN_MACS || SERIAL.with(|s| s.get()) {
+    if !parallel() || m < 2 || (k < PAR_MIN_K && m * n * k < PAR_SMALL_K_MACS) || m * n * k < PAR_MIN_MACS {
         block(0, c);
     } else {
-        let per = m.div_ceil(threads.min(m));
+        // Tall products in a few blocks per thread, so that a thread that
+        // falls behind (a shared machine) is helped by the others.
+        let blocks = threads * if m >= TALL_ROWS { 4 } else { 1 };
+        let per = m.div_ceil(blocks.min(m));
         c.par_chunks_mut(per * n).enumerate().for_each(|(i, out)| block(i * per, out));
     }
 }
@@ -340,13 +387,7 @@ impl FusedMlp {
                 // dW = grad^T . input  (o x i).
                 matmul(o, i, rows, &mut g[w_at..b_at], View::transposed(grad, o), View::rows(input, i), false, |_, _| {});
                 // db = column sums of grad.
-                let db = &mut g[b_at..b_at + o];
-                db.fill(0.0);
-                for row in grad.chunks_exact(o) {
-                    for (s, v) in db.iter_mut().zip(row) {
-                        *s += v;
-                    }
-                }
+                column_sums(grad, o, &mut g[b_at..b_at + o]);
             }
             if l > 0 {
                 // grad_next = (grad . W) * act'(input).

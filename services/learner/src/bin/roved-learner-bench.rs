@@ -34,6 +34,9 @@ struct Args {
     /// The PyTorch reference script.
     #[arg(long, default_value = "services/learner/bench/reference_torch.py")]
     torch_script: PathBuf,
+    /// Rounds over all implementations (medians are reported).
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
     /// Also write the results here as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -124,6 +127,17 @@ fn gemm_peak() -> f64 {
     2.0 * (n as f64).powi(3) / best
 }
 
+/// One run of the PyTorch reference; its JSON output.
+fn run_torch(py: &std::path::Path, script: &std::path::Path, threads: usize, reps: usize) -> anyhow::Result<serde_json::Value> {
+    let out = std::process::Command::new(py)
+        .arg(script)
+        .args(["--threads", &threads.to_string(), "--reps", &reps.to_string()])
+        .output()
+        .with_context(|| format!("running {} {}", py.display(), script.display()))?;
+    anyhow::ensure!(out.status.success(), "PyTorch reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).context("PyTorch reference output is not JSON")
+}
+
 fn engine(name: &str) -> anyhow::Result<Engine> {
     match name {
         "fused" => Ok(Engine::Fused),
@@ -149,33 +163,42 @@ fn main() -> anyhow::Result<()> {
     let (fma_n, _) = fma_peak(threads);
     let gemm = gemm_peak();
 
-    let mut results: Vec<(String, [f64; 3])> = Vec::new();
-    for name in &args.engines {
-        let e = engine(name)?;
-        eprintln!("timing engine {name}...");
-        // The reward workloads are long (candle's longest): fewer repetitions.
-        let slow = if e == Engine::Candle { 2 } else { 1 };
-        let ms = [
-            bench::sac_update(e, &sac_cfg, args.reps)? * 1e3,
-            bench::reward_step(e, &reward_cfg, (args.reps / (2 * slow)).max(2))? * 1e3,
-            bench::relabel(e, &reward_cfg, (args.reps / (4 * slow)).max(2))? * 1e3,
-        ];
-        results.push((format!("roved-{name}"), ms));
-    }
+    // Rounds alternate the implementations, so that a slow spell of a
+    // shared machine hits them alike; each figure is the median over rounds.
+    let mut rounds: Vec<Vec<(String, [f64; 3])>> = Vec::new();
     let mut torch_meta = serde_json::Value::Null;
-    if let Some(py) = &args.torch {
-        eprintln!("timing the PyTorch reference...");
-        let out = std::process::Command::new(py)
-            .arg(&args.torch_script)
-            .args(["--threads", &threads.to_string(), "--reps", &args.reps.to_string()])
-            .output()
-            .with_context(|| format!("running {} {}", py.display(), args.torch_script.display()))?;
-        anyhow::ensure!(out.status.success(), "PyTorch reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("PyTorch reference output is not JSON")?;
-        let get = |k: &str| v[k].as_f64().with_context(|| format!("PyTorch reference output lacks {k}"));
-        results.push(("pytorch".into(), [get("sac_update_ms")?, get("reward_step_ms")?, get("relabel_100k_ms")?]));
-        torch_meta = v;
+    for round in 0..args.rounds {
+        let mut results = Vec::new();
+        for name in &args.engines {
+            let e = engine(name)?;
+            eprintln!("round {}/{}: engine {name}...", round + 1, args.rounds);
+            // The reward workloads are long (candle's longest): fewer repetitions.
+            let slow = if e == Engine::Candle { 2 } else { 1 };
+            let ms = [
+                bench::sac_update(e, &sac_cfg, args.reps)? * 1e3,
+                bench::reward_step(e, &reward_cfg, (args.reps / (2 * slow)).max(2))? * 1e3,
+                bench::relabel(e, &reward_cfg, (args.reps / (4 * slow)).max(2))? * 1e3,
+            ];
+            results.push((format!("roved-{name}"), ms));
+        }
+        if let Some(py) = &args.torch {
+            eprintln!("round {}/{}: PyTorch reference...", round + 1, args.rounds);
+            let v = run_torch(py, &args.torch_script, threads, args.reps)?;
+            let get = |k: &str| v[k].as_f64().with_context(|| format!("PyTorch reference output lacks {k}"));
+            results.push(("pytorch".to_string(), [get("sac_update_ms")?, get("reward_step_ms")?, get("relabel_100k_ms")?]));
+            torch_meta = v;
+        }
+        rounds.push(results);
     }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let results: Vec<(String, [f64; 3])> = rounds[0]
+        .iter()
+        .enumerate()
+        .map(|(i, (name, _))| (name.clone(), std::array::from_fn(|w| median(rounds.iter().map(|r| r[i].1[w]).collect()))))
+        .collect();
 
     // Text report.
     println!("learner benchmark, {threads} thread(s); peak: FMA loop {:.0} GFLOP/s on 1 thread ({isa}), {:.0} on {threads}; 2048^3 gemm {:.0} GFLOP/s", fma1 / 1e9, fma_n / 1e9, gemm / 1e9);
@@ -186,11 +209,18 @@ fn main() -> anyhow::Result<()> {
             println!("{wname:<14} {impl_name:>14} {:>10.2} {gf:>9.1} {:>8.0}%", ms[w], 100.0 * gf * 1e9 / fma_n);
         }
     }
-    let torch = results.iter().find(|r| r.0 == "pytorch").map(|r| r.1);
-    if let Some(t) = torch {
-        println!("ratio roved / PyTorch (below 1: roved faster)");
-        for (impl_name, ms) in results.iter().filter(|r| r.0 != "pytorch") {
-            let r: Vec<String> = (0..3).map(|w| format!("{}={:.2}", flops[w].0, ms[w] / t[w])).collect();
+    // Ratios to PyTorch: per round (same spell of the machine), then the median.
+    let torch = results.iter().position(|r| r.0 == "pytorch").map(|t| {
+        results
+            .iter()
+            .enumerate()
+            .map(|(i, _)| std::array::from_fn::<f64, 3, _>(|w| median(rounds.iter().map(|r| r[i].1[w] / r[t].1[w]).collect())))
+            .collect::<Vec<_>>()
+    });
+    if let Some(ratios) = &torch {
+        println!("ratio roved / PyTorch, median of {} rounds (below 1: roved faster)", args.rounds);
+        for ((impl_name, _), r) in results.iter().zip(ratios).filter(|((n, _), _)| n != "pytorch") {
+            let r: Vec<String> = (0..3).map(|w| format!("{}={:.2}", flops[w].0, r[w])).collect();
             println!("  {impl_name:<14} {}", r.join("  "));
         }
     }
@@ -199,7 +229,9 @@ fn main() -> anyhow::Result<()> {
         "peak": { "fma_1_thread_gflops": fma1 / 1e9, "fma_all_threads_gflops": fma_n / 1e9, "isa": isa, "gemm_2048_gflops": gemm / 1e9 },
         "flops": flops.iter().map(|(k, f)| (k.to_string(), json!(f))).collect::<serde_json::Map<_, _>>(),
         "ms": results.iter().map(|(k, ms)| (k.clone(), json!({ "sac_update": ms[0], "reward_step": ms[1], "relabel_100k": ms[2] }))).collect::<serde_json::Map<_, _>>(),
-        "ratio_to_pytorch": torch.map(|t| results.iter().filter(|r| r.0 != "pytorch").map(|(k, ms)| (k.clone(), json!({ "sac_update": ms[0] / t[0], "reward_step": ms[1] / t[1], "relabel_100k": ms[2] / t[2] }))).collect::<serde_json::Map<_, _>>()),
+        "rounds": args.rounds,
+        "ms_per_round": rounds.iter().map(|r| r.iter().map(|(k, ms)| (k.clone(), json!(ms))).collect::<serde_json::Map<_, _>>()).collect::<Vec<_>>(),
+        "ratio_to_pytorch": torch.map(|ratios| results.iter().zip(ratios).filter(|((k, _), _)| k != "pytorch").map(|((k, _), r)| (k.clone(), json!({ "sac_update": r[0], "reward_step": r[1], "relabel_100k": r[2] }))).collect::<serde_json::Map<_, _>>()),
         "pytorch": torch_meta,
     });
     let text = serde_json::to_string_pretty(&report)?;
