@@ -17,12 +17,15 @@ paper's sizes:
 The target computation runs under torch.no_grad() (B-Pref builds and
 detaches a graph there; no_grad is the faster, stricter reference).
 
-Prints one JSON object: ms per operation (median of --reps) per workload.
-Run by `roved-learner-bench --torch <python>`, with the same thread count.
+Prints one JSON object: ms per operation (median of --reps) per workload;
+with --serve it times one workload per request instead, so that
+`roved-learner-bench --torch <python>` can alternate it with roved's
+engines on the same thread count.
 """
 import argparse
 import json
 import math
+import sys
 import time
 
 import torch
@@ -126,22 +129,18 @@ def timed(fn, reps, warmup):
     return 1e3 * times[len(times) // 2]
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--threads", type=int, required=True)
-    ap.add_argument("--reps", type=int, default=20)
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(1)
-
+def workloads():
+    """The three workloads as zero-argument callables (state carries over)."""
     sac = Sac()
     batches = [
         (torch.rand(BATCH, OBS) * 2 - 1, torch.rand(BATCH, ACT) * 2 - 1, torch.rand(BATCH, 1) * 2 - 1,
          torch.rand(BATCH, OBS) * 2 - 1, torch.ones(BATCH, 1))
         for _ in range(4)
     ]
-    it = iter(range(10**9))
-    sac_ms = timed(lambda: sac.update(*batches[next(it) % 4]), args.reps, 3)
+    counter = iter(range(10**12))
+
+    def sac_update():
+        sac.update(*batches[next(counter) % 4])
 
     members = [mlp(OBS + ACT, 1, nn.LeakyReLU, nn.Tanh) for _ in range(3)]
     opts = [torch.optim.Adam(m.parameters(), lr=3e-4) for m in members]
@@ -163,22 +162,38 @@ def main():
         for o in opts:
             o.step()
 
-    reward_ms = timed(reward_step, max(2, args.reps // 2), 1)
-
     rows = torch.rand(100_000, OBS + ACT) * 2 - 1
 
-    def relabel():
+    def relabel_100k():
         with torch.no_grad():
             for chunk in rows.split(10_000):
                 torch.stack([m(chunk) for m in members]).mean(0)
 
-    relabel_ms = timed(relabel, max(2, args.reps // 4), 1)
+    return {"sac_update": sac_update, "reward_step": reward_step, "relabel_100k": relabel_100k}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--threads", type=int, required=True)
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--serve", action="store_true",
+                    help="read lines `<workload> <reps>` on stdin, answer each with a JSON line {\"ms\": ...}")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(1)
+    work = workloads()
+    if args.serve:
+        print(json.dumps({"torch_version": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
+        for line in sys.stdin:
+            name, reps = line.split()
+            print(json.dumps({"ms": timed(work[name], int(reps), 1)}), flush=True)
+        return
     print(json.dumps({
         "torch_version": torch.__version__,
         "threads": torch.get_num_threads(),
-        "sac_update_ms": sac_ms,
-        "reward_step_ms": reward_ms,
-        "relabel_100k_ms": relabel_ms,
+        "sac_update_ms": timed(work["sac_update"], args.reps, 3),
+        "reward_step_ms": timed(work["reward_step"], max(2, args.reps // 2), 1),
+        "relabel_100k_ms": timed(work["relabel_100k"], max(2, args.reps // 4), 1),
     }))
 
 

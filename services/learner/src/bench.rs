@@ -95,19 +95,6 @@ pub fn random_batch(rng: &mut impl Rng, n: usize) -> Batch {
     }
 }
 
-/// Seconds per SAC update of `engine`.
-pub fn sac_update(engine: Engine, cfg: &SacConfig, reps: usize) -> Result<f64> {
-    let mut sac = Sac::new(cfg, &ComputeSection { engine, ..Default::default() }, OBS_DIM, ACT_DIM)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let batches: Vec<Batch> = (0..4).map(|_| random_batch(&mut rng, cfg.batch_size)).collect();
-    let mut i = 0;
-    time_it(3, reps, || {
-        let b = &batches[i % batches.len()];
-        i += 1;
-        sac.update(b, &b.reward, &mut rng).map(|_| ())
-    })
-}
-
 fn preferences(rng: &mut impl Rng, cfg: &RewardConfig, pairs: usize) -> PreferenceBuffer {
     let (row, len) = (OBS_DIM + ACT_DIM, cfg.segment_len as usize);
     let mut prefs = PreferenceBuffer::new(row, len);
@@ -117,26 +104,65 @@ fn preferences(rng: &mut impl Rng, cfg: &RewardConfig, pairs: usize) -> Preferen
     prefs
 }
 
-/// Seconds per reward-ensemble training step of `engine` (sampling the
-/// batch from a buffer of 1,000 labelled pairs included, as in training).
-pub fn reward_step(engine: Engine, cfg: &RewardConfig, reps: usize) -> Result<f64> {
-    let mut ens = RewardEnsemble::new(cfg, &ComputeSection { engine, ..Default::default() }, OBS_DIM + ACT_DIM)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let prefs = preferences(&mut rng, cfg, 1000);
-    time_it(1, reps, || ens.train(&prefs, 1, &mut rng).map(|_| ()))
+/// One of the three workloads, set up once for an engine and timed as often
+/// as asked (state carries over, as in training).
+pub enum Workload {
+    Sac { sac: Box<Sac>, batches: Vec<Batch>, rng: ChaCha8Rng, next: usize },
+    Reward { ens: Box<RewardEnsemble>, prefs: PreferenceBuffer, rng: ChaCha8Rng },
+    Relabel { ens: Box<RewardEnsemble>, rows: Vec<f32> },
 }
 
-/// Seconds to relabel [`RELABEL_ROWS`] transitions with `engine`.
-pub fn relabel(engine: Engine, cfg: &RewardConfig, reps: usize) -> Result<f64> {
-    let ens = RewardEnsemble::new(cfg, &ComputeSection { engine, ..Default::default() }, OBS_DIM + ACT_DIM)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let rows = random(&mut rng, RELABEL_ROWS * (OBS_DIM + ACT_DIM));
-    time_it(1, reps, || {
-        for chunk in rows.chunks(RELABEL_CHUNK * (OBS_DIM + ACT_DIM)) {
-            ens.predict(chunk, chunk.len() / (OBS_DIM + ACT_DIM))?;
+/// The workloads' names, in the order of [`Workload::new`]'s `which`.
+pub const WORKLOADS: [&str; 3] = ["sac_update", "reward_step", "relabel_100k"];
+
+impl Workload {
+    /// Workload `which` (index into [`WORKLOADS`]) on `engine`, paper sizes.
+    pub fn new(which: usize, engine: Engine) -> Result<Self> {
+        let compute = ComputeSection { engine, ..Default::default() };
+        let (sac_cfg, reward_cfg) = (SacConfig::default(), RewardConfig::default());
+        Ok(match which {
+            0 => {
+                let mut rng = ChaCha8Rng::seed_from_u64(1);
+                let batches = (0..4).map(|_| random_batch(&mut rng, sac_cfg.batch_size)).collect();
+                Workload::Sac { sac: Box::new(Sac::new(&sac_cfg, &compute, OBS_DIM, ACT_DIM)?), batches, rng, next: 0 }
+            }
+            1 => {
+                let mut rng = ChaCha8Rng::seed_from_u64(2);
+                // A buffer of 1,000 labelled pairs; sampling the batch is part of the step.
+                let prefs = preferences(&mut rng, &reward_cfg, 1000);
+                Workload::Reward { ens: Box::new(RewardEnsemble::new(&reward_cfg, &compute, OBS_DIM + ACT_DIM)?), prefs, rng }
+            }
+            _ => {
+                let mut rng = ChaCha8Rng::seed_from_u64(3);
+                let rows = random(&mut rng, RELABEL_ROWS * (OBS_DIM + ACT_DIM));
+                Workload::Relabel { ens: Box::new(RewardEnsemble::new(&reward_cfg, &compute, OBS_DIM + ACT_DIM)?), rows }
+            }
+        })
+    }
+
+    /// One operation: an update, a training step, or relabelling
+    /// [`RELABEL_ROWS`] rows in the learner's chunks.
+    pub fn run_once(&mut self) -> Result<()> {
+        match self {
+            Workload::Sac { sac, batches, rng, next } => {
+                let b = &batches[*next % batches.len()];
+                *next += 1;
+                sac.update(b, &b.reward, rng).map(|_| ())
+            }
+            Workload::Reward { ens, prefs, rng } => ens.train(prefs, 1, rng).map(|_| ()),
+            Workload::Relabel { ens, rows } => {
+                for chunk in rows.chunks(RELABEL_CHUNK * (OBS_DIM + ACT_DIM)) {
+                    ens.predict(chunk, chunk.len() / (OBS_DIM + ACT_DIM))?;
+                }
+                Ok(())
+            }
         }
-        Ok(())
-    })
+    }
+
+    /// Median seconds per operation over `reps` (after one untimed warm-up).
+    pub fn time(&mut self, reps: usize) -> Result<f64> {
+        time_it(1, reps, || self.run_once())
+    }
 }
 
 #[cfg(test)]

@@ -15,6 +15,7 @@ use roved_nn::fused::{self, Adam, FusedMlp, Tape};
 use roved_nn::{Activation, Mlp};
 use roved_runtime::config::{ComputeSection, Engine, RewardConfig};
 use std::collections::HashMap;
+use std::sync::Mutex;
 
 /// Labelled pairs kept for reward training. Segment rows are copied in, so
 /// a pair outlives the replay entries it was drawn from.
@@ -84,10 +85,13 @@ enum Members {
     Fused {
         nets: Vec<FusedMlp>,
         opts: Vec<Adam>,
-        /// Training scratch per (member, block of pairs) task.
-        parts: Vec<Part>,
+        /// Per pool thread: the scratch of the block of pairs it works on.
+        scratch: Vec<Mutex<BlockScratch>>,
+        /// Per (member, pool thread): the member's gradient summed over
+        /// the blocks that thread did in this step.
+        grads: Vec<Mutex<Vec<f32>>>,
         /// Inference scratch per pool thread (predict takes `&self`).
-        infer: Vec<std::sync::Mutex<Tape>>,
+        infer: Vec<Mutex<Tape>>,
     },
     Candle { device: Device, vars: Vec<VarMap>, nets: Vec<Mlp>, opts: Vec<AdamW> },
 }
@@ -98,31 +102,22 @@ pub struct RewardEnsemble {
     row_dim: usize,
 }
 
-/// One training task of the fused engine: a member's forward and backward
-/// pass over one block of its batch's pairs.
+/// A block of pairs being trained on by one thread of the fused engine.
 #[derive(Default)]
-struct Part {
-    member: usize,
-    /// First pair and number of pairs of the block.
-    pairs: (usize, usize),
-    /// The block's rows, gathered from the preference buffer.
+struct BlockScratch {
+    /// The block's rows and targets y(1), gathered from the preference buffer.
     x: Vec<f32>,
+    y: Vec<f32>,
     tape: Tape,
     d_r: Vec<f32>,
-    grads: Vec<f32>,
 }
 
 /// Rows per inference task.
-const INFER_BLOCK_ROWS: usize = 2048;
+const INFER_BLOCK_ROWS: usize = 512;
 
-/// Blocks of pairs per member and pool thread in a training step.
-const TRAIN_BLOCKS_PER_THREAD: usize = 2;
-
-/// Blocks per member: enough tasks (members x blocks) to keep every pool
-/// thread busy without waiting on each other.
-fn blocks_per_member() -> usize {
-    TRAIN_BLOCKS_PER_THREAD * rayon::current_num_threads().max(1)
-}
+/// Pairs per training task (400 rows: the block's activations stay in a
+/// core's cache from its forward pass through its backward pass).
+const PAIRS_PER_BLOCK: usize = 4;
 
 /// Outcome of one reward update.
 #[derive(Debug, Clone, Copy, Default)]
@@ -156,9 +151,11 @@ impl RewardEnsemble {
                     .map(|vm| FusedMlp::from_varmap(vm, "", &dims, Activation::LeakyRelu, Activation::Tanh))
                     .collect::<Result<Vec<_>>>()?;
                 let opts = nets.iter().map(|n| Adam::new(n.params.len(), cfg.lr)).collect();
-                let parts = (0..cfg.ensemble * blocks_per_member()).map(|i| Part { member: i / blocks_per_member(), ..Default::default() }).collect();
-                let infer = (0..rayon::current_num_threads()).map(|_| Default::default()).collect();
-                Members::Fused { nets, opts, parts, infer }
+                let threads = rayon::current_num_threads().max(1);
+                let scratch = (0..threads).map(|_| Default::default()).collect();
+                let grads = (0..cfg.ensemble * threads).map(|_| Default::default()).collect();
+                let infer = (0..threads).map(|_| Default::default()).collect();
+                Members::Fused { nets, opts, scratch, grads, infer }
             }
             Engine::Candle => {
                 let params = ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
@@ -210,60 +207,67 @@ impl RewardEnsemble {
     fn step(&mut self, prefs: &PreferenceBuffer, idx: &[Vec<usize>]) -> Result<(f32, Vec<Vec<f32>>)> {
         let (seg_len, row_dim, m) = (self.cfg.segment_len as usize, self.row_dim, self.len());
         match &mut self.members {
-            Members::Fused { nets, opts, parts, .. } => {
-                // Members are independent and their loss is a sum over
-                // pairs: every (member, block of pairs) is its own task,
-                // forward and backward with one-thread products, spread over
-                // the pool; block gradients are summed per member.
-                let blocks = parts.len() / m;
-                for (i, part) in parts.iter_mut().enumerate() {
-                    let b = idx[part.member].len();
-                    let per = b.div_ceil(blocks);
-                    let first = ((i % blocks) * per).min(b);
-                    part.pairs = (first, per.min(b - first));
+            Members::Fused { nets, opts, scratch, grads, .. } => {
+                // Members are independent and each pair's loss needs only its
+                // own two segments, so a block of a few pairs is a task done
+                // start to finish by one thread (gather, forward, loss,
+                // backward; one-thread products, data in cache), its gradient
+                // added to that thread's sum for the member.
+                let threads = scratch.len();
+                for (g, net) in grads.iter().zip(nets.iter().flat_map(|n| std::iter::repeat_n(n, threads))) {
+                    let mut g = g.lock().expect("gradient sum");
+                    g.clear();
+                    g.resize(net.params.len(), 0.0);
                 }
+                let tasks: Vec<(usize, usize)> =
+                    (0..m).flat_map(|member| (0..idx[member].len()).step_by(PAIRS_PER_BLOCK).map(move |first| (member, first))).collect();
                 let nets_ref: &Vec<FusedMlp> = nets;
-                parts.par_iter_mut().for_each(|part| {
-                    let (first, count) = part.pairs;
-                    let mut y = Vec::new();
-                    prefs.gather_into(&idx[part.member][first..first + count], &mut part.x, &mut y);
-                    let Part { x, tape, .. } = part;
-                    fused::on_this_thread(|| nets_ref[part.member].forward(x, x.len() / row_dim, tape));
-                });
-                // Eq. 2 with P = softmax(R0, R1) (Eq. 1); dloss/dRk = (Pk - yk) / (b m).
+                let done: Vec<(f64, Vec<f32>)> = tasks
+                    .par_iter()
+                    .map(|&(member, first)| {
+                        let t = rayon::current_thread_index().unwrap_or(0) % threads;
+                        let mut sc = scratch[t].lock().expect("block scratch");
+                        let BlockScratch { x, y, tape, d_r } = &mut *sc;
+                        let pairs = &idx[member][first..(first + PAIRS_PER_BLOCK).min(idx[member].len())];
+                        prefs.gather_into(pairs, x, y);
+                        let net = &nets_ref[member];
+                        let b = idx[member].len();
+                        fused::on_this_thread(|| {
+                            let ret = segment_returns(net.forward(x, x.len() / row_dim, tape), seg_len);
+                            // Eq. 2 with P = softmax(R0, R1) (Eq. 1); dloss/dRk = (Pk - yk) / (b m).
+                            let scale = 1.0 / (b * m) as f32;
+                            let (mut loss, mut p_right) = (0.0f64, Vec::with_capacity(pairs.len()));
+                            d_r.clear();
+                            for (r, &y1) in ret.chunks_exact(2).zip(y.iter()) {
+                                let top = r[0].max(r[1]);
+                                let lse = top + ((r[0] - top).exp() + (r[1] - top).exp()).ln();
+                                let (lp0, lp1) = (r[0] - lse, r[1] - lse);
+                                loss -= ((1.0 - y1) * lp0 + y1 * lp1) as f64;
+                                let p1 = lp1.exp();
+                                p_right.push(p1);
+                                let (d0, d1) = (((1.0 - p1) - (1.0 - y1)) * scale, (p1 - y1) * scale);
+                                d_r.extend(std::iter::repeat_n(d0, seg_len));
+                                d_r.extend(std::iter::repeat_n(d1, seg_len));
+                            }
+                            let mut g = grads[member * threads + t].lock().expect("gradient sum");
+                            net.backward_into(x, tape, d_r, Some(&mut g), true, None);
+                            (loss / b as f64, p_right)
+                        })
+                    })
+                    .collect();
                 let mut total = 0.0f64;
                 let mut probs = vec![Vec::new(); m];
-                for part in parts.iter_mut() {
-                    let b = idx[part.member].len();
-                    let scale = 1.0 / (b * m) as f32;
-                    let ret = segment_returns(part.tape.output(), seg_len);
-                    part.d_r.clear();
-                    let own = &idx[part.member][part.pairs.0..part.pairs.0 + part.pairs.1];
-                    for (r, y1) in ret.chunks_exact(2).zip(own.iter().map(|&i| prefs.right_mass[i])) {
-                        let top = r[0].max(r[1]);
-                        let lse = top + ((r[0] - top).exp() + (r[1] - top).exp()).ln();
-                        let (lp0, lp1) = (r[0] - lse, r[1] - lse);
-                        total -= ((1.0 - y1) * lp0 + y1 * lp1) as f64 / b as f64;
-                        let p1 = lp1.exp();
-                        probs[part.member].push(p1);
-                        let (d0, d1) = (((1.0 - p1) - (1.0 - y1)) * scale, (p1 - y1) * scale);
-                        part.d_r.extend(std::iter::repeat_n(d0, seg_len));
-                        part.d_r.extend(std::iter::repeat_n(d1, seg_len));
-                    }
+                for (&(member, _), (loss, p)) in tasks.iter().zip(done) {
+                    total += loss;
+                    probs[member].extend(p);
                 }
-                parts.par_iter_mut().for_each(|part| {
-                    let net = &nets_ref[part.member];
-                    part.grads.resize(net.params.len(), 0.0);
-                    let Part { x, tape, d_r, grads, .. } = part;
-                    fused::on_this_thread(|| net.backward(x, tape, d_r, Some(grads), None));
-                });
                 for (member, (net, opt)) in nets.iter_mut().zip(opts.iter_mut()).enumerate() {
-                    let mut own = parts.iter_mut().filter(|p| p.member == member);
-                    let first = own.next().expect("a block per member");
-                    for other in own {
-                        first.grads.iter_mut().zip(&other.grads).for_each(|(g, o)| *g += o);
+                    let sums = &grads[member * threads..(member + 1) * threads];
+                    let mut first = sums[0].lock().expect("gradient sum");
+                    for other in &sums[1..] {
+                        first.iter_mut().zip(other.lock().expect("gradient sum").iter()).for_each(|(g, o)| *g += o);
                     }
-                    opt.step(&mut net.params, &first.grads);
+                    opt.step(&mut net.params, &first);
                 }
                 Ok(((total / m as f64) as f32, probs))
             }

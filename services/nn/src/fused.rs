@@ -47,9 +47,9 @@ fn parallel() -> bool {
     rayon::current_num_threads() > 1 && !SERIAL.with(|s| s.get())
 }
 
-/// Column sums of `g` (`rows x cols`) into `out`, rows split over the pool
-/// when there are many.
-fn column_sums(g: &[f32], cols: usize, out: &mut [f32]) {
+/// Column sums of `g` (`rows x cols`) into `out` (added to it with
+/// `accumulate`), rows split over the pool when there are many.
+fn column_sums(g: &[f32], cols: usize, out: &mut [f32], accumulate: bool) {
     let sum_rows = |chunk: &[f32], acc: &mut [f32]| {
         for row in chunk.chunks_exact(cols) {
             for (s, v) in acc.iter_mut().zip(row) {
@@ -57,7 +57,9 @@ fn column_sums(g: &[f32], cols: usize, out: &mut [f32]) {
             }
         }
     };
-    out.fill(0.0);
+    if !accumulate {
+        out.fill(0.0);
+    }
     let rows = g.len() / cols;
     if !parallel() || rows * cols < PAR_MIN_MACS {
         sum_rows(g, out);
@@ -75,7 +77,7 @@ fn column_sums(g: &[f32], cols: usize, out: &mut [f32]) {
             a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
             a
         });
-    out.copy_from_slice(&partial);
+    out.iter_mut().zip(&partial).for_each(|(o, p)| *o += p);
 }
 
 thread_local! {
@@ -364,7 +366,13 @@ impl FusedMlp {
     /// `tape`), for the output gradient `d_out` (`rows x output`).
     /// Writes parameter gradients (same layout as `params`) into `grads`
     /// when given, and the input gradient into `d_input` when given.
-    pub fn backward(&self, x: &[f32], tape: &mut Tape, d_out: &[f32], mut grads: Option<&mut [f32]>, d_input: Option<&mut [f32]>) {
+    pub fn backward(&self, x: &[f32], tape: &mut Tape, d_out: &[f32], grads: Option<&mut [f32]>, d_input: Option<&mut [f32]>) {
+        self.backward_into(x, tape, d_out, grads, false, d_input)
+    }
+
+    /// [`FusedMlp::backward`], adding the parameter gradients to `grads`
+    /// when `accumulate` (a loss summed over blocks of rows).
+    pub fn backward_into(&self, x: &[f32], tape: &mut Tape, d_out: &[f32], mut grads: Option<&mut [f32]>, accumulate: bool, d_input: Option<&mut [f32]>) {
         let rows = tape.rows;
         let layers = self.layers();
         assert_eq!(tape.outs.len(), layers, "backward without a forward pass");
@@ -385,9 +393,9 @@ impl FusedMlp {
             if let Some(g) = grads.as_deref_mut() {
                 let (w_at, b_at) = (self.offsets[l], self.offsets[l] + i * o);
                 // dW = grad^T . input  (o x i).
-                matmul(o, i, rows, &mut g[w_at..b_at], View::transposed(grad, o), View::rows(input, i), false, |_, _| {});
+                matmul(o, i, rows, &mut g[w_at..b_at], View::transposed(grad, o), View::rows(input, i), accumulate, |_, _| {});
                 // db = column sums of grad.
-                column_sums(grad, o, &mut g[b_at..b_at + o]);
+                column_sums(grad, o, &mut g[b_at..b_at + o], accumulate);
             }
             if l > 0 {
                 // grad_next = (grad . W) * act'(input).

@@ -34,8 +34,12 @@ struct Args {
     /// The PyTorch reference script.
     #[arg(long, default_value = "services/learner/bench/reference_torch.py")]
     torch_script: PathBuf,
+    /// Time only this workload (sac_update, reward_step, relabel_100k), e.g.
+    /// under a profiler.
+    #[arg(long)]
+    only: Option<String>,
     /// Rounds over all implementations (medians are reported).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 5)]
     rounds: usize,
     /// Also write the results here as JSON.
     #[arg(long)]
@@ -127,15 +131,74 @@ fn gemm_peak() -> f64 {
     2.0 * (n as f64).powi(3) / best
 }
 
-/// One run of the PyTorch reference; its JSON output.
-fn run_torch(py: &std::path::Path, script: &std::path::Path, threads: usize, reps: usize) -> anyhow::Result<serde_json::Value> {
-    let out = std::process::Command::new(py)
-        .arg(script)
-        .args(["--threads", &threads.to_string(), "--reps", &reps.to_string()])
-        .output()
-        .with_context(|| format!("running {} {}", py.display(), script.display()))?;
-    anyhow::ensure!(out.status.success(), "PyTorch reference failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).context("PyTorch reference output is not JSON")
+/// Repetitions of workload `w` for `reps` SAC updates: the reward
+/// workloads take ~10-30x longer, candle's longest of all.
+fn reps_for(w: usize, reps: usize, slow: bool) -> usize {
+    let div = [1, 2, 4][w] * if slow { 2 } else { 1 };
+    (reps / div).max(2)
+}
+
+enum Timer {
+    Roved { workloads: Vec<bench::Workload>, slow: bool },
+    Torch(TorchServer),
+}
+
+impl Timer {
+    fn time_ms(&mut self, w: usize, reps: usize) -> anyhow::Result<f64> {
+        match self {
+            Timer::Roved { workloads, slow } => Ok(workloads[w].time(reps_for(w, reps, *slow))? * 1e3),
+            Timer::Torch(t) => t.time_ms(bench::WORKLOADS[w], reps_for(w, reps, false)),
+        }
+    }
+}
+
+/// The PyTorch reference in `--serve` mode: one request per timing.
+struct TorchServer {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    stdout: std::io::BufReader<std::process::ChildStdout>,
+    meta: serde_json::Value,
+}
+
+impl TorchServer {
+    fn start(py: &std::path::Path, script: &std::path::Path, threads: usize) -> anyhow::Result<Self> {
+        use std::process::{Command, Stdio};
+        let mut child = Command::new(py)
+            .arg(script)
+            .args(["--threads", &threads.to_string(), "--serve"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("running {} {}", py.display(), script.display()))?;
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = std::io::BufReader::new(child.stdout.take().expect("piped stdout"));
+        let mut server = TorchServer { child, stdin, stdout, meta: serde_json::Value::Null };
+        server.meta = server.read().context("the PyTorch reference did not start (is torch installed in that Python?)")?;
+        Ok(server)
+    }
+
+    fn read(&mut self) -> anyhow::Result<serde_json::Value> {
+        use std::io::BufRead;
+        let mut line = String::new();
+        self.stdout.read_line(&mut line)?;
+        anyhow::ensure!(!line.is_empty(), "the PyTorch reference exited (see its error above)");
+        serde_json::from_str(&line).with_context(|| format!("PyTorch reference said {line:?}"))
+    }
+
+    fn time_ms(&mut self, workload: &str, reps: usize) -> anyhow::Result<f64> {
+        use std::io::Write;
+        writeln!(self.stdin, "{workload} {reps}")?;
+        self.stdin.flush()?;
+        let v = self.read()?;
+        v["ms"].as_f64().with_context(|| format!("PyTorch reference answered {v}"))
+    }
+}
+
+impl Drop for TorchServer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
 
 fn engine(name: &str) -> anyhow::Result<Engine> {
@@ -151,6 +214,7 @@ fn main() -> anyhow::Result<()> {
     roved_nn::set_threads(args.threads);
     let threads = rayon::current_num_threads();
     let (sac_cfg, reward_cfg) = (SacConfig::default(), RewardConfig::default());
+    anyhow::ensure!(args.rounds > 0, "--rounds must be positive");
     let row = bench::OBS_DIM + bench::ACT_DIM;
     let flops = [
         ("sac_update", bench::sac_flops(&sac_cfg, sac_cfg.batch_size)),
@@ -158,37 +222,39 @@ fn main() -> anyhow::Result<()> {
         ("relabel_100k", bench::relabel_flops(&reward_cfg, row, bench::RELABEL_ROWS)),
     ];
 
+    if let Some(o) = &args.only {
+        anyhow::ensure!(bench::WORKLOADS.contains(&o.as_str()), "--only {o:?}: one of {:?}", bench::WORKLOADS);
+    }
     eprintln!("measuring the machine's peak on {threads} thread(s)...");
-    let (fma1, isa) = fma_peak(1);
-    let (fma_n, _) = fma_peak(threads);
-    let gemm = gemm_peak();
+    let (fma1, isa) = if args.only.is_some() { (f64::NAN, "skipped") } else { fma_peak(1) };
+    let (fma_n, _) = if args.only.is_some() { (f64::NAN, "") } else { fma_peak(threads) };
+    let gemm = if args.only.is_some() { f64::NAN } else { gemm_peak() };
 
-    // Rounds alternate the implementations, so that a slow spell of a
-    // shared machine hits them alike; each figure is the median over rounds.
-    let mut rounds: Vec<Vec<(String, [f64; 3])>> = Vec::new();
+    // Each round times every workload on every implementation in turn, so
+    // that the implementations compared meet the same spell of a shared
+    // machine; figures are medians over rounds.
+    let mut impls: Vec<(String, Timer)> = Vec::new();
+    for name in &args.engines {
+        let e = engine(name)?;
+        let workloads = (0..3).map(|w| bench::Workload::new(w, e)).collect::<candle_core::Result<Vec<_>>>()?;
+        impls.push((format!("roved-{name}"), Timer::Roved { workloads, slow: e == Engine::Candle }));
+    }
     let mut torch_meta = serde_json::Value::Null;
+    if let Some(py) = &args.torch {
+        let server = TorchServer::start(py, &args.torch_script, threads)?;
+        torch_meta = server.meta.clone();
+        impls.push(("pytorch".into(), Timer::Torch(server)));
+    }
+    let mut rounds: Vec<Vec<(String, [f64; 3])>> = Vec::new();
     for round in 0..args.rounds {
-        let mut results = Vec::new();
-        for name in &args.engines {
-            let e = engine(name)?;
-            eprintln!("round {}/{}: engine {name}...", round + 1, args.rounds);
-            // The reward workloads are long (candle's longest): fewer repetitions.
-            let slow = if e == Engine::Candle { 2 } else { 1 };
-            let ms = [
-                bench::sac_update(e, &sac_cfg, args.reps)? * 1e3,
-                bench::reward_step(e, &reward_cfg, (args.reps / (2 * slow)).max(2))? * 1e3,
-                bench::relabel(e, &reward_cfg, (args.reps / (4 * slow)).max(2))? * 1e3,
-            ];
-            results.push((format!("roved-{name}"), ms));
+        eprintln!("round {}/{}...", round + 1, args.rounds);
+        let mut ms = vec![[0.0f64; 3]; impls.len()];
+        for w in (0..3).filter(|&w| args.only.as_ref().is_none_or(|o| o == bench::WORKLOADS[w])) {
+            for (i, (_, timer)) in impls.iter_mut().enumerate() {
+                ms[i][w] = timer.time_ms(w, args.reps)?;
+            }
         }
-        if let Some(py) = &args.torch {
-            eprintln!("round {}/{}: PyTorch reference...", round + 1, args.rounds);
-            let v = run_torch(py, &args.torch_script, threads, args.reps)?;
-            let get = |k: &str| v[k].as_f64().with_context(|| format!("PyTorch reference output lacks {k}"));
-            results.push(("pytorch".to_string(), [get("sac_update_ms")?, get("reward_step_ms")?, get("relabel_100k_ms")?]));
-            torch_meta = v;
-        }
-        rounds.push(results);
+        rounds.push(impls.iter().map(|(n, _)| n.clone()).zip(ms).collect());
     }
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
