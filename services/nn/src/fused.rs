@@ -625,6 +625,28 @@ mod tests {
     }
 
     #[test]
+    fn gradients_accumulated_over_row_blocks_equal_the_whole_batch() {
+        // A loss summed over rows: backward of two blocks of rows, added
+        // with `backward_into(.., accumulate = true, ..)`, is the backward
+        // of all rows at once (relative 1e-5: same products, summed in two parts).
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        let (_, _, net) = pair(&[6, 20, 20, 1], Activation::LeakyRelu, Activation::Tanh);
+        let rows = 50;
+        let x = rand_vec(&mut rng, rows * 6);
+        let dy = rand_vec(&mut rng, rows);
+        let mut tape = Tape::default();
+        let mut whole = vec![0.0; net.params.len()];
+        net.forward(&x, rows, &mut tape);
+        net.backward(&x, &mut tape, &dy, Some(&mut whole), None);
+        let mut summed = vec![7.0; net.params.len()];
+        for (k, (xs, ds)) in [(&x[..20 * 6], &dy[..20]), (&x[20 * 6..], &dy[20..])].into_iter().enumerate() {
+            net.forward(xs, ds.len(), &mut tape);
+            net.backward_into(xs, &mut tape, ds, Some(&mut summed), k > 0, None);
+        }
+        assert!(max_rel_err(&summed, &whole) < 1e-5);
+    }
+
+    #[test]
     fn gradients_match_finite_differences() {
         // Independent of candle: central differences in f64 of a tiny net.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
