@@ -1,7 +1,10 @@
 //! Pieces of the vision-language embedding (VLE) models of ROVED (paper
 //! Sec. III, Eq. 3-4): here, the CLIP byte-pair tokenizer that CLIP, LIV
-//! and DecisionNCE share ([`tokenizer::ClipTokenizer`]).
+//! and DecisionNCE share ([`tokenizer::ClipTokenizer`]), and CLIP ViT in the
+//! Hugging Face layout ([`clip::HfClip`]).
 
+pub mod clip;
 pub mod tokenizer;
 
+pub use clip::{BackboneError, HfClip};
 pub use tokenizer::{ClipTokenizer, TokenizerError, CONTEXT_LENGTH};
