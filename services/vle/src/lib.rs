@@ -1,9 +1,11 @@
 //! Pieces of the vision-language embedding (VLE) models of ROVED (paper
 //! Sec. III, Eq. 3-4): here, the CLIP byte-pair tokenizer that CLIP, LIV
 //! and DecisionNCE share ([`tokenizer::ClipTokenizer`]), and CLIP ViT in the
-//! Hugging Face layout ([`clip::HfClip`]).
+//! Hugging Face layout ([`clip::HfClip`]) with its image preprocessing
+//! ([`preprocess`]).
 
 pub mod clip;
+pub mod preprocess;
 pub mod tokenizer;
 
 pub use clip::{BackboneError, HfClip};
