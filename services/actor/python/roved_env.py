@@ -5,11 +5,19 @@ import numpy as np
 
 
 class Env:
-    def __init__(self, task, seed, fixed_goal):
+    def __init__(self, task, seed, fixed_goal, camera="", width=0, height=0):
         import gymnasium as gym
         import metaworld  # noqa: F401  (registers the Meta-World/* envs)
 
-        self.env = gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
+        render = {}
+        if camera:
+            render = dict(render_mode="rgb_array", camera_name=camera, width=width, height=height)
+        self.env = gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True, **render)
+        self.camera = camera
+        if camera:
+            # No multisampling (FACTS.md: ~2.5x faster renders); fixed before
+            # the first render, the same wherever frames are made.
+            self.env.unwrapped.model.vis.quality.offsamples = 0
         self.fixed_goal = fixed_goal
         self.first_reset = True
         self.obs_dim = int(self.env.observation_space.shape[0])
@@ -34,3 +42,54 @@ class Env:
         a = np.frombuffer(action, dtype=np.float32).astype(np.float64)
         obs, reward, terminated, truncated, info = self.env.step(a)
         return (obs.astype(np.float32).tobytes(), float(reward), bool(terminated), bool(truncated), float(info["success"]))
+
+    # Frames, and the state that reproduces them elsewhere (issue 4).
+    # A scene is what a task randomises in the model once per episode (body
+    # and site placements); a state is MuJoCo's full physics state plus the
+    # site positions Meta-World writes each step. Both are float64 bytes.
+
+    def scene(self):
+        m = self.env.unwrapped.model
+        return np.concatenate([m.body_pos.ravel(), m.body_quat.ravel(), m.site_pos.ravel(), m.site_quat.ravel()]).tobytes()
+
+    def state(self):
+        import mujoco
+
+        u = self.env.unwrapped
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        s = np.empty(mujoco.mj_stateSize(u.model, spec))
+        mujoco.mj_getState(u.model, u.data, s, spec)
+        return np.concatenate([s, u.data.site_xpos.ravel()]).tobytes()
+
+    def frame(self):
+        """The current frame, height x width x 3 uint8 bytes, upright."""
+        img = self.env.render()
+        if self.camera.startswith("corner"):
+            # The corner cameras render rotated 180 degrees (FACTS.md).
+            img = img[::-1, ::-1]
+        return np.ascontiguousarray(img).tobytes()
+
+    def render_state(self, scene, state):
+        """The frame of another env's `scene()` and `state()`."""
+        import mujoco
+
+        u = self.env.unwrapped
+        m, d = u.model, u.data
+        sc = np.frombuffer(scene, dtype=np.float64)
+        sizes = [m.body_pos.size, m.body_quat.size, m.site_pos.size, m.site_quat.size]
+        if sc.size != sum(sizes):
+            raise ValueError(f"scene of {sc.size} values, this task's model has {sum(sizes)}")
+        parts = np.split(sc, np.cumsum(sizes)[:-1])
+        m.body_pos[:] = parts[0].reshape(m.body_pos.shape)
+        m.body_quat[:] = parts[1].reshape(m.body_quat.shape)
+        m.site_pos[:] = parts[2].reshape(m.site_pos.shape)
+        m.site_quat[:] = parts[3].reshape(m.site_quat.shape)
+        st = np.frombuffer(state, dtype=np.float64)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        n = mujoco.mj_stateSize(m, spec)
+        if st.size != n + d.site_xpos.size:
+            raise ValueError(f"state of {st.size} values, this task's model has {n + d.site_xpos.size}")
+        mujoco.mj_setState(m, d, st[:n].copy(), spec)
+        mujoco.mj_forward(m, d)
+        d.site_xpos[:] = st[n:].reshape(d.site_xpos.shape)
+        return self.frame()

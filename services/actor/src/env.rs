@@ -74,18 +74,86 @@ fn floats(b: &[u8]) -> Vec<f32> {
     b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
+/// Where frames are rendered from: a MuJoCo camera of the task's model and
+/// the frame size.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Camera {
+    pub name: String,
+    pub width: usize,
+    pub height: usize,
+}
+
+/// What reproduces a frame in another process: the episode's scene (the
+/// task's randomised placements) and the step's simulator state, as MuJoCo
+/// float64 arrays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimSnapshot {
+    pub scene: Vec<f64>,
+    pub state: Vec<f64>,
+}
+
+fn f64s(b: &[u8]) -> Vec<f64> {
+    b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()
+}
+
+fn f64_bytes(v: &[f64]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
 impl MetaWorld {
     /// A Meta-World MT1 env of `task`, seeded at creation (Meta-World
     /// ignores seeds given to reset). With `fixed_goal` the first goal is
     /// kept for every episode; otherwise each reset samples a new one.
     pub fn new(task: &str, seed: u64, fixed_goal: bool) -> Result<Self, EnvError> {
+        Self::make(task, seed, fixed_goal, None)
+    }
+
+    /// The same, able to render frames from `camera` (one rendering env per
+    /// process: FACTS.md).
+    pub fn with_camera(task: &str, seed: u64, fixed_goal: bool, camera: &Camera) -> Result<Self, EnvError> {
+        Self::make(task, seed, fixed_goal, Some(camera))
+    }
+
+    fn make(task: &str, seed: u64, fixed_goal: bool, camera: Option<&Camera>) -> Result<Self, EnvError> {
         Python::attach(|py| -> Result<Self, EnvError> {
             let code = CString::new(HELPER).expect("helper has no NUL");
             let module = PyModule::from_code(py, &code, c"roved_env.py", c"roved_env")?;
-            let env = module.getattr("Env")?.call1((task, seed, fixed_goal))?;
+            let (name, w, h) = camera.map(|c| (c.name.as_str(), c.width, c.height)).unwrap_or(("", 0, 0));
+            let env = module.getattr("Env")?.call1((task, seed, fixed_goal, name, w, h))?;
             let obs_dim: usize = env.getattr("obs_dim")?.extract()?;
             let action_dim: usize = env.getattr("action_dim")?.extract()?;
             Ok(MetaWorld { env: env.unbind(), obs_dim, action_dim })
+        })
+    }
+}
+
+impl MetaWorld {
+    /// The current episode's scene and step's state.
+    pub fn snapshot(&self) -> Result<SimSnapshot, EnvError> {
+        Python::attach(|py| -> Result<SimSnapshot, EnvError> {
+            let env = self.env.bind(py);
+            let get = |m: &str| -> Result<Vec<f64>, EnvError> {
+                let b = env.call_method0(m)?;
+                Ok(f64s(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
+            };
+            Ok(SimSnapshot { scene: get("scene")?, state: get("state")? })
+        })
+    }
+
+    /// The current frame, `height x width x 3` RGB bytes, upright.
+    pub fn frame(&self) -> Result<Vec<u8>, EnvError> {
+        Python::attach(|py| -> Result<Vec<u8>, EnvError> {
+            let b = self.env.bind(py).call_method0("frame")?;
+            Ok(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes().to_vec())
+        })
+    }
+
+    /// The frame of a snapshot taken in another env of the same task.
+    pub fn render_snapshot(&mut self, snap: &SimSnapshot) -> Result<Vec<u8>, EnvError> {
+        Python::attach(|py| -> Result<Vec<u8>, EnvError> {
+            let (scene, state) = (PyBytes::new(py, &f64_bytes(&snap.scene)), PyBytes::new(py, &f64_bytes(&snap.state)));
+            let b = self.env.bind(py).call_method1("render_state", (scene, state))?;
+            Ok(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes().to_vec())
         })
     }
 }
