@@ -2,10 +2,12 @@
 //! Sec. III, Eq. 3-4): here, the CLIP byte-pair tokenizer that CLIP, LIV
 //! and DecisionNCE share ([`tokenizer::ClipTokenizer`]), and CLIP ViT in the
 //! Hugging Face layout ([`clip::HfClip`]) with its image preprocessing
-//! ([`preprocess`]).
+//! ([`preprocess`]), and CLIP's modified ResNet image tower of RN50, LIV and
+//! DecisionNCE ([`rn50::ModifiedResNet`]).
 
 pub mod clip;
 pub mod preprocess;
+pub mod rn50;
 pub mod tokenizer;
 
 pub use clip::{BackboneError, HfClip};

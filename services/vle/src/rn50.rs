@@ -1,0 +1,179 @@
+//! CLIP's modified ResNet image tower (Radford et al. 2021), the backbone
+//! of CLIP RN50 and of LIV and DecisionNCE (paper Sec. V-A): a 3-convolution
+//! stem with average pooling, bottleneck blocks that downsample by average
+//! pooling (anti-aliased), and attention pooling (the mean feature as the
+//! query over all positions) into the embedding. Weights in OpenAI CLIP's
+//! layout (`visual.conv1.weight`, `visual.layer1.0.bn1.running_var`,
+//! `visual.attnpool.q_proj.weight`, ...); batch norms in inference mode.
+
+use candle_core::{Module, ModuleT, Result, Tensor, D};
+use candle_nn::{BatchNorm, Conv2d, Conv2dConfig, Linear, VarBuilder};
+
+/// The tower's shape. [`ResNetConfig::rn50`] is CLIP RN50's (and LIV's,
+/// DecisionNCE's).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResNetConfig {
+    /// Bottlenecks per stage.
+    pub layers: [usize; 4],
+    /// Stem width; stage `i` has `width * 2^i` planes (x4 out).
+    pub width: usize,
+    pub heads: usize,
+    pub image_size: usize,
+    pub output_dim: usize,
+}
+
+impl ResNetConfig {
+    pub fn rn50() -> Self {
+        ResNetConfig { layers: [3, 4, 6, 3], width: 64, heads: 32, image_size: 224, output_dim: 1024 }
+    }
+}
+
+fn conv(vb: VarBuilder, cin: usize, cout: usize, k: usize, stride: usize, padding: usize) -> Result<Conv2d> {
+    candle_nn::conv2d_no_bias(cin, cout, k, Conv2dConfig { stride, padding, ..Default::default() }, vb)
+}
+
+fn bn(vb: VarBuilder, c: usize) -> Result<BatchNorm> {
+    candle_nn::batch_norm(c, 1e-5, vb)
+}
+
+/// Inference-mode batch norm (running statistics), then optional ReLU.
+fn bn_act(x: &Tensor, bn: &BatchNorm, relu: bool) -> Result<Tensor> {
+    let y = bn.forward_t(x, false)?;
+    if relu {
+        y.relu()
+    } else {
+        Ok(y)
+    }
+}
+
+struct Bottleneck {
+    conv1: Conv2d,
+    bn1: BatchNorm,
+    conv2: Conv2d,
+    bn2: BatchNorm,
+    conv3: Conv2d,
+    bn3: BatchNorm,
+    stride: usize,
+    downsample: Option<(Conv2d, BatchNorm)>,
+}
+
+impl Bottleneck {
+    fn new(vb: VarBuilder, inplanes: usize, planes: usize, stride: usize) -> Result<Self> {
+        let downsample = if stride > 1 || inplanes != planes * 4 {
+            Some((conv(vb.pp("downsample.0"), inplanes, planes * 4, 1, 1, 0)?, bn(vb.pp("downsample.1"), planes * 4)?))
+        } else {
+            None
+        };
+        Ok(Bottleneck {
+            conv1: conv(vb.pp("conv1"), inplanes, planes, 1, 1, 0)?,
+            bn1: bn(vb.pp("bn1"), planes)?,
+            conv2: conv(vb.pp("conv2"), planes, planes, 3, 1, 1)?,
+            bn2: bn(vb.pp("bn2"), planes)?,
+            conv3: conv(vb.pp("conv3"), planes, planes * 4, 1, 1, 0)?,
+            bn3: bn(vb.pp("bn3"), planes * 4)?,
+            stride,
+            downsample,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let pool = |t: Tensor| if self.stride > 1 { t.avg_pool2d(self.stride) } else { Ok(t) };
+        let out = bn_act(&self.conv1.forward(x)?, &self.bn1, true)?;
+        let out = bn_act(&self.conv2.forward(&out)?, &self.bn2, true)?;
+        let out = bn_act(&self.conv3.forward(&pool(out)?)?, &self.bn3, false)?;
+        let identity = match &self.downsample {
+            Some((c, b)) => bn_act(&c.forward(&pool(x.clone())?)?, b, false)?,
+            None => x.clone(),
+        };
+        (out + identity)?.relu()
+    }
+}
+
+/// The image tower: [`ModifiedResNet::embed_images`] gives F_I (Eq. 3).
+pub struct ModifiedResNet {
+    stem: [(Conv2d, BatchNorm); 3],
+    stages: Vec<Vec<Bottleneck>>,
+    positional: Tensor,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    c: Linear,
+    heads: usize,
+}
+
+impl ModifiedResNet {
+    /// `vb` at the tower's prefix (`visual` in a CLIP state dict).
+    pub fn new(vb: VarBuilder, cfg: &ResNetConfig) -> Result<Self> {
+        let w = cfg.width;
+        let stem = [
+            (conv(vb.pp("conv1"), 3, w / 2, 3, 2, 1)?, bn(vb.pp("bn1"), w / 2)?),
+            (conv(vb.pp("conv2"), w / 2, w / 2, 3, 1, 1)?, bn(vb.pp("bn2"), w / 2)?),
+            (conv(vb.pp("conv3"), w / 2, w, 3, 1, 1)?, bn(vb.pp("bn3"), w)?),
+        ];
+        let mut inplanes = w;
+        let mut stages = Vec::new();
+        for (i, &blocks) in cfg.layers.iter().enumerate() {
+            let planes = w << i;
+            let stage = (0..blocks)
+                .map(|b| {
+                    let block = Bottleneck::new(vb.pp(format!("layer{}.{b}", i + 1)), inplanes, planes, if b == 0 && i > 0 { 2 } else { 1 });
+                    inplanes = planes * 4;
+                    block
+                })
+                .collect::<Result<Vec<_>>>()?;
+            stages.push(stage);
+        }
+        let embed = w * 32;
+        let grid = cfg.image_size / 32;
+        let ap = vb.pp("attnpool");
+        Ok(ModifiedResNet {
+            stem,
+            stages,
+            positional: ap.get((grid * grid + 1, embed), "positional_embedding")?,
+            q: candle_nn::linear(embed, embed, ap.pp("q_proj"))?,
+            k: candle_nn::linear(embed, embed, ap.pp("k_proj"))?,
+            v: candle_nn::linear(embed, embed, ap.pp("v_proj"))?,
+            c: candle_nn::linear(embed, cfg.output_dim, ap.pp("c_proj"))?,
+            heads: cfg.heads,
+        })
+    }
+
+    /// Features `[n, output_dim]` of images `[n, 3, size, size]`.
+    pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+        let mut x = pixels.clone();
+        for (c, b) in &self.stem {
+            x = bn_act(&c.forward(&x)?, b, true)?;
+        }
+        x = x.avg_pool2d(2)?;
+        for stage in &self.stages {
+            for block in stage {
+                x = block.forward(&x)?;
+            }
+        }
+        self.attention_pool(&x)
+    }
+
+    /// Positions as tokens, their mean prepended, positional embedding
+    /// added; the mean token attends over all tokens (multi-head, scaled
+    /// dot product) and is projected.
+    fn attention_pool(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let tokens = x.reshape((n, c, h * w))?.transpose(1, 2)?; // n, hw, c
+        let tokens = Tensor::cat(&[&tokens.mean_keepdim(1)?, &tokens], 1)?.broadcast_add(&self.positional)?;
+        let l = h * w + 1;
+        let hd = c / self.heads;
+        let split = |t: Tensor, len: usize| t.reshape((n, len, self.heads, hd))?.transpose(1, 2)?.contiguous();
+        let q = split(self.q.forward(&tokens.narrow(1, 0, 1)?)?, 1)?; // n, heads, 1, hd
+        let k = split(self.k.forward(&tokens)?, l)?;
+        let v = split(self.v.forward(&tokens)?, l)?;
+        let att = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (hd as f64).sqrt())?;
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let out = att.matmul(&v)?.transpose(1, 2)?.reshape((n, c))?;
+        self.c.forward(&out)
+    }
+
+    /// F_I: L2-normalised embeddings `[n, output_dim]`.
+    pub fn embed_images(&self, pixels: &Tensor) -> Result<Tensor> {
+        candle_transformers::models::clip::div_l2_norm(&self.forward(pixels)?)
+    }
+}

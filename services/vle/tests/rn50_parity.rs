@@ -1,0 +1,24 @@
+//! roved's CLIP modified ResNet against open_clip's `ModifiedResNet` (the
+//! OpenAI architecture) on the random-weight tower of `fixtures/rn50-tiny`
+//! (made by `fixtures/make_rn50_fixture.py`).
+
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
+use roved_vle::rn50::{ModifiedResNet, ResNetConfig};
+use std::path::Path;
+
+#[test]
+fn image_embeddings_match_open_clip_within_1e_4() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/rn50-tiny");
+    let cfg = ResNetConfig { layers: [1, 1, 1, 1], width: 4, heads: 2, image_size: 64, output_dim: 16 };
+    // SAFETY: fixture files, read only.
+    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, &Device::Cpu).unwrap() };
+    let net = ModifiedResNet::new(vb.pp("visual"), &cfg).unwrap();
+    let t = candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
+    let got = net.embed_images(&t["pixel_values"]).unwrap();
+    let d: f32 = (&got - &t["image_embeds"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+    assert!(d <= 1e-4, "embeddings differ by {d}");
+    // The two images' embeddings differ by far more than the tolerance (0.011).
+    let e: f32 = (got.get(0).unwrap() - got.get(1).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar().unwrap();
+    assert!(e > 5e-3, "{e}");
+}
