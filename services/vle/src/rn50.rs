@@ -177,3 +177,110 @@ impl ModifiedResNet {
         candle_transformers::models::clip::div_l2_norm(&self.forward(pixels)?)
     }
 }
+
+/// OpenAI CLIP's text transformer (the text tower F_L of CLIP RN50, LIV and
+/// DecisionNCE): token + position embeddings, pre-LN residual blocks with
+/// causal multi-head attention and a quick-GELU MLP, final layer norm,
+/// the feature at the largest token id (the end token) times
+/// `text_projection`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TextConfig {
+    pub vocab_size: usize,
+    pub context_length: usize,
+    pub width: usize,
+    pub heads: usize,
+    pub layers: usize,
+    pub embed_dim: usize,
+}
+
+impl TextConfig {
+    pub fn rn50() -> Self {
+        TextConfig { vocab_size: 49408, context_length: 77, width: 512, heads: 8, layers: 12, embed_dim: 1024 }
+    }
+}
+
+struct Block {
+    ln_1: candle_nn::LayerNorm,
+    in_w: Tensor,
+    in_b: Tensor,
+    out_proj: Linear,
+    ln_2: candle_nn::LayerNorm,
+    c_fc: Linear,
+    c_proj: Linear,
+}
+
+pub struct TextTransformer {
+    token_embedding: Tensor,
+    positional: Tensor,
+    blocks: Vec<Block>,
+    ln_final: candle_nn::LayerNorm,
+    projection: Tensor,
+    heads: usize,
+}
+
+fn quick_gelu(x: &Tensor) -> Result<Tensor> {
+    x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
+}
+
+impl TextTransformer {
+    /// `vb` at the state dict's root (the text tower has no prefix).
+    pub fn new(vb: VarBuilder, c: &TextConfig) -> Result<Self> {
+        let w = c.width;
+        let blocks = (0..c.layers)
+            .map(|i| {
+                let b = vb.pp(format!("transformer.resblocks.{i}"));
+                Ok(Block {
+                    ln_1: candle_nn::layer_norm(w, 1e-5, b.pp("ln_1"))?,
+                    in_w: b.pp("attn").get((3 * w, w), "in_proj_weight")?,
+                    in_b: b.pp("attn").get(3 * w, "in_proj_bias")?,
+                    out_proj: candle_nn::linear(w, w, b.pp("attn.out_proj"))?,
+                    ln_2: candle_nn::layer_norm(w, 1e-5, b.pp("ln_2"))?,
+                    c_fc: candle_nn::linear(w, 4 * w, b.pp("mlp.c_fc"))?,
+                    c_proj: candle_nn::linear(4 * w, w, b.pp("mlp.c_proj"))?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(TextTransformer {
+            token_embedding: vb.get((c.vocab_size, w), "token_embedding.weight")?,
+            positional: vb.get((c.context_length, w), "positional_embedding")?,
+            blocks,
+            ln_final: candle_nn::layer_norm(w, 1e-5, vb.pp("ln_final"))?,
+            projection: vb.get((w, c.embed_dim), "text_projection")?,
+            heads: c.heads,
+        })
+    }
+
+    fn attention(&self, b: &Block, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (n, l, w) = x.dims3()?;
+        let hd = w / self.heads;
+        let qkv = x.broadcast_matmul(&b.in_w.t()?)?.broadcast_add(&b.in_b)?;
+        let split = |i: usize| qkv.narrow(2, i * w, w)?.reshape((n, l, self.heads, hd))?.transpose(1, 2)?.contiguous();
+        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+        let att = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (hd as f64).sqrt())?.broadcast_add(mask)?;
+        let out = candle_nn::ops::softmax(&att, D::Minus1)?.matmul(&v)?.transpose(1, 2)?.reshape((n, l, w))?;
+        b.out_proj.forward(&out)
+    }
+
+    /// Features `[n, embed_dim]` of token ids `[n, context]` (u32).
+    pub fn forward(&self, ids: &Tensor) -> Result<Tensor> {
+        let (n, l) = ids.dims2()?;
+        let mut x = self.token_embedding.embedding(&ids.flatten_all()?)?.reshape((n, l, ()))?.broadcast_add(&self.positional.narrow(0, 0, l)?)?;
+        let mask: Vec<f32> = (0..l).flat_map(|i| (0..l).map(move |j| if j > i { f32::NEG_INFINITY } else { 0.0 })).collect();
+        let mask = Tensor::from_vec(mask, (l, l), x.device())?;
+        for b in &self.blocks {
+            x = (&x + self.attention(b, &b.ln_1.forward(&x)?, &mask)?)?;
+            let h = b.c_proj.forward(&quick_gelu(&b.c_fc.forward(&b.ln_2.forward(&x)?)?)?)?;
+            x = (x + h)?;
+        }
+        let x = self.ln_final.forward(&x)?;
+        // The end token's position: the largest id of each row.
+        let at: Vec<u32> = ids.argmax(D::Minus1)?.to_vec1()?;
+        let rows = at.iter().enumerate().map(|(i, &p)| x.get(i)?.get(p as usize)).collect::<Result<Vec<_>>>()?;
+        Tensor::stack(&rows, 0)?.matmul(&self.projection)
+    }
+
+    /// F_L: L2-normalised embeddings `[n, embed_dim]`.
+    pub fn embed_texts(&self, ids: &Tensor) -> Result<Tensor> {
+        candle_transformers::models::clip::div_l2_norm(&self.forward(ids)?)
+    }
+}

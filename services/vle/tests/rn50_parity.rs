@@ -22,3 +22,19 @@ fn image_embeddings_match_open_clip_within_1e_4() {
     let e: f32 = (got.get(0).unwrap() - got.get(1).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar().unwrap();
     assert!(e > 5e-3, "{e}");
 }
+
+#[test]
+fn text_embeddings_match_open_clip_within_1e_4() {
+    use roved_vle::rn50::{TextConfig, TextTransformer};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/rn50-tiny");
+    let cfg = TextConfig { vocab_size: 1000, context_length: 77, width: 32, heads: 4, layers: 2, embed_dim: 16 };
+    // SAFETY: fixture files, read only.
+    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, &Device::Cpu).unwrap() };
+    let text = TextTransformer::new(vb, &cfg).unwrap();
+    let t = candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
+    let got = text.embed_texts(&t["input_ids"].to_dtype(DType::U32).unwrap()).unwrap();
+    let d: f32 = (&got - &t["text_embeds"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+    assert!(d <= 1e-4, "text embeddings differ by {d}");
+    let e: f32 = (got.get(0).unwrap() - got.get(1).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar().unwrap();
+    assert!(e > 5e-3, "{e}");
+}
