@@ -14,14 +14,22 @@ use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
 pub enum BackboneError {
-    #[error("{path}: {message}. Expected a Hugging Face CLIP checkpoint directory: config.json and model.safetensors (as `CLIPModel.save_pretrained(dir, safe_serialization=True)` writes them, e.g. openai/clip-vit-base-patch32); convert a pytorch_model.bin with safetensors.torch.save_file(torch.load(...), \"model.safetensors\")")]
+    /// The weights are missing or not in the layout the backbone reads;
+    /// the message says which layout and how to convert.
+    #[error("{path}: {message}")]
     Layout { path: String, message: String },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }
 
 fn layout(path: &Path, message: impl Into<String>) -> BackboneError {
-    BackboneError::Layout { path: path.display().to_string(), message: message.into() }
+    BackboneError::Layout {
+        path: path.display().to_string(),
+        message: format!(
+            "{}. Expected a Hugging Face CLIP checkpoint directory: config.json and model.safetensors (as `CLIPModel.save_pretrained(dir, safe_serialization=True)` writes them, e.g. openai/clip-vit-base-patch32); convert a pytorch_model.bin with safetensors.torch.save_file(torch.load(...), \"model.safetensors\")",
+            message.into()
+        ),
+    }
 }
 
 /// A frozen CLIP: L2-normalised image and text embeddings.

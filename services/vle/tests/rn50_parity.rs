@@ -38,3 +38,23 @@ fn text_embeddings_match_open_clip_within_1e_4() {
     let e: f32 = (got.get(0).unwrap() - got.get(1).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar().unwrap();
     assert!(e > 5e-3, "{e}");
 }
+
+#[test]
+fn a_checkpoint_missing_a_tensor_is_refused_with_the_conversion_hint() {
+    use roved_vle::rn50::{ClipResNet, TextConfig};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/rn50-tiny");
+    let (vision, text) = (
+        ResNetConfig { layers: [1, 1, 1, 1], width: 4, heads: 2, image_size: 64, output_dim: 16 },
+        TextConfig { vocab_size: 1000, context_length: 77, width: 32, heads: 4, layers: 2, embed_dim: 16 },
+    );
+    assert!(ClipResNet::load(&dir.join("model.safetensors"), &vision, &text, &Device::Cpu).is_ok());
+    let tmp = std::env::temp_dir().join(format!("roved-rn50-{}.safetensors", std::process::id()));
+    let mut t = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    t.remove("visual.layer3.0.bn2.running_var");
+    candle_core::safetensors::save(&t, &tmp).unwrap();
+    let e = ClipResNet::load(&tmp, &vision, &text, &Device::Cpu).err().expect("must fail").to_string();
+    assert!(e.contains("visual.layer3.0.bn2.running_var") && e.contains(&tmp.display().to_string()) && e.contains("convert_checkpoint.py"), "{e}");
+    std::fs::remove_file(&tmp).unwrap();
+    let e = ClipResNet::load(&dir.join("nope.safetensors"), &vision, &text, &Device::Cpu).err().unwrap().to_string();
+    assert!(e.contains("nope.safetensors") && e.contains("missing"), "{e}");
+}
