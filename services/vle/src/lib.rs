@@ -5,10 +5,12 @@
 //! ([`preprocess`]), and CLIP's modified ResNet image tower of RN50, LIV and
 //! DecisionNCE ([`rn50::ModifiedResNet`]).
 
+pub mod backbone;
 pub mod clip;
 pub mod preprocess;
 pub mod rn50;
 pub mod tokenizer;
 
+pub use backbone::{vle_label, vle_rewards, Backbone};
 pub use clip::{BackboneError, HfClip};
 pub use tokenizer::{ClipTokenizer, TokenizerError, CONTEXT_LENGTH};

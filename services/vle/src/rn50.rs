@@ -91,6 +91,7 @@ impl Bottleneck {
 
 /// The image tower: [`ModifiedResNet::embed_images`] gives F_I (Eq. 3).
 pub struct ModifiedResNet {
+    image_size: usize,
     stem: [(Conv2d, BatchNorm); 3],
     stages: Vec<Vec<Bottleneck>>,
     positional: Tensor,
@@ -127,6 +128,7 @@ impl ModifiedResNet {
         let grid = cfg.image_size / 32;
         let ap = vb.pp("attnpool");
         Ok(ModifiedResNet {
+            image_size: cfg.image_size,
             stem,
             stages,
             positional: ap.get((grid * grid + 1, embed), "positional_embedding")?,
@@ -136,6 +138,10 @@ impl ModifiedResNet {
             c: candle_nn::linear(embed, cfg.output_dim, ap.pp("c_proj"))?,
             heads: cfg.heads,
         })
+    }
+
+    pub fn image_size(&self) -> usize {
+        self.image_size
     }
 
     /// Features `[n, output_dim]` of images `[n, 3, size, size]`.
@@ -210,6 +216,7 @@ struct Block {
 }
 
 pub struct TextTransformer {
+    embed_dim: usize,
     token_embedding: Tensor,
     positional: Tensor,
     blocks: Vec<Block>,
@@ -241,6 +248,7 @@ impl TextTransformer {
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(TextTransformer {
+            embed_dim: c.embed_dim,
             token_embedding: vb.get((c.vocab_size, w), "token_embedding.weight")?,
             positional: vb.get((c.context_length, w), "positional_embedding")?,
             blocks,
@@ -259,6 +267,10 @@ impl TextTransformer {
         let att = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (hd as f64).sqrt())?.broadcast_add(mask)?;
         let out = candle_nn::ops::softmax(&att, D::Minus1)?.matmul(&v)?.transpose(1, 2)?.reshape((n, l, w))?;
         b.out_proj.forward(&out)
+    }
+
+    pub fn embed_dim(&self) -> usize {
+        self.embed_dim
     }
 
     /// Features `[n, embed_dim]` of token ids `[n, context]` (u32).

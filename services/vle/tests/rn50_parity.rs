@@ -58,3 +58,33 @@ fn a_checkpoint_missing_a_tensor_is_refused_with_the_conversion_hint() {
     let e = ClipResNet::load(&dir.join("nope.safetensors"), &vision, &text, &Device::Cpu).err().unwrap().to_string();
     assert!(e.contains("nope.safetensors") && e.contains("missing"), "{e}");
 }
+
+#[test]
+fn both_backbones_serve_the_backbone_interface() {
+    use roved_vle::rn50::{ClipResNet, TextConfig};
+    use roved_vle::{vle_rewards, Backbone, HfClip};
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures");
+    let rn: Box<dyn Backbone> = Box::new(
+        ClipResNet::load(
+            &root.join("rn50-tiny/model.safetensors"),
+            &ResNetConfig { layers: [1, 1, 1, 1], width: 4, heads: 2, image_size: 64, output_dim: 16 },
+            &TextConfig { vocab_size: 1000, context_length: 77, width: 32, heads: 4, layers: 2, embed_dim: 16 },
+            &Device::Cpu,
+        )
+        .unwrap(),
+    );
+    let vit: Box<dyn Backbone> = Box::new(HfClip::load(&root.join("clip-tiny"), &Device::Cpu).unwrap());
+    for (b, dir) in [(rn, "rn50-tiny"), (vit, "clip-tiny")] {
+        let t = candle_core::safetensors::load(root.join(dir).join("expected.safetensors"), &Device::Cpu).unwrap();
+        assert_eq!((b.embed_dim(), b.image_size()), (16, 64));
+        let img: Vec<f32> = b.embed_images(&t["pixel_values"]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let txt: Vec<f32> = b.embed_texts(&t["input_ids"].to_dtype(DType::U32).unwrap()).unwrap().get(0).unwrap().to_vec1().unwrap();
+        // Eq. 3 over the two frames: cosines in [-1, 1], equal to the dot
+        // products of the normalised embeddings.
+        let r = vle_rewards(&img, &txt);
+        for (k, r) in r.iter().enumerate() {
+            let dot: f32 = img[k * 16..(k + 1) * 16].iter().zip(&txt).map(|(a, b)| a * b).sum();
+            assert!((r - dot).abs() < 1e-5 && r.abs() <= 1.0, "{dir}: {r} vs {dot}");
+        }
+    }
+}
