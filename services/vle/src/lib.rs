@@ -3,10 +3,12 @@
 //! and DecisionNCE share ([`tokenizer::ClipTokenizer`]), and CLIP ViT in the
 //! Hugging Face layout ([`clip::HfClip`]) with its image preprocessing
 //! ([`preprocess`]), and CLIP's modified ResNet image tower of RN50, LIV and
-//! DecisionNCE ([`rn50::ModifiedResNet`]).
+//! DecisionNCE ([`rn50::ModifiedResNet`]), and the pretrained sentence
+//! encoder all-MiniLM-L6-v2 ([`minilm::SentenceEncoder`]).
 
 pub mod backbone;
 pub mod clip;
+pub mod minilm;
 pub mod preprocess;
 pub mod rn50;
 pub mod tokenizer;
