@@ -184,7 +184,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
 
     let mut running = Vec::new();
     for p in services {
-        running.push(spawn(bin_dir, p, &config_path, &run_dir, mode == Mode::Resume)?);
+        running.push(spawn(bin_dir, p, &config_path, &run_dir, mode == Mode::Resume, cfg.compute.threads)?);
     }
     println!("run {} ({:?} on {}): {} services started; logs in {}", cfg.run.name, cfg.run.method, cfg.env.task, running.len(), run_dir.join("logs").display());
 
@@ -263,12 +263,18 @@ fn record_eval(s: &zenoh::sample::Sample, csv: &mut MetricsCsv, summary: &Mutex<
     Ok(Some(e))
 }
 
-fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool) -> anyhow::Result<Running> {
+fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, threads: usize) -> anyhow::Result<Running> {
     let bin = bin_dir.join(format!("roved-{}", p.name));
     let log = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("logs").join(format!("{}.log", p.name)))?;
     let mut cmd = Command::new(&bin);
-    if resume && p.name == "learner" {
-        cmd.arg("--resume");
+    if p.name == "learner" {
+        if resume {
+            cmd.arg("--resume");
+        }
+        if threads > 0 {
+            // candle's CPU kernels (engine `candle`) size themselves from it.
+            cmd.env("RAYON_NUM_THREADS", threads.to_string());
+        }
     }
     let child = cmd
         .arg("--config")

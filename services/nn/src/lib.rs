@@ -33,13 +33,11 @@ pub fn randn_vec(rng: &mut impl rand::Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.sample::<f32, _>(rand_distr::StandardNormal)).collect()
 }
 
-/// Uses `threads` threads (0: one per core) for the numeric work of this
-/// process: the rayon pool of the fused MLP, and candle's CPU kernels
-/// (which read `RAYON_NUM_THREADS`). Call once, before any such work.
+/// Sizes the rayon pool of the fused MLP to `threads` (0: one per core).
+/// Call once, before any such work; a second call keeps the first size.
+/// candle's own CPU kernels (engine `candle`) read `RAYON_NUM_THREADS`
+/// from the environment instead: the launcher sets it for the learner, and
+/// a process that wants it must set it before starting other threads.
 pub fn set_threads(threads: usize) {
-    if threads > 0 {
-        std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
-    }
-    // An already-built pool (a second call) keeps its size.
     let _ = rayon::ThreadPoolBuilder::new().num_threads(threads).build_global();
 }

@@ -211,6 +211,11 @@ fn engine(name: &str) -> anyhow::Result<Engine> {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    if args.threads > 0 {
+        // For candle's kernels (engine candle); set while this process has
+        // no other thread yet.
+        std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string());
+    }
     roved_nn::set_threads(args.threads);
     let threads = rayon::current_num_threads();
     let (sac_cfg, reward_cfg) = (SacConfig::default(), RewardConfig::default());
