@@ -12,7 +12,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::Rng;
 use rayon::prelude::*;
 use roved_nn::fused::{self, Adam, FusedMlp, Tape};
-use roved_nn::{Activation, Mlp};
+use roved_nn::{snapshot, Activation, Mlp};
 use roved_runtime::config::{ComputeSection, Engine, RewardConfig};
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -214,10 +214,10 @@ impl RewardEnsemble {
                 // backward; one-thread products, data in cache), its gradient
                 // added to that thread's sum for the member.
                 let threads = scratch.len();
-                for (g, net) in grads.iter().zip(nets.iter().flat_map(|n| std::iter::repeat_n(n, threads))) {
+                for (i, g) in grads.iter().enumerate() {
                     let mut g = g.lock().expect("gradient sum");
                     g.clear();
-                    g.resize(net.params.len(), 0.0);
+                    g.resize(nets[i / threads].params.len(), 0.0);
                 }
                 let tasks: Vec<(usize, usize)> =
                     (0..m).flat_map(|member| (0..idx[member].len()).step_by(PAIRS_PER_BLOCK).map(move |first| (member, first))).collect();
@@ -359,9 +359,7 @@ impl RewardEnsemble {
             }
             Members::Candle { vars, .. } => {
                 for (i, vm) in vars.iter().enumerate() {
-                    for (k, v) in vm.data().lock().expect("varmap lock").iter() {
-                        out.insert(format!("reward.{i}.{k}"), v.as_tensor().to_device(&Device::Cpu)?);
-                    }
+                    snapshot::insert_prefixed(vm, &format!("reward.{i}."), &mut out)?;
                 }
             }
         }
@@ -384,18 +382,11 @@ impl RewardEnsemble {
                 }
             }
             Members::Candle { device, vars, .. } => {
-                let mut sets = Vec::new();
+                let mut staged = Vec::new();
                 for (i, vm) in vars.iter().enumerate() {
-                    for (k, v) in vm.data().lock().expect("varmap lock").iter() {
-                        let key = format!("reward.{i}.{k}");
-                        let src = t.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("no tensor {key}")))?;
-                        if src.dims() != v.dims() {
-                            return Err(candle_core::Error::Msg(format!("tensor {key}: shape {:?}, network wants {:?}", src.dims(), v.dims())));
-                        }
-                        sets.push((v.clone(), src.to_device(device)?));
-                    }
+                    staged.extend(snapshot::stage_prefixed(vm, &format!("reward.{i}."), t, device)?);
                 }
-                for (var, src) in sets {
+                for (var, src) in staged {
                     var.set(&src)?;
                 }
             }

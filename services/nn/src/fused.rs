@@ -48,36 +48,17 @@ fn parallel() -> bool {
 }
 
 /// Column sums of `g` (`rows x cols`) into `out` (added to it with
-/// `accumulate`), rows split over the pool when there are many.
+/// `accumulate`). One thread: every caller's gradient is either small
+/// (SAC's batch) or already one task of many (the reward ensemble).
 fn column_sums(g: &[f32], cols: usize, out: &mut [f32], accumulate: bool) {
-    let sum_rows = |chunk: &[f32], acc: &mut [f32]| {
-        for row in chunk.chunks_exact(cols) {
-            for (s, v) in acc.iter_mut().zip(row) {
-                *s += v;
-            }
-        }
-    };
     if !accumulate {
         out.fill(0.0);
     }
-    let rows = g.len() / cols;
-    if !parallel() || rows * cols < PAR_MIN_MACS {
-        sum_rows(g, out);
-        return;
+    for row in g.chunks_exact(cols) {
+        for (s, v) in out.iter_mut().zip(row) {
+            *s += v;
+        }
     }
-    let per = rows.div_ceil(rayon::current_num_threads());
-    let partial = g
-        .par_chunks(per * cols)
-        .map(|chunk| {
-            let mut acc = vec![0.0f32; cols];
-            sum_rows(chunk, &mut acc);
-            acc
-        })
-        .reduce(|| vec![0.0f32; cols], |mut a, b| {
-            a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-            a
-        });
-    out.iter_mut().zip(&partial).for_each(|(o, p)| *o += p);
 }
 
 thread_local! {

@@ -1,8 +1,9 @@
 //! Model weights to and from [`roved_proto::NamedTensor`]s.
 
-use candle_core::Tensor;
+use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
 use roved_proto::{Floats, NamedTensor};
+use std::collections::HashMap;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SnapshotError {
@@ -55,6 +56,31 @@ pub fn import(vars: &VarMap, tensors: &[NamedTensor]) -> Result<(), SnapshotErro
         var.set(&t)?;
     }
     Ok(())
+}
+
+/// Every variable of `vars` as `{prefix}{name}`, copied to the CPU, into
+/// `out` (checkpoints: several networks in one map).
+pub fn insert_prefixed(vars: &VarMap, prefix: &str, out: &mut HashMap<String, Tensor>) -> candle_core::Result<()> {
+    for (k, v) in vars.data().lock().expect("varmap lock").iter() {
+        out.insert(format!("{prefix}{k}"), v.as_tensor().to_device(&Device::Cpu)?);
+    }
+    Ok(())
+}
+
+/// The values `tensors` holds for every variable of `vars` (named
+/// `{prefix}{name}`), moved to `device`, checked but not yet set: a caller
+/// restoring several networks checks them all before changing any.
+pub fn stage_prefixed(vars: &VarMap, prefix: &str, tensors: &HashMap<String, Tensor>, device: &Device) -> candle_core::Result<Vec<(Var, Tensor)>> {
+    let mut staged = Vec::new();
+    for (k, v) in vars.data().lock().expect("varmap lock").iter() {
+        let key = format!("{prefix}{k}");
+        let src = tensors.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("no tensor {key}")))?;
+        if src.dims() != v.dims() {
+            return Err(candle_core::Error::Msg(format!("tensor {key}: shape {:?}, network wants {:?}", src.dims(), v.dims())));
+        }
+        staged.push((v.clone(), src.to_device(device)?));
+    }
+    Ok(staged)
 }
 
 #[cfg(test)]

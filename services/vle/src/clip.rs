@@ -22,14 +22,17 @@ pub enum BackboneError {
     Candle(#[from] candle_core::Error),
 }
 
-fn layout(path: &Path, message: impl Into<String>) -> BackboneError {
-    BackboneError::Layout {
-        path: path.display().to_string(),
-        message: format!(
-            "{}. Expected a Hugging Face CLIP checkpoint directory: config.json and model.safetensors (as `CLIPModel.save_pretrained(dir, safe_serialization=True)` writes them, e.g. openai/clip-vit-base-patch32); convert a pytorch_model.bin with safetensors.torch.save_file(torch.load(...), \"model.safetensors\")",
-            message.into()
-        ),
+impl BackboneError {
+    /// `path: message; fix` — what is wrong with the weights and what to do.
+    pub(crate) fn layout(path: &Path, message: impl std::fmt::Display, fix: &str) -> Self {
+        BackboneError::Layout { path: path.display().to_string(), message: format!("{message}; {fix}") }
     }
+}
+
+const FIX: &str = "expected a Hugging Face CLIP checkpoint directory: config.json and model.safetensors (as `CLIPModel.save_pretrained(dir, safe_serialization=True)` writes them, e.g. openai/clip-vit-base-patch32); convert a pytorch_model.bin with safetensors.torch.save_file(torch.load(...), \"model.safetensors\")";
+
+fn layout(path: &Path, message: impl std::fmt::Display) -> BackboneError {
+    BackboneError::layout(path, message, FIX)
 }
 
 /// A frozen CLIP: L2-normalised image and text embeddings.

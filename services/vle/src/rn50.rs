@@ -309,10 +309,8 @@ impl ClipResNet {
     /// LIV, DecisionNCE or OpenAI RN50 checkpoint); a missing tensor or a
     /// wrong shape stops with the file, the tensor and the fix.
     pub fn load(file: &std::path::Path, vision: &ResNetConfig, text: &TextConfig, device: &candle_core::Device) -> std::result::Result<Self, crate::BackboneError> {
-        let bad = |message: String| crate::BackboneError::Layout {
-            path: file.display().to_string(),
-            message: format!("{message}; expected OpenAI CLIP RN50's state dict (visual.*, token_embedding.weight, transformer.resblocks.*, ln_final.*, text_projection): convert LIV / DecisionNCE / RN50.pt checkpoints with `python3 services/vle/convert_checkpoint.py --format liv|decisionnce|openai IN OUT.safetensors`"),
-        };
+        const FIX: &str = "expected OpenAI CLIP RN50's state dict (visual.*, token_embedding.weight, transformer.resblocks.*, ln_final.*, text_projection): convert LIV / DecisionNCE / RN50.pt checkpoints with `python3 services/vle/convert_checkpoint.py --format liv|decisionnce|openai IN OUT.safetensors`";
+        let bad = |message: String| crate::BackboneError::layout(file, message, FIX);
         if !file.exists() {
             return Err(bad("missing".into()));
         }

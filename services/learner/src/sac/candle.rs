@@ -5,7 +5,7 @@
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::Rng;
-use roved_nn::{Activation, GaussianPolicy, Mlp};
+use roved_nn::{snapshot, Activation, GaussianPolicy, Mlp};
 use roved_runtime::config::SacConfig;
 use std::collections::HashMap;
 
@@ -183,10 +183,8 @@ impl CandleSac {
     /// Every parameter: `actor.*`, `critic.*`, `target.*` and `log_alpha`.
     pub fn tensors(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
-        for (prefix, vm) in [("actor.", &self.actor_vars), ("critic.", &self.critic_vars), ("target.", &self.target_vars)] {
-            for (k, v) in vm.data().lock().expect("varmap lock").iter() {
-                out.insert(format!("{prefix}{k}"), v.as_tensor().to_device(&Device::Cpu)?);
-            }
+        for (prefix, vm) in self.var_maps() {
+            snapshot::insert_prefixed(vm, prefix, &mut out)?;
         }
         out.insert("log_alpha".into(), self.log_alpha.as_tensor().to_device(&Device::Cpu)?);
         Ok(out)
@@ -195,21 +193,19 @@ impl CandleSac {
     /// Sets every parameter from [`CandleSac::tensors`]' names (other names
     /// are ignored); a missing name or a wrong shape is an error.
     pub fn set_tensors(&mut self, t: &HashMap<String, Tensor>) -> Result<()> {
-        let get = |k: &str| t.get(k).ok_or_else(|| candle_core::Error::Msg(format!("no tensor {k}")));
-        let mut sets = Vec::new();
-        for (prefix, vm) in [("actor.", &self.actor_vars), ("critic.", &self.critic_vars), ("target.", &self.target_vars)] {
-            for (k, v) in vm.data().lock().expect("varmap lock").iter() {
-                let src = get(&format!("{prefix}{k}"))?;
-                if src.dims() != v.dims() {
-                    return Err(candle_core::Error::Msg(format!("tensor {prefix}{k}: shape {:?}, network wants {:?}", src.dims(), v.dims())));
-                }
-                sets.push((v.clone(), src.to_device(&self.device)?));
-            }
+        let log_alpha = t.get("log_alpha").ok_or_else(|| candle_core::Error::Msg("no tensor log_alpha".into()))?;
+        let mut staged = Vec::new();
+        for (prefix, vm) in self.var_maps() {
+            staged.extend(snapshot::stage_prefixed(vm, prefix, t, &self.device)?);
         }
-        for (var, src) in sets {
+        for (var, src) in staged {
             var.set(&src)?;
         }
-        self.log_alpha.set(&get("log_alpha")?.to_device(&self.device)?)
+        self.log_alpha.set(&log_alpha.to_device(&self.device)?)
+    }
+
+    fn var_maps(&self) -> [(&'static str, &VarMap); 3] {
+        [("actor.", &self.actor_vars), ("critic.", &self.critic_vars), ("target.", &self.target_vars)]
     }
 }
 
