@@ -2,6 +2,7 @@
 //! scraping `/metrics`.
 
 use std::io::{Read, Write};
+use std::process::{Command, Stdio};
 use std::net::{TcpListener, TcpStream};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -15,7 +16,7 @@ pub fn workspace_root() -> PathBuf {
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile>").to_path_buf();
-    for b in ["roved", "roved-actor", "roved-learner", "roved-router", "roved-oracle"] {
+    for b in ["roved", "roved-actor", "roved-learner", "roved-router", "roved-oracle", "roved-labeller"] {
         assert!(dir.join(b).exists(), "{} is missing: run `cargo build --workspace --bins` before the tests", dir.join(b).display());
     }
     dir
@@ -68,4 +69,102 @@ pub fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
         std::thread::sleep(Duration::from_millis(100));
     }
     false
+}
+
+pub struct Run {
+    pub dir: tempdir::Dir,
+    pub base: u16,
+    pub metrics_base: u16,
+}
+
+pub mod tempdir {
+    pub struct Dir(pub std::path::PathBuf);
+    impl Dir {
+        pub fn new(name: &str) -> Self {
+            let d = std::env::temp_dir().join(format!("roved-e2e-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&d);
+            std::fs::create_dir_all(&d).unwrap();
+            Dir(d)
+        }
+    }
+    impl Drop for Dir {
+        fn drop(&mut self) {
+            if !std::thread::panicking() {
+                let _ = std::fs::remove_dir_all(&self.0);
+            }
+        }
+    }
+}
+
+pub fn start(name: &str) -> (Run, std::process::Child) {
+    let dir = tempdir::Dir::new(name);
+    let base = free_ports(10);
+    let run = Run { dir, base, metrics_base: base + 5 };
+    let child = train(&run, name, &[]);
+    (run, child)
+}
+
+/// `roved train` of the tiny config in the run's directory, on its ports.
+pub fn train(run: &Run, name: &str, extra: &[&str]) -> std::process::Child {
+    let (dir, base, metrics_base) = (&run.dir, run.base, run.metrics_base);
+    let n = std::fs::read_dir(&dir.0).map(|d| d.count()).unwrap_or(0);
+    Command::new(bin_dir().join("roved"))
+        .current_dir(&dir.0)
+        .args(["train", "--config"])
+        .arg(workspace_root().join("tests/tiny.toml"))
+        .args(["--name", name, "--bin-dir"])
+        .arg(bin_dir())
+        .args(extra)
+        .arg("--set")
+        .arg(format!("python.venv={:?}", venv().display().to_string()))
+        .arg("--set")
+        .arg(format!("zenoh.base_port={base}"))
+        .arg("--set")
+        .arg(format!("zenoh.metrics_base_port={metrics_base}"))
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(dir.0.join(format!("launcher{n}.out"))).unwrap())
+        .stderr(std::fs::File::create(dir.0.join(format!("launcher{n}.err"))).unwrap())
+        .spawn()
+        .expect("start roved train")
+}
+
+/// Waits for `roved train` to end; returns its stdout.
+pub fn finish(run: &Run, mut child: std::process::Child) -> String {
+    let mut status = None;
+    wait_until(Duration::from_secs(300), || {
+        status = child.try_wait().unwrap();
+        status.is_some()
+    });
+    let Some(status) = status else {
+        let _ = child.kill();
+        panic!("run did not finish in 300 s; see {}", run.dir.0.display())
+    };
+    let mut outs: Vec<_> = std::fs::read_dir(&run.dir.0).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "out")).collect();
+    outs.sort();
+    let out_path = outs.pop().unwrap();
+    let out = std::fs::read_to_string(&out_path).unwrap();
+    let err = std::fs::read_to_string(out_path.with_extension("err")).unwrap();
+    assert!(status.success(), "roved train failed: {out}\n{err}");
+    out
+}
+
+pub fn summary(run: &Run, name: &str) -> serde_json::Value {
+    let rd = run.dir.0.join("runs").join(name);
+    serde_json::from_str(&std::fs::read_to_string(rd.join("summary.json")).unwrap()).unwrap()
+}
+
+pub fn fig(summary: &serde_json::Value, svc: &str, f: &str) -> f64 {
+    summary["services"][svc]["figures"][f].as_f64().unwrap_or_else(|| panic!("{svc}.{f} in {summary}"))
+}
+
+
+/// The pid of the running process whose command line has every one of
+/// `parts` (e.g. a binary, `--instance`, its name, a run directory).
+pub fn pid_of(parts: &[&str]) -> Option<i32> {
+    std::fs::read_dir("/proc").ok()?.filter_map(|e| e.ok()).find_map(|e| {
+        let pid: i32 = e.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
+        let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        parts.iter().all(|p| args.iter().any(|a| a.contains(p))).then_some(pid)
+    })
 }

@@ -2,95 +2,9 @@
 //! loopback, training PEBBLE on real Meta-World with tiny settings.
 
 use roved_tests::*;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 use zenoh::Wait;
-
-struct Run {
-    dir: tempdir::Dir,
-    base: u16,
-    metrics_base: u16,
-}
-
-mod tempdir {
-    pub struct Dir(pub std::path::PathBuf);
-    impl Dir {
-        pub fn new(name: &str) -> Self {
-            let d = std::env::temp_dir().join(format!("roved-e2e-{name}-{}", std::process::id()));
-            let _ = std::fs::remove_dir_all(&d);
-            std::fs::create_dir_all(&d).unwrap();
-            Dir(d)
-        }
-    }
-    impl Drop for Dir {
-        fn drop(&mut self) {
-            if !std::thread::panicking() {
-                let _ = std::fs::remove_dir_all(&self.0);
-            }
-        }
-    }
-}
-
-fn start(name: &str) -> (Run, std::process::Child) {
-    let dir = tempdir::Dir::new(name);
-    let base = free_ports(10);
-    let run = Run { dir, base, metrics_base: base + 5 };
-    let child = train(&run, name, &[]);
-    (run, child)
-}
-
-/// `roved train` of the tiny config in the run's directory, on its ports.
-fn train(run: &Run, name: &str, extra: &[&str]) -> std::process::Child {
-    let (dir, base, metrics_base) = (&run.dir, run.base, run.metrics_base);
-    let n = std::fs::read_dir(&dir.0).map(|d| d.count()).unwrap_or(0);
-    Command::new(bin_dir().join("roved"))
-        .current_dir(&dir.0)
-        .args(["train", "--config"])
-        .arg(workspace_root().join("tests/tiny.toml"))
-        .args(["--name", name, "--bin-dir"])
-        .arg(bin_dir())
-        .args(extra)
-        .arg("--set")
-        .arg(format!("python.venv={:?}", venv().display().to_string()))
-        .arg("--set")
-        .arg(format!("zenoh.base_port={base}"))
-        .arg("--set")
-        .arg(format!("zenoh.metrics_base_port={metrics_base}"))
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(dir.0.join(format!("launcher{n}.out"))).unwrap())
-        .stderr(std::fs::File::create(dir.0.join(format!("launcher{n}.err"))).unwrap())
-        .spawn()
-        .expect("start roved train")
-}
-
-/// Waits for `roved train` to end; returns its stdout.
-fn finish(run: &Run, mut child: std::process::Child) -> String {
-    let mut status = None;
-    wait_until(Duration::from_secs(300), || {
-        status = child.try_wait().unwrap();
-        status.is_some()
-    });
-    let Some(status) = status else {
-        let _ = child.kill();
-        panic!("run did not finish in 300 s; see {}", run.dir.0.display())
-    };
-    let mut outs: Vec<_> = std::fs::read_dir(&run.dir.0).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "out")).collect();
-    outs.sort();
-    let out_path = outs.pop().unwrap();
-    let out = std::fs::read_to_string(&out_path).unwrap();
-    let err = std::fs::read_to_string(out_path.with_extension("err")).unwrap();
-    assert!(status.success(), "roved train failed: {out}\n{err}");
-    out
-}
-
-fn summary(run: &Run, name: &str) -> serde_json::Value {
-    let rd = run.dir.0.join("runs").join(name);
-    serde_json::from_str(&std::fs::read_to_string(rd.join("summary.json")).unwrap()).unwrap()
-}
-
-fn fig(summary: &serde_json::Value, svc: &str, f: &str) -> f64 {
-    summary["services"][svc]["figures"][f].as_f64().unwrap_or_else(|| panic!("{svc}.{f} in {summary}"))
-}
 
 /// Garbage on every input topic and queryable of every service.
 fn send_garbage(run: &Run, name: &str) -> Vec<String> {
@@ -249,4 +163,14 @@ fn bad_config_and_bad_task_stop_at_start_up_with_the_fix() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("nope-v3") && err.contains("Invalid MT env name"), "{err}");
+
+    // A labeller without its VLE weights names the file and the fix.
+    let out = Command::new(bin_dir().join("roved-labeller"))
+        .current_dir(&dir.0)
+        .args(["--set", "vle.weights=\"/nonexistent/vle.safetensors\"", "--listen", &format!("tcp/127.0.0.1:{}", free_ports(1))])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/vle.safetensors") && err.contains("missing") && err.contains("roved vle pretrain"), "{err}");
 }

@@ -56,6 +56,19 @@ impl Keys {
     pub fn oracle_query(&self) -> String {
         self.key("oracle/query")
     }
+    /// router -> learner: [`crate::FrameEmbeddings`].
+    pub fn embeddings(&self) -> String {
+        self.key("embeddings")
+    }
+    /// Queryable of one labeller replica: [`crate::FrameJob`] ->
+    /// [`crate::FrameEmbeddings`].
+    pub fn labeller_embed(&self, instance: &str) -> String {
+        self.key(&format!("labeller/{instance}/embed"))
+    }
+    /// The instance named by a liveliness key of [`Keys::alive_any`].
+    pub fn instance_of(&self, alive_key: &str) -> Option<String> {
+        alive_key.rsplit('/').next().filter(|s| !s.is_empty()).map(str::to_string)
+    }
     /// [`crate::Heartbeat`] of one service.
     pub fn status(&self, service: &str) -> String {
         self.key(&format!("status/{service}"))

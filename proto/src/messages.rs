@@ -38,6 +38,28 @@ impl From<Vec<f32>> for Floats {
     }
 }
 
+/// A vector of `f64` carried as raw little-endian bytes: simulator state,
+/// which must round-trip exactly for a frame to re-render pixel-identically.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Doubles(pub Vec<f64>);
+
+impl Serialize for Doubles {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let bytes: Vec<u8> = self.0.iter().flat_map(|v| v.to_le_bytes()).collect();
+        serde_bytes::Bytes::new(&bytes).serialize(s)
+    }
+}
+
+impl<'de> Deserialize<'de> for Doubles {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let bytes = serde_bytes::ByteBuf::deserialize(d)?;
+        if bytes.len() % 8 != 0 {
+            return Err(serde::de::Error::custom(format!("double buffer of {} bytes is not a multiple of 8", bytes.len())));
+        }
+        Ok(Doubles(bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()))
+    }
+}
+
 /// One environment step as the actor saw it.
 ///
 /// `gt_reward` and `success` are the simulator's ground truth. They are for
@@ -60,6 +82,10 @@ pub struct Transition {
     pub truncated: bool,
     pub gt_reward: f32,
     pub success: bool,
+    /// The simulator state of `obs` (MuJoCo's full physics state and site
+    /// positions), from which a labeller re-renders frame o_t; present when
+    /// the run renders frames (`RunConfig::renders_frames`).
+    pub sim_state: Option<Doubles>,
 }
 
 /// Transitions are sent in small batches to keep the message rate low.
@@ -67,6 +93,65 @@ pub struct Transition {
 pub struct TransitionBatch {
     pub actor: u32,
     pub transitions: Vec<Transition>,
+    /// The scene (the task's per-episode placements) of every episode the
+    /// transitions belong to, when they carry `sim_state`: each batch is
+    /// self-contained, so a replica joining mid-run can render any of it.
+    pub scenes: Vec<EpisodeScene>,
+}
+
+/// What a task randomises in the MuJoCo model once per episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeScene {
+    pub episode: u64,
+    pub data: Doubles,
+}
+
+impl TransitionBatch {
+    /// The scene of `episode`, if the batch carries it.
+    pub fn scene(&self, episode: u64) -> Option<&Doubles> {
+        self.scenes.iter().find(|s| s.episode == episode).map(|s| &s.data)
+    }
+}
+
+/// One frame to render: the step it belongs to and its simulator state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameState {
+    pub seq: u64,
+    pub state: Doubles,
+}
+
+/// Router -> one labeller replica: render these frames of one episode and
+/// embed them with the frozen image tower F_I.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameJob {
+    /// Unique within the router's lifetime.
+    pub job_id: u64,
+    pub actor: u32,
+    pub episode: u64,
+    pub scene: Doubles,
+    pub frames: Vec<FrameState>,
+}
+
+/// Labeller -> router (reply), and router -> learner (published): the
+/// frozen image embeddings F_I(o_t) of a job's frames, `seqs.len() x dim`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameEmbeddings {
+    pub job_id: u64,
+    pub actor: u32,
+    pub seqs: Vec<u64>,
+    pub dim: u32,
+    pub data: Floats,
+    /// The replica that rendered and embedded them.
+    pub replica: String,
+    /// The backbone's name (`vle.backbone`).
+    pub backbone: String,
+}
+
+impl FrameEmbeddings {
+    /// Whether `data` holds exactly `seqs.len() x dim` values.
+    pub fn is_consistent(&self) -> bool {
+        self.dim > 0 && self.data.0.len() == self.seqs.len() * self.dim as usize
+    }
 }
 
 /// The end of a training episode.

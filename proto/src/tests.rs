@@ -17,6 +17,7 @@ fn transition(seq: u64) -> Transition {
         truncated: true,
         gt_reward: 4.5,
         success: true,
+        sim_state: Some(Doubles(vec![0.1, -2.5e-300, f64::MAX, 7.0])),
     }
 }
 
@@ -35,7 +36,28 @@ fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError
         f(bytes, &check);
     }
     let pair = SegmentPair { pair_id: 9, left: seg(0), right: seg(100) };
-    case(TransitionBatch { actor: 1, transitions: vec![transition(0), transition(1)] }, &mut f);
+    case(
+        TransitionBatch {
+            actor: 1,
+            transitions: vec![transition(0), Transition { sim_state: None, ..transition(1) }],
+            scenes: vec![EpisodeScene { episode: 3, data: Doubles(vec![1.0 / 3.0; 5]) }],
+        },
+        &mut f,
+    );
+    case(
+        FrameJob {
+            job_id: 7,
+            actor: 0,
+            episode: 3,
+            scene: Doubles(vec![0.5; 4]),
+            frames: vec![FrameState { seq: 10, state: Doubles(vec![0.25; 3]) }, FrameState { seq: 11, state: Doubles(vec![]) }],
+        },
+        &mut f,
+    );
+    case(
+        FrameEmbeddings { job_id: 7, actor: 0, seqs: vec![10, 11], dim: 2, data: Floats(vec![0.6, 0.8, 1.0, 0.0]), replica: "labeller-1".into(), backbone: "roved-cnn".into() },
+        &mut f,
+    );
     case(EpisodeResult { actor: 0, episode: 2, env_steps: 1500, length: 500, gt_return: 812.5, success: true }, &mut f);
     case(EvalResult { actor: 0, env_steps: 10_000, policy_version: 4, episodes: 10, success_rate: 0.8, mean_return: 3000.0 }, &mut f);
     case(
@@ -90,7 +112,7 @@ fn every_message_round_trips() {
         check(&bytes).unwrap();
         n += 1;
     });
-    assert_eq!(n, 11);
+    assert_eq!(n, 13);
 }
 
 #[test]
@@ -126,7 +148,7 @@ fn wrong_version_is_refused() {
 
 #[test]
 fn oversized_input_is_refused_before_decoding() {
-    let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect() });
+    let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect(), scenes: vec![] });
     assert_eq!(
         decode_with_limit::<TransitionBatch>(&bytes, 100),
         Err(DecodeError::TooLarge { size: bytes.len(), limit: 100 })
@@ -164,4 +186,24 @@ fn run_ids_are_validated_and_keys_namespaced() {
     assert!(Keys::new("a/b").is_err());
     assert!(Keys::new("").is_err());
     assert!(Keys::new("x*").is_err());
+}
+
+#[test]
+fn doubles_round_trip_bit_exactly_and_odd_lengths_are_malformed() {
+    let v = vec![0.1, f64::MIN_POSITIVE, -0.0, 1e308, std::f64::consts::PI];
+    let back: Doubles = decode(&encode(&Doubles(v.clone()))).unwrap();
+    assert_eq!(back.0.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), v.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+    let bytes = encode(&serde_bytes::ByteBuf::from(vec![0u8; 12]));
+    assert!(matches!(decode::<Doubles>(&bytes), Err(DecodeError::Malformed(m)) if m.contains("multiple of 8")));
+}
+
+#[test]
+fn frame_embeddings_consistency_and_instance_keys() {
+    let e = FrameEmbeddings { job_id: 1, actor: 0, seqs: vec![1, 2], dim: 3, data: Floats(vec![0.0; 6]), replica: "r".into(), backbone: "b".into() };
+    assert!(e.is_consistent());
+    assert!(!FrameEmbeddings { data: Floats(vec![0.0; 5]), ..e.clone() }.is_consistent());
+    assert!(!FrameEmbeddings { dim: 0, data: Floats(vec![]), seqs: vec![], ..e }.is_consistent());
+    let k = Keys::new("run").unwrap();
+    assert_eq!(k.labeller_embed("labeller-2"), "roved/run/labeller/labeller-2/embed");
+    assert_eq!(k.instance_of(&k.alive("labeller", "labeller-2")).as_deref(), Some("labeller-2"));
 }

@@ -15,9 +15,17 @@ class Env:
         self.env = gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True, **render)
         self.camera = camera
         if camera:
-            # No multisampling (FACTS.md: ~2.5x faster renders); fixed before
-            # the first render, the same wherever frames are made.
+            # One fixed look wherever frames are made (actor, labellers,
+            # pretraining): no multisampling, no shadows, no reflections.
+            # Shadows cost ~9x at 64 px (11 vs 94 frames/s here).
+            import mujoco
+
             self.env.unwrapped.model.vis.quality.offsamples = 0
+            viewer = self.env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self.task = task
+        self.policy = None
         self.fixed_goal = fixed_goal
         self.first_reset = True
         self.obs_dim = int(self.env.observation_space.shape[0])
@@ -42,6 +50,16 @@ class Env:
         a = np.frombuffer(action, dtype=np.float32).astype(np.float64)
         obs, reward, terminated, truncated, info = self.env.step(a)
         return (obs.astype(np.float32).tobytes(), float(reward), bool(terminated), bool(truncated), float(info["success"]))
+
+    def expert_action(self, obs):
+        """The action of Meta-World's scripted expert for this task
+        (`metaworld.policies`) at float32 `obs` bytes."""
+        if self.policy is None:
+            from metaworld.policies import ENV_POLICY_MAP
+
+            self.policy = ENV_POLICY_MAP[self.task]()
+        o = np.frombuffer(obs, dtype=np.float32).astype(np.float64)
+        return np.clip(self.policy.get_action(o), -1.0, 1.0).astype(np.float32).tobytes()
 
     # Frames, and the state that reproduces them elsewhere (issue 4).
     # A scene is what a task randomises in the model once per episode (body

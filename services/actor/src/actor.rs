@@ -8,7 +8,7 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roved_nn::{snapshot, GaussianPolicy};
-use roved_proto::{EpisodeResult, EvalResult, Floats, Transition, TransitionBatch, WeightSnapshot};
+use roved_proto::{Doubles, EpisodeResult, EpisodeScene, EvalResult, Floats, Transition, TransitionBatch, WeightSnapshot};
 use roved_runtime::config::RunConfig;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
@@ -129,15 +129,23 @@ impl<'a> Actor<'a> {
         let (mut ep_return, mut ep_success) = (0f32, false);
         let mut batch: Vec<Transition> = Vec::with_capacity(cfg.actor.transition_batch);
         let actor_id = self.actor_id;
-        let flush = |batch: &mut Vec<Transition>, out: &mut dyn FnMut(Outgoing)| {
+        // With frames to render, each transition carries the state of its
+        // obs and each batch its episode's scene (batches end at episode ends).
+        let states = cfg.renders_frames();
+        let mut scene = if states { Some(env.snapshot()?.scene) } else { None };
+        let flush = |batch: &mut Vec<Transition>, scene: &Option<Vec<f64>>, out: &mut dyn FnMut(Outgoing)| {
             if !batch.is_empty() {
-                out(Outgoing::Transitions(TransitionBatch { actor: actor_id, transitions: std::mem::take(batch) }));
+                let scenes = match scene {
+                    Some(s) => vec![EpisodeScene { episode: batch[0].episode, data: Doubles(s.clone()) }],
+                    None => vec![],
+                };
+                out(Outgoing::Transitions(TransitionBatch { actor: actor_id, transitions: std::mem::take(batch), scenes }));
             }
         };
         while seq < total && !self.stopped() {
             if seq >= self.controls.allowed_env_steps.load(Ordering::Relaxed) {
                 // The learner must see every step before it lets us go on.
-                flush(&mut batch, out);
+                flush(&mut batch, &scene, out);
                 std::thread::sleep(Duration::from_millis(1));
                 continue;
             }
@@ -147,6 +155,7 @@ impl<'a> Actor<'a> {
             } else {
                 self.policy.sample(&obs, &mut self.rng)?
             };
+            let sim_state = if states { Some(Doubles(env.snapshot()?.state)) } else { None };
             let step = env.step(&action)?;
             batch.push(Transition {
                 seq,
@@ -159,26 +168,30 @@ impl<'a> Actor<'a> {
                 truncated: step.truncated,
                 gt_reward: step.reward,
                 success: step.success,
+                sim_state,
             });
             ep_return += step.reward;
             ep_success |= step.success;
             seq += 1;
             t += 1;
             if batch.len() >= cfg.actor.transition_batch {
-                flush(&mut batch, out);
+                flush(&mut batch, &scene, out);
             }
             if step.terminated || step.truncated {
-                flush(&mut batch, out);
+                flush(&mut batch, &scene, out);
                 out(Outgoing::Episode(EpisodeResult { actor: self.actor_id, episode, env_steps: seq, length: t, gt_return: ep_return, success: ep_success }));
                 obs = env.reset()?;
+                if states {
+                    scene = Some(env.snapshot()?.scene);
+                }
                 (episode, t, ep_return, ep_success) = (episode + 1, 0, 0.0, false);
             }
             if seq % cfg.actor.eval_every == 0 {
-                flush(&mut batch, out);
+                flush(&mut batch, &scene, out);
                 out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
             }
         }
-        flush(&mut batch, out);
+        flush(&mut batch, &scene, out);
         if seq == total && seq % cfg.actor.eval_every != 0 && !(self.shutdown)() {
             out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
         }

@@ -38,6 +38,11 @@ pub trait Env {
     fn action_dim(&self) -> usize;
     fn reset(&mut self) -> Result<Vec<f32>, EnvError>;
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
+    /// The current episode's scene and step's simulator state, from which
+    /// another process re-renders the current frame.
+    fn snapshot(&self) -> Result<SimSnapshot, EnvError> {
+        Err(EnvError::Python("this environment has no simulator state to snapshot".into()))
+    }
 }
 
 /// Makes the venv's packages importable and sets MUJOCO_GL; call before
@@ -129,7 +134,7 @@ impl MetaWorld {
 
 impl MetaWorld {
     /// The current episode's scene and step's state.
-    pub fn snapshot(&self) -> Result<SimSnapshot, EnvError> {
+    fn snapshot_now(&self) -> Result<SimSnapshot, EnvError> {
         Python::attach(|py| -> Result<SimSnapshot, EnvError> {
             let env = self.env.bind(py);
             let get = |m: &str| -> Result<Vec<f64>, EnvError> {
@@ -145,6 +150,16 @@ impl MetaWorld {
         Python::attach(|py| -> Result<Vec<u8>, EnvError> {
             let b = self.env.bind(py).call_method0("frame")?;
             Ok(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes().to_vec())
+        })
+    }
+
+    /// The action of Meta-World's scripted expert for this task
+    /// (`metaworld.policies`) at `obs`.
+    pub fn expert_action(&self, obs: &[f32]) -> Result<Vec<f32>, EnvError> {
+        let bytes: Vec<u8> = obs.iter().flat_map(|a| a.to_le_bytes()).collect();
+        Python::attach(|py| -> Result<Vec<f32>, EnvError> {
+            let b = self.env.bind(py).call_method1("expert_action", (PyBytes::new(py, &bytes),))?;
+            Ok(floats(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
         })
     }
 
@@ -176,6 +191,10 @@ impl Env for MetaWorld {
             }
             Ok(obs)
         })
+    }
+
+    fn snapshot(&self) -> Result<SimSnapshot, EnvError> {
+        self.snapshot_now()
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {

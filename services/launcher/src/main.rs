@@ -46,6 +46,13 @@ enum Cmd {
         #[arg(long)]
         bin_dir: Option<PathBuf>,
     },
+    /// The project's own VLE: `roved vle pretrain | report | throughput`
+    /// (runs `roved-vle`, next to this binary; `roved vle --help` lists them).
+    #[command(disable_help_flag = true)]
+    Vle {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
     /// Plot eval success of one or more runs into one PNG.
     Report {
         /// Run directories (each with a metrics.csv).
@@ -80,6 +87,11 @@ async fn main() -> anyhow::Result<()> {
                 None => std::env::current_exe()?.parent().context("binary directory")?.to_path_buf(),
             };
             train(cfg, mode, &bin_dir).await
+        }
+        Cmd::Vle { args } => {
+            let bin = std::env::current_exe()?.parent().context("binary directory")?.join("roved-vle");
+            let status = std::process::Command::new(&bin).args(&args).status().with_context(|| format!("running {} (build it: cargo build --release)", bin.display()))?;
+            std::process::exit(status.code().unwrap_or(1));
         }
         Cmd::Report { runs, out, venv, threshold } => {
             let labelled: Vec<(String, PathBuf)> = runs
@@ -156,6 +168,12 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         .with_context(|| format!("python.venv {:?} does not exist: run deploy/setup.sh", cfg.python.venv))?
         .display()
         .to_string();
+    if cfg.renders_frames() {
+        cfg.vle.weights = std::fs::canonicalize(&cfg.vle.weights)
+            .with_context(|| format!("vle.weights {:?} does not exist: the own VLE's weights ship in services/vle/weights/ (run from the repository root, or `roved vle pretrain`); CLIP/LIV weights are converted with services/vle/convert_checkpoint.py", cfg.vle.weights))?
+            .display()
+            .to_string();
+    }
     let config_path = run_dir.join("config.toml");
     std::fs::write(&config_path, cfg.to_toml())?;
     let keys = Keys::new(&cfg.run.name)?;
@@ -184,7 +202,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
 
     let mut running = Vec::new();
     for p in services {
-        running.push(spawn(bin_dir, p, &config_path, &run_dir, mode == Mode::Resume, cfg.compute.threads)?);
+        running.push(spawn(bin_dir, p, &config_path, &run_dir, mode == Mode::Resume, &cfg)?);
     }
     println!("run {} ({:?} on {}): {} services started; logs in {}", cfg.run.name, cfg.run.method, cfg.env.task, running.len(), run_dir.join("logs").display());
 
@@ -263,18 +281,21 @@ fn record_eval(s: &zenoh::sample::Sample, csv: &mut MetricsCsv, summary: &Mutex<
     Ok(Some(e))
 }
 
-fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, threads: usize) -> anyhow::Result<Running> {
-    let bin = bin_dir.join(format!("roved-{}", p.name));
+fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, cfg: &RunConfig) -> anyhow::Result<Running> {
+    let bin = bin_dir.join(format!("roved-{}", p.service));
     let log = std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("logs").join(format!("{}.log", p.name)))?;
     let mut cmd = Command::new(&bin);
     if p.name == "learner" {
         if resume {
             cmd.arg("--resume");
         }
-        if threads > 0 {
+        if cfg.compute.threads > 0 {
             // candle's CPU kernels (engine `candle`) size themselves from it.
-            cmd.env("RAYON_NUM_THREADS", threads.to_string());
+            cmd.env("RAYON_NUM_THREADS", cfg.compute.threads.to_string());
         }
+    }
+    if p.service == "labeller" {
+        cmd.env("RAYON_NUM_THREADS", cfg.vle.threads.to_string());
     }
     let child = cmd
         .arg("--config")
@@ -305,7 +326,11 @@ fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>) -
     running.retain_mut(|r| match r.child.try_wait() {
         Ok(Some(status)) => {
             exits.insert(r.name.clone(), status.code());
-            if !status.success() {
+            if r.name.starts_with("labeller-") {
+                // Replicas may leave while a run goes on: the router gives
+                // their work to the others.
+                println!("labeller replica {} left ({status}); the run goes on", r.name);
+            } else if !status.success() {
                 failed = Some(format!("service {} exited with {status}; see its log", r.name));
             }
             false

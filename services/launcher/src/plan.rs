@@ -2,18 +2,29 @@
 
 use roved_runtime::config::{Method, RunConfig};
 
-/// Services in start order (the oracle and router first, so that the
-/// learner finds them; the actor last).
-pub fn services(method: Method) -> Vec<&'static str> {
-    match method {
-        Method::Pebble => vec!["oracle", "router", "learner", "actor"],
-        Method::SacGt => vec!["learner", "actor"],
+/// Processes in start order as (service, instance): labeller replicas,
+/// the oracle and router first, so that the learner finds them; the actor
+/// last. The router runs when labels are asked for or frames embedded.
+pub fn services(cfg: &RunConfig) -> Vec<(&'static str, String)> {
+    let mut out: Vec<(&'static str, String)> = (0..cfg.vle.replicas).map(|i| ("labeller", format!("labeller-{i}"))).collect();
+    let mut named = |s: &'static str| out.push((s, s.to_string()));
+    if cfg.run.method == Method::Pebble {
+        named("oracle");
     }
+    if cfg.run.method == Method::Pebble || cfg.renders_frames() {
+        named("router");
+    }
+    named("learner");
+    named("actor");
+    out
 }
 
 /// One process of the run.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Proc {
+    /// The service (binary `roved-<service>`).
+    pub service: String,
+    /// The instance name (the service's, or `labeller-<i>` for a replica).
     pub name: String,
     pub listen: String,
     pub connect: Vec<String>,
@@ -24,14 +35,15 @@ pub struct Proc {
 /// "launcher") listens on its own loopback port and connects to all the
 /// others: a full mesh that needs no scouting.
 pub fn loopback(cfg: &RunConfig) -> Vec<Proc> {
-    let mut names: Vec<&str> = services(cfg.run.method);
-    names.push("launcher");
+    let mut names = services(cfg);
+    names.push(("launcher", "launcher".into()));
     let endpoint = |i: usize| format!("tcp/127.0.0.1:{}", cfg.zenoh.base_port as usize + i);
     names
         .iter()
         .enumerate()
-        .map(|(i, name)| Proc {
-            name: name.to_string(),
+        .map(|(i, (service, name))| Proc {
+            service: service.to_string(),
+            name: name.clone(),
             listen: endpoint(i),
             connect: (0..names.len()).filter(|&j| j != i).map(endpoint).chain(cfg.zenoh.connect.iter().cloned()).collect(),
             metrics_addr: format!("127.0.0.1:{}", cfg.zenoh.metrics_base_port as usize + i),
@@ -55,5 +67,16 @@ mod tests {
         let mut ports: Vec<_> = p.iter().map(|x| x.metrics_addr.clone()).collect();
         ports.dedup();
         assert_eq!(ports.len(), 5);
+        let sac = RunConfig { run: roved_runtime::config::RunSection { method: Method::SacGt, ..Default::default() }, ..Default::default() };
+        assert_eq!(loopback(&sac).iter().map(|p| p.name.as_str()).collect::<Vec<_>>(), ["learner", "actor", "launcher"]);
+    }
+
+    #[test]
+    fn labeller_replicas_start_first_and_bring_the_router() {
+        let mut cfg = RunConfig { run: roved_runtime::config::RunSection { method: Method::SacGt, ..Default::default() }, ..Default::default() };
+        cfg.vle.replicas = 2;
+        let p = loopback(&cfg);
+        let names: Vec<_> = p.iter().map(|p| (p.service.as_str(), p.name.as_str())).collect();
+        assert_eq!(names, [("labeller", "labeller-0"), ("labeller", "labeller-1"), ("router", "router"), ("learner", "learner"), ("actor", "actor"), ("launcher", "launcher")]);
     }
 }

@@ -89,8 +89,11 @@ pub struct Summary {
 }
 
 impl Summary {
+    /// Keeps the latest heartbeat per service; labeller replicas, many of
+    /// one service, are kept per instance.
     pub fn observe(&mut self, hb: Heartbeat) {
-        self.latest.insert(hb.service.clone(), hb);
+        let key = if hb.service == "labeller" { hb.instance.clone() } else { hb.service.clone() };
+        self.latest.insert(key, hb);
     }
 
     pub fn figure(&self, service: &str, name: &str) -> Option<f64> {

@@ -4,8 +4,8 @@
 //! critic targets, temperature, each reward member and, for the fused
 //! engine, every optimizer's moments and step count), the same weights per
 //! network for inspection (`actor`, `critic`, `reward-{i}.safetensors`),
-//! the replay buffer and the preference buffer (safetensors of their
-//! columns) and `state.json` (step counters, oracle budget seen, entropy
+//! the replay buffer (with its frame embeddings) and the preference buffer
+//! (safetensors of their columns) and `state.json` (step counters, oracle budget seen, entropy
 //! statistics). candle's optimizer does not expose its moments, so a run of
 //! engine `candle` restarts them on resume, as after a critic reset.
 
@@ -68,6 +68,11 @@ impl Learner {
         t.insert("actor".into(), Tensor::from_vec(c.actor, n, &Device::Cpu)?);
         t.insert("episode".into(), u64s(&c.episode)?);
         t.insert("seq".into(), u64s(&c.seq)?);
+        if c.emb_dim > 0 {
+            // Frame embeddings F_I(o_t), and which transitions have one.
+            t.insert("embeddings".into(), Tensor::from_vec(c.embeddings, (n, c.emb_dim), &Device::Cpu)?);
+            t.insert("embedded".into(), Tensor::from_vec(c.embedded, n, &Device::Cpu)?);
+        }
         let p = self.prefs.len();
         t.insert("pref_data".into(), Tensor::from_vec(self.prefs.data.clone(), self.prefs.data.len(), &Device::Cpu)?);
         t.insert("pref_right_mass".into(), Tensor::from_vec(self.prefs.right_mass.clone(), p, &Device::Cpu)?);
@@ -118,7 +123,14 @@ impl Learner {
             actor: get("actor")?.to_vec1::<u32>()?,
             episode: i64s("episode")?,
             seq: i64s("seq")?,
+            ..Default::default()
         };
+        let mut columns = columns;
+        if let (Some(e), Some(m)) = (t.get("embeddings"), t.get("embedded")) {
+            columns.emb_dim = e.dim(1)?;
+            columns.embeddings = e.flatten_all()?.to_vec1::<f32>()?;
+            columns.embedded = m.to_vec1::<u8>()?;
+        }
         self.replay.extend(&columns);
         self.prefs.data = f32s("pref_data")?;
         self.prefs.right_mass = f32s("pref_right_mass")?;

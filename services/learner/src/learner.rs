@@ -16,14 +16,14 @@
 //! 5. `sac-gt`, `s >= seed`: one SAC update on the simulator's reward.
 
 use crate::pairs;
-use crate::replay::{ReplayBuffer, Segment};
+use crate::replay::{EmbeddingOutcome, ReplayBuffer, Segment};
 use crate::reward_model::{PreferenceBuffer, RewardEnsemble, RewardTrainStats};
 use crate::sac::{Sac, UpdateStats};
 use crate::entropy::{intrinsic_reward, RunningMeanStd};
 use candle_core::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use roved_proto::{LabelBatch, LabelRequest, SegmentPair, TransitionBatch};
+use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, SegmentPair, TransitionBatch};
 use roved_runtime::config::{Method, PairSampling, RunConfig};
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
@@ -83,6 +83,21 @@ pub struct Learner {
     pub reward_history: Vec<RewardTrainStats>,
     pub last_update: UpdateStats,
     pub rejected_transitions: u64,
+    /// Embeddings of transitions not received yet, by (actor, seq).
+    early_embeddings: HashMap<(u32, u64), Vec<f32>>,
+    pub embeddings: EmbeddingCounts,
+}
+
+/// What became of the frame embeddings the learner was sent.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EmbeddingCounts {
+    pub stored: u64,
+    /// For a transition that had one already (not stored again).
+    pub duplicates: u64,
+    /// For a transition no longer (or never) in the buffer.
+    pub unknown: u64,
+    /// Of a size other than the buffer's embeddings, or an inconsistent message.
+    pub malformed: u64,
 }
 
 impl Learner {
@@ -109,6 +124,8 @@ impl Learner {
             reward_history: Vec::new(),
             last_update: UpdateStats::default(),
             rejected_transitions: 0,
+            early_embeddings: HashMap::new(),
+            embeddings: EmbeddingCounts::default(),
             cfg: cfg.clone(),
         })
     }
@@ -172,7 +189,50 @@ impl Learner {
                 self.rejected_transitions += 1;
             }
         }
+        if !self.early_embeddings.is_empty() {
+            let received = self.received;
+            let ready: Vec<(u32, u64)> = self.early_embeddings.keys().filter(|(_, seq)| *seq < received).copied().collect();
+            for key in ready {
+                let e = self.early_embeddings.remove(&key).expect("present");
+                self.store_embedding(key.0, key.1, &e);
+            }
+        }
         Ok(())
+    }
+
+    /// Stores a labeller's frame embeddings F_I(o_t) with their
+    /// transitions; those of transitions not received yet wait for them.
+    /// Each transition keeps the first embedding it gets.
+    pub fn add_embeddings(&mut self, e: &FrameEmbeddings) {
+        if !e.is_consistent() {
+            self.embeddings.malformed += 1;
+            return;
+        }
+        let d = e.dim as usize;
+        for (k, &seq) in e.seqs.iter().enumerate() {
+            let v = &e.data.0[k * d..(k + 1) * d];
+            if seq >= self.received {
+                if self.early_embeddings.insert((e.actor, seq), v.to_vec()).is_some() {
+                    self.embeddings.duplicates += 1;
+                }
+            } else {
+                self.store_embedding(e.actor, seq, v);
+            }
+        }
+    }
+
+    fn store_embedding(&mut self, actor: u32, seq: u64, v: &[f32]) {
+        match self.replay.set_embedding(actor, seq, v) {
+            EmbeddingOutcome::Stored => self.embeddings.stored += 1,
+            EmbeddingOutcome::Duplicate => self.embeddings.duplicates += 1,
+            EmbeddingOutcome::Unknown => self.embeddings.unknown += 1,
+            EmbeddingOutcome::WrongSize => self.embeddings.malformed += 1,
+        }
+    }
+
+    /// Stored transitions still waiting for their frame embedding.
+    pub fn missing_embeddings(&self) -> usize {
+        self.replay.len() - self.replay.embedded()
     }
 
     fn warmup_end(&self) -> u64 {
@@ -410,9 +470,10 @@ mod tests {
                 truncated: seq % 50 == 49,
                 gt_reward: 7.0,
                 success: false,
+                sim_state: None,
             })
             .collect();
-        l.add_transitions(&TransitionBatch { actor: 0, transitions }).unwrap();
+        l.add_transitions(&TransitionBatch { actor: 0, transitions, scenes: vec![] }).unwrap();
     }
 
     /// Drives the learner to the end, answering every query "right wins".

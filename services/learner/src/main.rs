@@ -1,13 +1,14 @@
 //! roved-learner: wires [`roved_learner::Learner`] to Zenoh.
 //!
-//! In: transitions. Out: policy weights, run control (flow control for the
-//! actor), label requests to the router, heartbeats.
+//! In: transitions, frame embeddings (when the run renders frames). Out:
+//! policy weights, run control (flow control for the actor), label requests
+//! to the router, heartbeats.
 
 use anyhow::Context;
 use clap::Parser;
 use roved_learner::{Learner, Work};
 use roved_proto::{
-    encode, LabelBatch, ModelKind, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
+    encode, FrameEmbeddings, LabelBatch, ModelKind, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
     META_WORLD_OBS_DIM,
 };
 use roved_runtime::{service::{decode_counted, decode_reply}, Service, ServiceArgs};
@@ -50,6 +51,20 @@ async fn main() -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("subscribe transitions: {e}"))?;
 
+    // Frame embeddings are stored as they come; SAC never waits for them.
+    let (etx, erx) = mpsc::channel::<FrameEmbeddings>();
+    let (malformed, topic) = (svc.metrics.malformed.clone(), keys.embeddings());
+    let _emb = svc
+        .session
+        .declare_subscriber(keys.embeddings())
+        .callback(move |sample| {
+            if let Some(e) = decode_counted::<FrameEmbeddings>(&malformed, &topic, &sample.payload().to_bytes()) {
+                let _ = etx.send(e);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe embeddings: {e}"))?;
+
     let figures: Figures = Arc::new(Mutex::new((vec![], false)));
     let f = figures.clone();
     svc.spawn_heartbeat(move || f.lock().unwrap().clone());
@@ -61,7 +76,7 @@ async fn main() -> anyhow::Result<()> {
     let svc = Arc::new(svc);
     let s2 = svc.clone();
     let resume = args.resume;
-    let result = tokio::task::spawn_blocking(move || run(&s2, rx, figures, resume)).await?;
+    let result = tokio::task::spawn_blocking(move || run(&s2, Inbox { transitions: rx, embeddings: erx }, figures, resume)).await?;
     if let Err(e) = &result {
         tracing::error!(error = %e, "learner failed");
     }
@@ -73,7 +88,47 @@ async fn main() -> anyhow::Result<()> {
     result
 }
 
-fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, resume: bool) -> anyhow::Result<()> {
+/// What the subscriptions hand the learner thread.
+struct Inbox {
+    transitions: mpsc::Receiver<TransitionBatch>,
+    embeddings: mpsc::Receiver<FrameEmbeddings>,
+}
+
+impl Inbox {
+    /// Stores everything that has arrived.
+    fn drain(&self, learner: &mut Learner) -> anyhow::Result<()> {
+        while let Ok(b) = self.transitions.try_recv() {
+            learner.add_transitions(&b)?;
+        }
+        while let Ok(e) = self.embeddings.try_recv() {
+            learner.add_embeddings(&e);
+        }
+        Ok(())
+    }
+}
+
+/// At the end of a run that renders frames: waits (at most `timeout`) for
+/// the embeddings still in flight, so that the final checkpoint has them.
+fn wait_for_embeddings(inbox: &Inbox, learner: &mut Learner, timeout: Duration) -> anyhow::Result<()> {
+    let end = Instant::now() + timeout;
+    loop {
+        inbox.drain(learner)?;
+        let missing = learner.missing_embeddings();
+        if missing == 0 {
+            return Ok(());
+        }
+        if Instant::now() >= end {
+            tracing::warn!(missing, "frames still without embeddings after {timeout:?}; checkpointing without them");
+            return Ok(());
+        }
+        if let Ok(e) = inbox.embeddings.recv_timeout(Duration::from_millis(50)) {
+            learner.add_embeddings(&e);
+        }
+    }
+}
+
+fn run(svc: &Service, inbox: Inbox, figures: Figures, resume: bool) -> anyhow::Result<()> {
+    let rx = &inbox.transitions;
     let cfg = &svc.config;
     let keys = &svc.keys;
     roved_nn::set_threads(cfg.compute.threads);
@@ -110,9 +165,7 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, res
 
     while !svc.shutdown.is_triggered() {
         let t = Instant::now();
-        while let Ok(b) = rx.try_recv() {
-            learner.add_transitions(&b)?;
-        }
+        inbox.drain(&mut learner)?;
         clock.ingest += t.elapsed();
         if last_control.elapsed() > Duration::from_millis(100) {
             let t = Instant::now();
@@ -174,6 +227,9 @@ fn run(svc: &Service, rx: mpsc::Receiver<TransitionBatch>, figures: Figures, res
                 }
             }
             Work::Finished => {
+                if cfg.renders_frames() {
+                    wait_for_embeddings(&inbox, &mut learner, Duration::from_secs_f64(cfg.vle.drain_timeout_s))?;
+                }
                 publish_weights(&learner)?;
                 learner.save_checkpoint(&latest).context("saving the final checkpoint")?;
                 learner.save_weights(&checkpoints.join("final")).context("saving final weights")?;
@@ -231,6 +287,13 @@ fn update_figures(figures: &Figures, l: &Learner, started: Instant, c: &Clock, f
         ("critic_loss".into(), l.last_update.critic_loss as f64),
         ("alpha".into(), l.last_update.alpha as f64),
         ("rejected_transitions".into(), l.rejected_transitions as f64),
+        ("embedded".into(), l.replay.embedded() as f64),
+        ("embedding_missing".into(), l.missing_embeddings() as f64),
+        ("embeddings_stored".into(), l.embeddings.stored as f64),
+        ("embedding_duplicates".into(), l.embeddings.duplicates as f64),
+        ("embedding_unknown".into(), l.embeddings.unknown as f64),
+        ("embedding_malformed".into(), l.embeddings.malformed as f64),
+        ("embedding_dim".into(), l.replay.emb_dim() as f64),
         ("wall_s".into(), started.elapsed().as_secs_f64()),
         ("sac_s".into(), t.sac.as_secs_f64()),
         ("entropy_s".into(), t.entropy.as_secs_f64()),

@@ -1,4 +1,6 @@
-//! The replay buffer: a ring of transitions in flat `f32` columns.
+//! The replay buffer: a ring of transitions in flat `f32` columns, with
+//! each transition's frozen frame embedding F_I(o_t) once a labeller has
+//! made it (issue 4; the VLE's trainable adapters run on top of these).
 
 use candle_core::Result;
 use rand::Rng;
@@ -16,8 +18,25 @@ pub struct ReplayBuffer {
     actor: Vec<u32>,
     episode: Vec<u64>,
     seq: Vec<u64>,
+    /// Frame embeddings, `capacity x emb_dim` (allocated with the first).
+    emb: Vec<f32>,
+    emb_dim: usize,
+    has_emb: Vec<bool>,
+    embedded: usize,
     len: usize,
     next: usize,
+}
+
+/// What became of one frame embedding offered to the buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EmbeddingOutcome {
+    Stored,
+    /// The transition already has one: kept as it was.
+    Duplicate,
+    /// No such transition stored (evicted, or never received).
+    Unknown,
+    /// Its size differs from the buffer's embeddings.
+    WrongSize,
 }
 
 /// The buffer's content as flat columns, oldest first.
@@ -31,6 +50,10 @@ pub struct Columns {
     pub actor: Vec<u32>,
     pub episode: Vec<u64>,
     pub seq: Vec<u64>,
+    /// Frame embeddings, `n x emb_dim` (zeros where `embedded` is 0).
+    pub embeddings: Vec<f32>,
+    pub emb_dim: usize,
+    pub embedded: Vec<u8>,
 }
 
 /// A sampled SAC batch of `n` transitions, row-major columns.
@@ -71,9 +94,63 @@ impl ReplayBuffer {
             actor: vec![0; capacity],
             episode: vec![0; capacity],
             seq: vec![0; capacity],
+            emb: Vec::new(),
+            emb_dim: 0,
+            has_emb: vec![false; capacity],
+            embedded: 0,
             len: 0,
             next: 0,
         }
+    }
+
+    /// Where transition `seq` of `actor` is stored, if it is. Steps of an
+    /// actor are stored contiguously, so this is arithmetic from the
+    /// newest one, checked against the stored ids.
+    pub fn slot_of(&self, actor: u32, seq: u64) -> Option<usize> {
+        if self.len == 0 {
+            return None;
+        }
+        let newest = self.pos(self.len - 1);
+        let back = self.seq[newest].checked_sub(seq)? as usize;
+        if back >= self.len {
+            return None;
+        }
+        let i = self.pos(self.len - 1 - back);
+        (self.seq[i] == seq && self.actor[i] == actor).then_some(i)
+    }
+
+    /// Stores the frame embedding of transition `seq` of `actor`; a
+    /// transition keeps the first embedding it gets.
+    pub fn set_embedding(&mut self, actor: u32, seq: u64, e: &[f32]) -> EmbeddingOutcome {
+        if self.emb_dim == 0 && !e.is_empty() {
+            self.emb_dim = e.len();
+            self.emb = vec![0.0; self.capacity * e.len()];
+        }
+        if e.len() != self.emb_dim {
+            return EmbeddingOutcome::WrongSize;
+        }
+        let Some(i) = self.slot_of(actor, seq) else { return EmbeddingOutcome::Unknown };
+        if self.has_emb[i] {
+            return EmbeddingOutcome::Duplicate;
+        }
+        self.emb[i * self.emb_dim..(i + 1) * self.emb_dim].copy_from_slice(e);
+        self.has_emb[i] = true;
+        self.embedded += 1;
+        EmbeddingOutcome::Stored
+    }
+
+    /// The frame embedding at slot `i`, if it has one.
+    pub fn embedding(&self, i: usize) -> Option<&[f32]> {
+        self.has_emb[i].then(|| &self.emb[i * self.emb_dim..(i + 1) * self.emb_dim])
+    }
+
+    /// Stored transitions that have their frame embedding.
+    pub fn embedded(&self) -> usize {
+        self.embedded
+    }
+
+    pub fn emb_dim(&self) -> usize {
+        self.emb_dim
     }
 
     pub fn len(&self) -> usize {
@@ -108,9 +185,17 @@ impl ReplayBuffer {
         self.actor[i] = actor;
         self.episode[i] = t.episode;
         self.seq[i] = t.seq;
+        self.clear_embedding(i);
         self.next = (i + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
         true
+    }
+
+    fn clear_embedding(&mut self, i: usize) {
+        if self.has_emb[i] {
+            self.has_emb[i] = false;
+            self.embedded -= 1;
+        }
     }
 
     /// A uniform random batch of `n` transitions.
@@ -214,7 +299,15 @@ impl ReplayBuffer {
             c.actor.push(self.actor[i]);
             c.episode.push(self.episode[i]);
             c.seq.push(self.seq[i]);
+            if self.emb_dim > 0 {
+                match self.embedding(i) {
+                    Some(e) => c.embeddings.extend_from_slice(e),
+                    None => c.embeddings.extend(std::iter::repeat_n(0.0, self.emb_dim)),
+                }
+                c.embedded.push(u8::from(self.has_emb[i]));
+            }
         }
+        c.emb_dim = self.emb_dim;
         c
     }
 
@@ -231,8 +324,12 @@ impl ReplayBuffer {
             self.actor[i] = c.actor[k];
             self.episode[i] = c.episode[k];
             self.seq[i] = c.seq[k];
+            self.clear_embedding(i);
             self.next = (i + 1) % self.capacity;
             self.len = (self.len + 1).min(self.capacity);
+            if c.emb_dim > 0 && c.embedded[k] == 1 {
+                self.set_embedding(c.actor[k], c.seq[k], &c.embeddings[k * c.emb_dim..(k + 1) * c.emb_dim]);
+            }
         }
     }
 
@@ -264,6 +361,7 @@ mod tests {
             truncated: false,
             gt_reward: 0.0,
             success: false,
+            sim_state: None,
         }
     }
 
@@ -294,5 +392,36 @@ mod tests {
         }
         b.relabel(2, |rows, n| Ok((0..n).map(|i| rows[i * 3] + rows[i * 3 + 2] * 10.0).collect())).unwrap();
         assert_eq!(b.rewards(), &[0.0, -9.0, -18.0, -27.0, -36.0]);
+    }
+
+    #[test]
+    fn embeddings_are_stored_once_with_their_transition_and_leave_with_it() {
+        let mut b = ReplayBuffer::new(2, 1, 4);
+        assert_eq!(b.set_embedding(0, 0, &[1.0, 2.0]), EmbeddingOutcome::Unknown, "nothing stored yet");
+        for s in 0..3 {
+            b.push(0, &tr(s, 0), 0.0);
+        }
+        assert_eq!(b.set_embedding(0, 1, &[1.0, 2.0]), EmbeddingOutcome::Stored);
+        assert_eq!(b.set_embedding(0, 1, &[9.0, 9.0]), EmbeddingOutcome::Duplicate);
+        assert_eq!(b.set_embedding(0, 2, &[3.0]), EmbeddingOutcome::WrongSize);
+        assert_eq!(b.set_embedding(1, 2, &[3.0, 4.0]), EmbeddingOutcome::Unknown, "another actor");
+        assert_eq!(b.set_embedding(0, 3, &[3.0, 4.0]), EmbeddingOutcome::Unknown, "not received yet");
+        assert_eq!(b.embedding(b.slot_of(0, 1).unwrap()), Some(&[1.0, 2.0][..]));
+        assert_eq!(b.embedded(), 1);
+        // The ring wraps: seq 1 is evicted by seq 5, and its embedding with it.
+        for s in 3..6 {
+            b.push(0, &tr(s, 0), 0.0);
+        }
+        assert_eq!(b.slot_of(0, 1), None);
+        assert_eq!(b.embedded(), 0);
+        assert_eq!(b.set_embedding(0, 1, &[1.0, 2.0]), EmbeddingOutcome::Unknown);
+        assert_eq!(b.set_embedding(0, 5, &[5.0, 6.0]), EmbeddingOutcome::Stored);
+        // Checkpoint columns carry them, and restore them.
+        let c = b.columns();
+        assert_eq!((c.emb_dim, c.embedded.clone()), (2, vec![0, 0, 0, 1]));
+        let mut r = ReplayBuffer::new(2, 1, 4);
+        r.extend(&c);
+        assert_eq!(r.embedding(r.slot_of(0, 5).unwrap()), Some(&[5.0, 6.0][..]));
+        assert_eq!((r.embedded(), r.embedding(r.slot_of(0, 4).unwrap())), (1, None));
     }
 }

@@ -99,8 +99,10 @@ fn stream(n: u64) -> TransitionBatch {
                 truncated: seq % 10 == 9,
                 gt_reward: seq as f32,
                 success: false,
+                sim_state: None,
             })
             .collect(),
+        scenes: vec![],
     }
 }
 

@@ -3,6 +3,9 @@
 //! every pair goes to the oracle; the VLE filter (paper Sec. IV-C) plugs in
 //! here as another [`Decision`] source.
 
+pub mod frames;
+pub mod pool;
+
 use roved_proto::{Label, LabelBatch, LabelRequest, LabelSource, OracleOutcome, OracleReply, OracleRequest, SegmentPair};
 use std::collections::HashMap;
 

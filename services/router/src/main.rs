@@ -1,11 +1,15 @@
 //! roved-router: serves the learner's label requests. Decides per pair
 //! (see [`roved_router::Plan`]), asks the oracle gateway for its share and
-//! returns the merged labels.
+//! returns the merged labels. When the run renders frames, it also spreads
+//! frame jobs over the labeller replicas ([`roved_router::frames`]).
 
 use clap::Parser;
 use roved_proto::{encode, ErrorReply, LabelRequest, OracleReply};
+use roved_router::frames::{self, FrameFigures};
 use roved_router::Plan;
 use roved_runtime::{service::decode_reply, Service, ServiceArgs};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::Duration;
 
 #[derive(Parser)]
@@ -18,7 +22,7 @@ struct Args {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let svc = Service::start("router", &args.service).await?;
+    let svc = Arc::new(Service::start("router", &args.service).await?);
     let routed = svc.metrics.counter_vec("router_pairs_total", "Pairs routed, by decision", &["decision"]);
     let failures = svc.metrics.counter_vec("router_oracle_failures_total", "Oracle requests that failed", &["reason"]);
     let queryable = svc
@@ -26,7 +30,28 @@ async fn main() -> anyhow::Result<()> {
         .declare_queryable(svc.keys.router_label())
         .await
         .map_err(|e| anyhow::anyhow!("declare queryable: {e}"))?;
-    svc.spawn_heartbeat(|| (vec![], false));
+    let figures = Arc::new(FrameFigures::default());
+    let f = figures.clone();
+    svc.spawn_heartbeat(move || {
+        let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed) as f64;
+        let v = vec![
+            ("frames_published".to_string(), g(&f.frames_published)),
+            ("jobs_published".into(), g(&f.jobs_published)),
+            ("jobs_resent".into(), g(&f.jobs_resent)),
+            ("stale_results".into(), g(&f.stale_results)),
+            ("labeller_replicas".into(), g(&f.replicas)),
+            ("jobs_queued".into(), g(&f.queued)),
+        ];
+        (v, false)
+    });
+    let dispatch = svc.config.renders_frames().then(|| {
+        let (svc, figures) = (svc.clone(), figures.clone());
+        tokio::spawn(async move {
+            if let Err(e) = frames::run(&svc, figures).await {
+                tracing::error!(error = %e, "frame dispatch stopped");
+            }
+        })
+    });
     let topic = svc.keys.router_label();
     let timeout = Duration::from_secs_f64(svc.config.feedback.label_timeout_s);
     while let Some((query, req)) = svc.next_request::<LabelRequest>(&queryable, &topic).await {
@@ -49,7 +74,12 @@ async fn main() -> anyhow::Result<()> {
         }
     }
     drop(queryable);
-    svc.close().await;
+    if let Some(d) = dispatch {
+        let _ = d.await;
+    }
+    if let Ok(svc) = Arc::try_unwrap(svc) {
+        svc.close().await;
+    }
     Ok(())
 }
 

@@ -40,6 +40,7 @@ pub struct RunConfig {
     pub python: PythonSection,
     pub zenoh: ZenohSection,
     pub compute: ComputeSection,
+    pub vle: VleSection,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -318,6 +319,90 @@ impl ComputeSection {
     }
 }
 
+/// Which vision-language embedding model the labellers run (paper Sec. III).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BackboneKind {
+    /// The project's own VLE (`roved vle pretrain`): a small CNN image
+    /// tower and all-MiniLM-L6-v2 with a learned projection; weights ship
+    /// in the repository.
+    Roved,
+    /// CLIP ViT-B/32, a Hugging Face model directory (config.json +
+    /// model.safetensors).
+    ClipVitB32,
+    /// CLIP RN50 as LIV and DecisionNCE use it, one safetensors file made
+    /// by `services/vle/convert_checkpoint.py`.
+    ClipRn50,
+}
+
+impl BackboneKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BackboneKind::Roved => "roved",
+            BackboneKind::ClipVitB32 => "clip-vit-b32",
+            BackboneKind::ClipRn50 => "clip-rn50",
+        }
+    }
+}
+
+/// The VLE and its labeller replicas: what frames are rendered, how they
+/// are embedded, how the router spreads the work.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VleSection {
+    /// Labeller replicas `roved train` starts; 0: no frames are rendered
+    /// (PEBBLE and sac-gt need none). With more than 0 the actor sends each
+    /// transition's simulator state.
+    pub replicas: usize,
+    pub backbone: BackboneKind,
+    /// The weights: a file (roved, clip-rn50) or a directory (clip-vit-b32).
+    pub weights: String,
+    /// MuJoCo camera of the frames (the corner cameras are turned upright).
+    pub camera: String,
+    /// Side of the rendered square frames in pixels; 0: the backbone's
+    /// input size (roved 64, CLIP 224).
+    pub image_size: usize,
+    /// Frames per labeller job.
+    pub frames_per_job: usize,
+    /// Jobs in flight per replica (the rest wait at the router).
+    pub max_inflight: usize,
+    /// A job not answered in this time is given to another replica.
+    pub job_timeout_s: f64,
+    /// Compute threads per labeller replica.
+    pub threads: usize,
+    /// How long the learner waits at the end of a run for the last
+    /// embeddings before its final checkpoint.
+    pub drain_timeout_s: f64,
+}
+
+impl Default for VleSection {
+    fn default() -> Self {
+        VleSection {
+            replicas: 0,
+            backbone: BackboneKind::Roved,
+            weights: "services/vle/weights/roved-vle.safetensors".into(),
+            camera: "corner".into(),
+            image_size: 0,
+            frames_per_job: 25,
+            max_inflight: 2,
+            job_timeout_s: 60.0,
+            threads: 1,
+            drain_timeout_s: 60.0,
+        }
+    }
+}
+
+impl VleSection {
+    /// The side of the rendered frames.
+    pub fn frame_size(&self) -> usize {
+        match (self.image_size, self.backbone) {
+            (0, BackboneKind::Roved) => 64,
+            (0, _) => 224,
+            (n, _) => n,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PythonSection {
@@ -386,6 +471,11 @@ impl RunConfig {
         Ok(config)
     }
 
+    /// Whether the run renders and embeds frames (labeller replicas run).
+    pub fn renders_frames(&self) -> bool {
+        self.vle.replicas > 0
+    }
+
     /// `runs_dir/name`: where the run's files go.
     pub fn run_dir(&self) -> std::path::PathBuf {
         Path::new(&self.run.runs_dir).join(&self.run.name)
@@ -416,6 +506,9 @@ impl RunConfig {
             ("actor.eval_every", self.actor.eval_every),
             ("actor.max_lead", self.actor.max_lead),
             ("unsup.k", self.unsup.k as u64),
+            ("vle.frames_per_job", self.vle.frames_per_job as u64),
+            ("vle.max_inflight", self.vle.max_inflight as u64),
+            ("vle.threads", self.vle.threads as u64),
         ];
         for (name, v) in positive {
             if v == 0 {
@@ -433,6 +526,9 @@ impl RunConfig {
         }
         if self.compute.cuda_ordinal()?.is_some() && self.compute.engine == Engine::Fused {
             return Err("compute.device: the fused engine runs on the CPU only; set compute.engine = \"candle\" for a GPU".into());
+        }
+        if !(self.vle.job_timeout_s > 0.0) {
+            return Err("vle.job_timeout_s must be positive".into());
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
             return Err(format!("zenoh.mode {:?} must be \"peer\" or \"client\"", self.zenoh.mode));

@@ -1,50 +1,142 @@
 //! The backbone interface (frozen F_I and F_L of paper Eq. 3) and the VLE
 //! reward and preference label computed from it (Eq. 3 and 4).
 
-use candle_core::{Result, Tensor};
+use crate::preprocess::{clip_pixels, Rgb8};
+use crate::{BackboneError, ClipTokenizer, HfClip};
+use candle_core::{Device, Result, Tensor};
+use std::path::{Path, PathBuf};
 
-/// A frozen vision-language embedding model.
-pub trait Backbone {
+/// A frozen vision-language embedding model: F_I on frames, F_L on
+/// sentences, both L2-normalised rows of `embed_dim` values.
+pub trait Backbone: Send {
+    /// The config name of the backbone (`vle.backbone`).
+    fn name(&self) -> &'static str;
     /// Size of the embeddings.
     fn embed_dim(&self) -> usize;
-    /// Side of the square images the image tower takes.
+    /// Side of the square frames the image tower takes; frames of another
+    /// size are resized as the model's preprocessing does.
     fn image_size(&self) -> usize;
-    /// F_I: L2-normalised embeddings `[n, d]` of preprocessed images
-    /// `[n, 3, size, size]` ([`crate::preprocess::clip_pixels`]).
-    fn embed_images(&self, pixels: &Tensor) -> Result<Tensor>;
-    /// F_L: L2-normalised embeddings `[n, d]` of token ids `[n, 77]` (u32,
-    /// [`crate::ClipTokenizer::tokenize`]).
-    fn embed_texts(&self, ids: &Tensor) -> Result<Tensor>;
+    /// F_I of upright RGB frames: `frames.len() x embed_dim`, row-major.
+    fn embed_frames(&self, frames: &[Rgb8]) -> Result<Vec<f32>>;
+    /// F_L of task sentences: `sentences.len() x embed_dim`, row-major.
+    fn embed_sentences(&self, sentences: &[&str]) -> Result<Vec<f32>>;
 }
 
-impl Backbone for crate::HfClip {
-    fn embed_dim(&self) -> usize {
-        crate::HfClip::embed_dim(self)
+enum ClipTowers {
+    Vit(HfClip),
+    Rn50(crate::rn50::ClipResNet),
+}
+
+/// A CLIP-family backbone (CLIP ViT-B/32, CLIP RN50, LIV, DecisionNCE):
+/// CLIP's preprocessing (resize, centre crop, mean/std) and tokenizer.
+pub struct Clip {
+    towers: ClipTowers,
+    tokenizer: ClipTokenizer,
+    device: Device,
+}
+
+impl Clip {
+    /// A Hugging Face CLIP ViT directory ([`HfClip::load`]).
+    pub fn vit(dir: &Path, device: &Device) -> std::result::Result<Self, BackboneError> {
+        Self::with(ClipTowers::Vit(HfClip::load(dir, device)?), device)
     }
-    fn image_size(&self) -> usize {
-        crate::HfClip::image_size(self)
+
+    /// An RN50-kind checkpoint converted by `convert_checkpoint.py`.
+    pub fn rn50(file: &Path, device: &Device) -> std::result::Result<Self, BackboneError> {
+        use crate::rn50::{ClipResNet, ResNetConfig, TextConfig};
+        Self::with(ClipTowers::Rn50(ClipResNet::load(file, &ResNetConfig::rn50(), &TextConfig::rn50(), device)?), device)
     }
-    fn embed_images(&self, pixels: &Tensor) -> Result<Tensor> {
-        crate::HfClip::embed_images(self, pixels)
+
+    /// A loaded RN50-kind model (any size).
+    pub fn from_rn50(model: crate::rn50::ClipResNet, device: &Device) -> std::result::Result<Self, BackboneError> {
+        Self::with(ClipTowers::Rn50(model), device)
     }
-    fn embed_texts(&self, ids: &Tensor) -> Result<Tensor> {
-        crate::HfClip::embed_texts(self, ids)
+
+    /// A loaded Hugging Face CLIP ViT.
+    pub fn from_vit(model: HfClip, device: &Device) -> std::result::Result<Self, BackboneError> {
+        Self::with(ClipTowers::Vit(model), device)
+    }
+
+    fn with(towers: ClipTowers, device: &Device) -> std::result::Result<Self, BackboneError> {
+        let tokenizer = ClipTokenizer::bundled().map_err(|e| BackboneError::Layout { path: "<bundled CLIP merges>".into(), message: e.to_string() })?;
+        Ok(Clip { towers, tokenizer, device: device.clone() })
     }
 }
 
-impl Backbone for crate::rn50::ClipResNet {
+impl Backbone for Clip {
+    fn name(&self) -> &'static str {
+        match self.towers {
+            ClipTowers::Vit(_) => "clip-vit-b32",
+            ClipTowers::Rn50(_) => "clip-rn50",
+        }
+    }
     fn embed_dim(&self) -> usize {
-        self.text.embed_dim()
+        match &self.towers {
+            ClipTowers::Vit(m) => m.embed_dim(),
+            ClipTowers::Rn50(m) => m.text.embed_dim(),
+        }
     }
     fn image_size(&self) -> usize {
-        self.visual.image_size()
+        match &self.towers {
+            ClipTowers::Vit(m) => m.image_size(),
+            ClipTowers::Rn50(m) => m.visual.image_size(),
+        }
     }
-    fn embed_images(&self, pixels: &Tensor) -> Result<Tensor> {
-        self.visual.embed_images(pixels)
+    fn embed_frames(&self, frames: &[Rgb8]) -> Result<Vec<f32>> {
+        let size = self.image_size();
+        let px: Vec<f32> = frames.iter().flat_map(|f| clip_pixels(f, size)).collect();
+        let pixels = Tensor::from_vec(px, (frames.len(), 3, size, size), &self.device)?;
+        let e = match &self.towers {
+            ClipTowers::Vit(m) => m.embed_images(&pixels)?,
+            ClipTowers::Rn50(m) => m.visual.embed_images(&pixels)?,
+        };
+        e.flatten_all()?.to_vec1()
     }
-    fn embed_texts(&self, ids: &Tensor) -> Result<Tensor> {
-        self.text.embed_texts(ids)
+    fn embed_sentences(&self, sentences: &[&str]) -> Result<Vec<f32>> {
+        let ids: Vec<u32> = sentences.iter().flat_map(|s| self.tokenizer.tokenize(s)).collect();
+        let ids = Tensor::from_vec(ids, (sentences.len(), crate::CONTEXT_LENGTH), &self.device)?;
+        let e = match &self.towers {
+            ClipTowers::Vit(m) => m.embed_texts(&ids)?,
+            ClipTowers::Rn50(m) => m.text.embed_texts(&ids)?,
+        };
+        e.flatten_all()?.to_vec1()
     }
+}
+
+/// A paper-size CLIP ViT-B/32 (or RN50) with random weights: the same
+/// computation as the real model, for throughput measurements only.
+pub fn random_clip(rn50: bool) -> Result<Box<dyn Backbone>> {
+    let dev = Device::Cpu;
+    let towers = if rn50 {
+        use crate::rn50::{ClipResNet, ModifiedResNet, ResNetConfig, TextConfig, TextTransformer};
+        let vm = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev);
+        ClipTowers::Rn50(ClipResNet { visual: ModifiedResNet::new(vb.pp("visual"), &ResNetConfig::rn50())?, text: TextTransformer::new(vb, &TextConfig::rn50())? })
+    } else {
+        ClipTowers::Vit(HfClip::random(candle_transformers::models::clip::ClipConfig::vit_base_patch32(), &dev)?)
+    };
+    Clip::with(towers, &dev).map(|c| Box::new(c) as Box<dyn Backbone>).map_err(|e| candle_core::Error::Msg(e.to_string()))
+}
+
+/// Which backbone to load and from where (the labeller's `vle` config).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BackboneSpec {
+    /// The project's own VLE: its weights file and the venv that has
+    /// all-MiniLM-L6-v2.
+    Roved { weights: PathBuf, venv: PathBuf },
+    ClipVitB32 { dir: PathBuf },
+    ClipRn50 { file: PathBuf },
+}
+
+/// Loads a backbone on the CPU; missing or mismatched weights are a
+/// [`BackboneError`] naming the file, the layout expected and the fix.
+pub fn load(spec: &BackboneSpec) -> std::result::Result<Box<dyn Backbone>, BackboneError> {
+    let dev = Device::Cpu;
+    Ok(match spec {
+        BackboneSpec::Roved { weights, venv } => Box::new(crate::own::RovedVle::load(weights, venv, &dev)?),
+        BackboneSpec::ClipVitB32 { dir } => Box::new(Clip::vit(dir, &dev)?),
+        BackboneSpec::ClipRn50 { file } => Box::new(Clip::rn50(file, &dev)?),
+    })
 }
 
 /// Eq. 3: `r_t = <F_L(l), F_I(o_t)> / (|F_L(l)| |F_I(o_t)|)` for each frame

@@ -145,6 +145,13 @@ impl HfClip {
         Ok(HfClip { model, config })
     }
 
+    /// A model of `config` with random weights (for speed measurements).
+    pub fn random(config: ClipConfig, device: &Device) -> candle_core::Result<Self> {
+        let vm = candle_nn::VarMap::new();
+        let model = ClipModel::new(VarBuilder::from_varmap(&vm, DType::F32, device), &config)?;
+        Ok(HfClip { model, config })
+    }
+
     /// Embedding size (the projection's).
     pub fn embed_dim(&self) -> usize {
         self.config.vision_config.projection_dim

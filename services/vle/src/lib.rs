@@ -9,10 +9,14 @@
 pub mod backbone;
 pub mod clip;
 pub mod minilm;
+pub mod own;
+pub mod pretrain;
 pub mod preprocess;
 pub mod rn50;
 pub mod tokenizer;
 
-pub use backbone::{vle_label, vle_rewards, Backbone};
+pub use backbone::{load, vle_label, vle_rewards, Backbone, BackboneSpec, Clip};
+pub use own::RovedVle;
+pub mod tasks;
 pub use clip::{BackboneError, HfClip};
 pub use tokenizer::{ClipTokenizer, TokenizerError, CONTEXT_LENGTH};

@@ -72,14 +72,28 @@ fn a_checkpoint_missing_a_tensor_is_refused_with_the_conversion_hint() {
 
 #[test]
 fn both_backbones_serve_the_backbone_interface() {
-    use roved_vle::{vle_rewards, Backbone, HfClip};
-    let rn: Box<dyn Backbone> = Box::new(load(&fixtures().join("rn50-tiny/model.safetensors")).unwrap());
-    let vit: Box<dyn Backbone> = Box::new(HfClip::load(&fixtures().join("clip-tiny"), &Device::Cpu).unwrap());
-    for (b, dir) in [(rn, "rn50-tiny"), (vit, "clip-tiny")] {
-        let t = expected(dir);
+    use roved_vle::preprocess::{clip_pixels, Rgb8};
+    use roved_vle::{vle_rewards, Backbone, Clip, HfClip};
+    let dev = Device::Cpu;
+    let rn = load(&fixtures().join("rn50-tiny/model.safetensors")).unwrap();
+    let rn_direct = load(&fixtures().join("rn50-tiny/model.safetensors")).unwrap();
+    let vit_dir = fixtures().join("clip-tiny");
+    let vit_direct = HfClip::load(&vit_dir, &dev).unwrap();
+    // Two upright frames of another size (CLIP resizes and crops them).
+    let frames: Vec<Rgb8> = (0..2u32)
+        .map(|k| Rgb8 { width: 96, height: 80, data: (0..96 * 80 * 3).map(|i| ((i as u32 * (7 + k)) % 251) as u8).collect() })
+        .collect();
+    let px: Vec<f32> = frames.iter().flat_map(|f| clip_pixels(f, 64)).collect();
+    let pixels = Tensor::from_vec(px, (2, 3, 64, 64), &dev).unwrap();
+    let direct = [rn_direct.visual.embed_images(&pixels).unwrap(), vit_direct.embed_images(&pixels).unwrap()];
+    let backbones: [Box<dyn Backbone>; 2] = [Box::new(Clip::from_rn50(rn, &dev).unwrap()), Box::new(Clip::vit(&vit_dir, &dev).unwrap())];
+    for ((b, want), dir) in backbones.iter().zip(direct).zip(["rn50-tiny", "clip-tiny"]) {
         assert_eq!((b.embed_dim(), b.image_size()), (16, 64));
-        let img: Vec<f32> = b.embed_images(&t["pixel_values"]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let txt: Vec<f32> = b.embed_texts(&t["input_ids"].to_dtype(DType::U32).unwrap()).unwrap().get(0).unwrap().to_vec1().unwrap();
+        let img = b.embed_frames(&frames).unwrap();
+        let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(img.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6), "{dir}: frames go through CLIP's preprocessing");
+        let t = expected(dir);
+        let txt: Vec<f32> = t["text_embeds"].get(0).unwrap().to_vec1().unwrap();
         // Eq. 3 over the two frames: cosines in [-1, 1], equal to the dot
         // products of the normalised embeddings.
         let r = vle_rewards(&img, &txt);

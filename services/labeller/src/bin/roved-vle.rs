@@ -1,0 +1,347 @@
+//! `roved-vle` (also `roved vle ...`): the project's own VLE.
+//!
+//! - `pretrain`: renders expert, noisy and random rollouts of the 42
+//!   non-evaluation Meta-World tasks and trains the VLE on them
+//!   ([`roved_vle::pretrain`]); writes the weights the labeller loads.
+//! - `report`: on the 8 evaluation tasks, Spearman of VLE reward with time
+//!   along expert trajectories, agreement of VLE labels (Eq. 4) with the
+//!   scripted oracle, and Fig. 8-style plots.
+//! - `throughput`: frames rendered and embedded per second, 1 or more
+//!   replica processes at once.
+//!
+//! Collection runs one task per child process (one rendering env per
+//! process, FACTS.md), `--jobs` at a time, and is resumable.
+
+use anyhow::{bail, Context};
+use candle_core::{Device, Tensor};
+use clap::{Parser, Subcommand};
+use rand::SeedableRng;
+use roved_actor::env::{init_python, Camera, Env, MetaWorld};
+use roved_labeller::report::{label_agreement, segment_pairs, spearman};
+use roved_labeller::rollouts::{rollouts, Behaviour, Episode};
+use roved_labeller::{episodes, Worker};
+use roved_proto::{Doubles, FrameJob, FrameState};
+use roved_vle::minilm::SentenceEncoder;
+use roved_vle::pretrain::{pretrain, Kind, PretrainConfig, TrainEpisode};
+use roved_vle::tasks::{pretraining_tasks, sentence, EVAL_TASKS, SENTENCES};
+use roved_vle::{Backbone, BackboneSpec};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(name = "roved-vle", about = "roved's own VLE: pretraining, report, throughput")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Plan {
+    /// Pretraining: 2 expert, noisy 0.3, noisy 1.0, random; a frame every 5 steps.
+    Train,
+    /// Report: 2 expert, 2 noisy 0.5, 2 random; every step.
+    Report,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Collect the rollouts of one task (run by `pretrain` and `report`).
+    Collect {
+        #[arg(long)]
+        task: String,
+        #[arg(long)]
+        dir: PathBuf,
+        #[arg(long, value_enum)]
+        plan: Plan,
+        #[arg(long, default_value = ".venv")]
+        venv: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Collect pretraining rollouts (resumable) and train the VLE.
+    Pretrain {
+        #[arg(long, default_value = ".venv")]
+        venv: PathBuf,
+        /// Where rollouts are kept between runs.
+        #[arg(long, default_value = "runs/vle-pretrain-data")]
+        data: PathBuf,
+        #[arg(long, default_value = "services/vle/weights/roved-vle.safetensors")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1500)]
+        steps: usize,
+        /// Collection processes at once.
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Measure the VLE on the evaluation tasks.
+    Report {
+        #[arg(long, default_value = ".venv")]
+        venv: PathBuf,
+        #[arg(long, default_value = "services/vle/weights/roved-vle.safetensors")]
+        weights: PathBuf,
+        #[arg(long, default_value = "runs/vle-report-data")]
+        data: PathBuf,
+        #[arg(long, default_value = "docs/vle-report")]
+        out: PathBuf,
+        /// Segment pairs per task.
+        #[arg(long, default_value_t = 1000)]
+        pairs: usize,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+    },
+    /// Frames rendered and embedded per second by `replicas` processes at once.
+    Throughput {
+        #[arg(long, default_value = ".venv")]
+        venv: PathBuf,
+        #[arg(long, default_value = "roved")]
+        backbone: String,
+        /// Weights (roved); CLIP backbones run with random weights of the
+        /// paper's size (speed does not depend on the values).
+        #[arg(long, default_value = "services/vle/weights/roved-vle.safetensors")]
+        weights: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        frames: usize,
+        #[arg(long, default_value_t = 1)]
+        replicas: usize,
+        /// Run as one replica and print its frames/s (used by the parent).
+        #[arg(long, hide = true)]
+        worker: bool,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().cmd {
+        Cmd::Collect { task, dir, plan, venv, seed } => collect(&task, &dir, plan, &venv, seed),
+        Cmd::Pretrain { venv, data, out, steps, jobs, seed } => run_pretrain(&venv, &data, &out, steps, jobs, seed),
+        Cmd::Report { venv, weights, data, out, pairs, jobs, seed } => run_report(&venv, &weights, &data, &out, pairs, jobs, seed),
+        Cmd::Throughput { venv, backbone, weights, frames, replicas, worker } => {
+            if worker {
+                throughput_worker(&venv, &backbone, &weights, frames)
+            } else {
+                throughput(&venv, &backbone, &weights, frames, replicas)
+            }
+        }
+    }
+}
+
+/// The frame camera of the VLE: corner, 64 px (the own VLE's input).
+fn camera() -> Camera {
+    Camera { name: "corner".into(), width: roved_vle::own::IMAGE_SIZE, height: roved_vle::own::IMAGE_SIZE }
+}
+
+fn collect(task: &str, dir: &Path, plan: Plan, venv: &Path, seed: u64) -> anyhow::Result<()> {
+    init_python(venv, "egl")?;
+    let mut env = MetaWorld::with_camera(task, seed, false, &camera()).with_context(|| format!("task {task}"))?;
+    let (runs, every): (&[(Behaviour, usize)], u32) = match plan {
+        Plan::Train => (&[(Behaviour::Expert, 2), (Behaviour::Noisy(0.3), 1), (Behaviour::Noisy(1.0), 1), (Behaviour::Random, 1)], 5),
+        Plan::Report => (&[(Behaviour::Expert, 2), (Behaviour::Noisy(0.5), 2), (Behaviour::Random, 2)], 1),
+    };
+    let mut all = Vec::new();
+    for (i, &(b, n)) in runs.iter().enumerate() {
+        all.extend(rollouts(&mut env, task, b, n, 500, every, seed * 1000 + i as u64)?);
+    }
+    episodes::save(dir, task, &all)?;
+    Ok(())
+}
+
+/// Collects `tasks` not yet in `dir`, `jobs` child processes at a time.
+fn collect_all(venv: &Path, dir: &Path, tasks: &[&str], plan: &str, jobs: usize, seed: u64) -> anyhow::Result<()> {
+    let exe = std::env::current_exe()?;
+    let todo: Vec<&str> = tasks.iter().copied().filter(|t| !episodes::exists(dir, t)).collect();
+    println!("collecting {} of {} tasks into {} ({jobs} at a time)", todo.len(), tasks.len(), dir.display());
+    let started = Instant::now();
+    for chunk in todo.chunks(jobs.max(1)) {
+        let children: Vec<_> = chunk
+            .iter()
+            .map(|t| {
+                std::process::Command::new(&exe)
+                    .args(["collect", "--task", t, "--plan", plan, "--seed", &seed.to_string(), "--dir"])
+                    .arg(dir)
+                    .arg("--venv")
+                    .arg(venv)
+                    .stderr(std::process::Stdio::piped())
+                    .spawn()
+                    .map(|c| (t, c))
+            })
+            .collect::<Result<_, _>>()?;
+        for (t, c) in children {
+            let out = c.wait_with_output()?;
+            if !out.status.success() {
+                bail!("collecting {t} failed: {}", String::from_utf8_lossy(&out.stderr));
+            }
+            println!("  {t} done ({:.0} s)", started.elapsed().as_secs_f64());
+        }
+    }
+    Ok(())
+}
+
+fn sentences_features(venv: &Path) -> anyhow::Result<Tensor> {
+    let enc = SentenceEncoder::load(&SentenceEncoder::find_in_venv(venv)?, &Device::Cpu)?;
+    let s: Vec<&str> = SENTENCES.iter().map(|(_, s)| *s).collect();
+    Ok(enc.embed(&s)?)
+}
+
+fn task_index(task: &str) -> usize {
+    SENTENCES.iter().position(|(t, _)| *t == task).expect("a Meta-World task")
+}
+
+fn run_pretrain(venv: &Path, data: &Path, out: &Path, steps: usize, jobs: usize, seed: u64) -> anyhow::Result<()> {
+    let tasks = pretraining_tasks();
+    collect_all(venv, data, &tasks, "train", jobs, seed)?;
+    let mut train = Vec::new();
+    let mut frames = 0;
+    for t in &tasks {
+        for e in episodes::load(data, t)? {
+            frames += e.frames.len();
+            let kind = if e.behaviour == Behaviour::Expert { Kind::Expert } else { Kind::Other };
+            train.push(TrainEpisode { task: task_index(t), kind, t: e.t, frames: e.frames, success_at: e.success_at });
+        }
+    }
+    let experts_ok = train.iter().filter(|e| e.kind == Kind::Expert && e.success_at.is_some()).count();
+    println!("pretraining on {} tasks, {} episodes, {frames} frames ({experts_ok} expert episodes reached success)", tasks.len(), train.len());
+    let text = sentences_features(venv)?;
+    let cfg = PretrainConfig { steps, seed, ..Default::default() };
+    let started = Instant::now();
+    let mut logs = Vec::new();
+    let vm = pretrain(&train, &text, &cfg, |l| {
+        logs.push(*l);
+        if l.step % 100 == 0 || l.step + 1 == steps {
+            let recent = &logs[logs.len().saturating_sub(50)..];
+            let m = |f: fn(&roved_vle::pretrain::StepLog) -> f32| recent.iter().map(f).sum::<f32>() / recent.len() as f32;
+            println!(
+                "step {:>5}  contrastive {:.3}  ranking {:.3}  rank acc {:.3}  match acc {:.3}  ({:.0} s)",
+                l.step, m(|l| l.contrastive), m(|l| l.ranking), m(|l| l.rank_accuracy), m(|l| l.match_accuracy), started.elapsed().as_secs_f64()
+            );
+        }
+    })?;
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    vm.save(out)?;
+    let log: Vec<serde_json::Value> = logs
+        .iter()
+        .map(|l| serde_json::json!({"step": l.step, "contrastive": l.contrastive, "ranking": l.ranking, "rank_accuracy": l.rank_accuracy, "match_accuracy": l.match_accuracy}))
+        .collect();
+    let meta = serde_json::json!({
+        "config": format!("{cfg:?}"), "tasks": tasks, "episodes": train.len(), "frames": frames,
+        "train_seconds": started.elapsed().as_secs_f64(), "log": log,
+    });
+    std::fs::write(out.with_extension("log.json"), serde_json::to_string(&meta)?)?;
+    println!("weights: {} ({:.0} s of training)", out.display(), started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, pairs: usize, jobs: usize, seed: u64) -> anyhow::Result<()> {
+    collect_all(venv, data, &EVAL_TASKS, "report", jobs, seed)?;
+    let vle = roved_vle::load(&BackboneSpec::Roved { weights: weights.to_path_buf(), venv: venv.to_path_buf() })?;
+    std::fs::create_dir_all(out)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut rows = Vec::new();
+    let mut curves = serde_json::Map::new();
+    for task in EVAL_TASKS {
+        let eps: Vec<Episode> = episodes::load(data, task)?;
+        let text = vle.embed_sentences(&[sentence(task).expect("eval task sentence")])?;
+        let rewards: Vec<Vec<f32>> = eps.iter().map(|e| -> anyhow::Result<Vec<f32>> { Ok(roved_vle::vle_rewards(&vle.embed_frames(&e.frames)?, &text)) }).collect::<Result<_, _>>()?;
+        // Spearman along expert trajectories, up to the first success.
+        let mut rhos = Vec::new();
+        let mut task_curves = Vec::new();
+        for (e, r) in eps.iter().zip(&rewards).filter(|(e, _)| e.behaviour == Behaviour::Expert) {
+            let end = e.success_at.map(|s| s as usize + 1).unwrap_or(r.len()).min(r.len());
+            let t: Vec<f32> = (0..end).map(|s| s as f32).collect();
+            rhos.push(spearman(&t, &r[..end]));
+            task_curves.push(serde_json::json!({"reward": r, "success_at": e.success_at}));
+        }
+        curves.insert(task.to_string(), serde_json::Value::Array(task_curves));
+        // VLE labels vs the oracle on segment pairs of length 50 over all
+        // episodes (expert, noisy expert, random).
+        let lengths: Vec<usize> = rewards.iter().map(|r| r.len()).collect();
+        let p = segment_pairs(&lengths, 50, pairs, &mut rng);
+        let gt: Vec<Vec<f32>> = eps.iter().map(|e| e.gt_rewards.clone()).collect();
+        let (agree, counted) = label_agreement(&p, &gt, &rewards);
+        let succ = eps.iter().filter(|e| e.behaviour == Behaviour::Expert && e.success_at.is_some()).count();
+        println!("{task:<18} spearman {:?}  label accuracy {:.3} on {counted} pairs  (experts reaching success: {succ}/2)", rhos.iter().map(|r| (r * 1000.0).round() / 1000.0).collect::<Vec<_>>(), agree);
+        rows.push(serde_json::json!({"task": task, "spearman": rhos, "label_accuracy": agree, "pairs": counted, "expert_successes": succ}));
+    }
+    let report = serde_json::json!({"weights": weights.display().to_string(), "seed": seed, "segment_len": 50, "tasks": rows});
+    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(out.join("curves.json"), serde_json::to_string(&curves)?)?;
+    let script = out.join(".plot_vle.py");
+    std::fs::write(&script, include_str!("../../python/plot_vle.py"))?;
+    let status = std::process::Command::new(venv.join("bin/python")).arg(&script).arg(out).status()?;
+    let _ = std::fs::remove_file(&script);
+    anyhow::ensure!(status.success(), "plotting failed");
+    println!("report: {}", out.join("report.json").display());
+    Ok(())
+}
+
+fn throughput(venv: &Path, backbone: &str, weights: &Path, frames: usize, replicas: usize) -> anyhow::Result<()> {
+    let exe = std::env::current_exe()?;
+    let children: Vec<_> = (0..replicas)
+        .map(|_| {
+            std::process::Command::new(&exe)
+                .args(["throughput", "--worker", "--backbone", backbone, "--frames", &frames.to_string(), "--venv"])
+                .arg(venv)
+                .arg("--weights")
+                .arg(weights)
+                .env("RAYON_NUM_THREADS", "1")
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+        })
+        .collect::<Result<_, _>>()?;
+    let mut total = 0.0;
+    let mut lines = Vec::new();
+    for c in children {
+        let out = c.wait_with_output()?;
+        anyhow::ensure!(out.status.success(), "a throughput worker failed");
+        let line = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        let v: serde_json::Value = serde_json::from_str(&line)?;
+        total += v["frames_per_s"].as_f64().unwrap_or(0.0);
+        lines.push(v);
+    }
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    println!("{}", serde_json::json!({"backbone": backbone, "replicas": replicas, "cores": cores, "frames_per_s": total, "per_core": total / replicas.min(cores) as f64, "workers": lines}));
+    Ok(())
+}
+
+fn throughput_worker(venv: &Path, backbone: &str, weights: &Path, frames: usize) -> anyhow::Result<()> {
+    let bb: Box<dyn Backbone> = match backbone {
+        "roved" => roved_vle::load(&BackboneSpec::Roved { weights: weights.to_path_buf(), venv: venv.to_path_buf() })?,
+        "clip-vit-b32" | "clip-rn50" => roved_vle::backbone::random_clip(backbone == "clip-rn50")?,
+        b => bail!("unknown backbone {b:?}"),
+    };
+    let side = if backbone == "roved" { 64 } else { 224 };
+    init_python(venv, "egl")?;
+    let cam = Camera { name: "corner".into(), width: side, height: side };
+    let dim = bb.embed_dim();
+    let mut worker = Worker::new("drawer-close-v3", cam, bb, "bench")?;
+    // The snapshots of a random rollout, made in a second, render-less env.
+    let mut src = MetaWorld::new("drawer-close-v3", 3, false)?;
+    src.reset()?;
+    let scene = src.snapshot()?.scene;
+    let mut states = Vec::new();
+    for i in 0..frames {
+        states.push(FrameState { seq: i as u64, state: Doubles(src.snapshot()?.state) });
+        src.step(&[0.5, ((i as f32) * 0.1).sin(), 0.2, -0.5])?;
+    }
+    let job = |frames: Vec<FrameState>| FrameJob { job_id: 0, actor: 0, episode: 0, scene: Doubles(scene.clone()), frames };
+    worker.embed(&job(states[..5.min(frames)].to_vec()))?; // warm-up
+    worker.time = Default::default();
+    let t = Instant::now();
+    for chunk in states.chunks(25) {
+        worker.embed(&job(chunk.to_vec()))?;
+    }
+    let s = t.elapsed().as_secs_f64();
+    let w = worker.time;
+    println!(
+        "{}",
+        serde_json::json!({"frames": w.frames, "seconds": s, "frames_per_s": w.frames as f64 / s, "render_s": w.render.as_secs_f64(), "embed_s": w.embed.as_secs_f64(), "side": side, "bytes_per_embedding": dim * 4})
+    );
+    Ok(())
+}

@@ -1,0 +1,104 @@
+//! A labeller replica's work, free of messaging: restore each frame's
+//! simulator state in this process's own Meta-World, render it from the
+//! configured camera, embed the frames with the frozen image tower F_I
+//! (paper Eq. 3). Replicas hold no run state, so any number can come and go.
+
+pub mod episodes;
+pub mod report;
+pub mod rollouts;
+
+use roved_actor::env::{Camera, EnvError, MetaWorld, SimSnapshot};
+use roved_proto::{FrameEmbeddings, FrameJob, Floats};
+use roved_runtime::config::{BackboneKind, RunConfig};
+use roved_vle::preprocess::Rgb8;
+use roved_vle::{Backbone, BackboneSpec};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, thiserror::Error)]
+pub enum LabelError {
+    #[error("rendering: {0}")]
+    Render(#[from] EnvError),
+    #[error("embedding: {0}")]
+    Embed(#[from] roved_vle::BackboneError),
+}
+
+/// The backbone a run's config asks for.
+pub fn backbone_spec(cfg: &RunConfig) -> BackboneSpec {
+    let path = PathBuf::from(&cfg.vle.weights);
+    match cfg.vle.backbone {
+        BackboneKind::Roved => BackboneSpec::Roved { weights: path, venv: PathBuf::from(&cfg.python.venv) },
+        BackboneKind::ClipVitB32 => BackboneSpec::ClipVitB32 { dir: path },
+        BackboneKind::ClipRn50 => BackboneSpec::ClipRn50 { file: path },
+    }
+}
+
+/// The camera a run's config fixes.
+pub fn camera(cfg: &RunConfig) -> Camera {
+    let side = cfg.vle.frame_size();
+    Camera { name: cfg.vle.camera.clone(), width: side, height: side }
+}
+
+/// Time spent, for the heartbeat and the throughput report.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct WorkTime {
+    pub frames: u64,
+    pub jobs: u64,
+    pub render: Duration,
+    pub embed: Duration,
+}
+
+pub struct Worker {
+    env: MetaWorld,
+    backbone: Box<dyn Backbone>,
+    instance: String,
+    camera: Camera,
+    pub time: WorkTime,
+}
+
+impl Worker {
+    /// A worker on `task` (any seed: every frame's scene comes with its job).
+    pub fn new(task: &str, camera: Camera, backbone: Box<dyn Backbone>, instance: &str) -> Result<Self, EnvError> {
+        let mut env = MetaWorld::with_camera(task, 0, false, &camera)?;
+        // gymnasium renders only after a reset.
+        roved_actor::env::Env::reset(&mut env)?;
+        Ok(Worker { env, backbone, instance: instance.to_string(), camera, time: WorkTime::default() })
+    }
+
+    pub fn backbone(&self) -> &dyn Backbone {
+        self.backbone.as_ref()
+    }
+
+    /// Renders the frames of `job`.
+    pub fn render(&mut self, job: &FrameJob) -> Result<Vec<Rgb8>, EnvError> {
+        let (w, h) = (self.camera.width, self.camera.height);
+        job.frames
+            .iter()
+            .map(|f| {
+                let snap = SimSnapshot { scene: job.scene.0.clone(), state: f.state.0.clone() };
+                Ok(Rgb8 { width: w, height: h, data: self.env.render_snapshot(&snap)? })
+            })
+            .collect()
+    }
+
+    /// Renders and embeds `job`'s frames.
+    pub fn embed(&mut self, job: &FrameJob) -> Result<FrameEmbeddings, LabelError> {
+        let t = Instant::now();
+        let frames = self.render(job)?;
+        let t2 = Instant::now();
+        let data = self.backbone.embed_frames(&frames).map_err(roved_vle::BackboneError::from)?;
+        self.time.render += t2 - t;
+        self.time.embed += t2.elapsed();
+        self.time.frames += frames.len() as u64;
+        self.time.jobs += 1;
+        Ok(FrameEmbeddings {
+            job_id: job.job_id,
+            actor: job.actor,
+            seqs: job.frames.iter().map(|f| f.seq).collect(),
+            dim: self.backbone.embed_dim() as u32,
+            data: Floats(data),
+            replica: self.instance.clone(),
+            backbone: self.backbone.name().to_string(),
+        })
+    }
+}

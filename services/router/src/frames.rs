@@ -1,0 +1,265 @@
+//! The router's second job (issue 4): every transition's frame rendered
+//! and embedded once, by whichever labeller replica is free.
+//!
+//! Transitions come in from the actor; [`jobs_of`] cuts them into frame
+//! jobs; a [`Pool`] picks a replica per job by outstanding load and takes
+//! back the jobs of a replica whose liveliness token goes away; each
+//! job's first valid result is published to the learner, once.
+
+use crate::pool::Pool;
+use roved_proto::{encode, FrameEmbeddings, FrameJob, FrameState, Keys, TransitionBatch};
+use roved_runtime::config::VleSection;
+use roved_runtime::service::{decode_counted, decode_reply};
+use roved_runtime::Service;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use zenoh::sample::SampleKind;
+
+/// Why a batch's frames could not be made into jobs.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum JobError {
+    #[error("transition {seq} has no simulator state (is the actor's vle.replicas > 0?)")]
+    NoState { seq: u64 },
+    #[error("no scene for episode {episode} in the batch")]
+    NoScene { episode: u64 },
+}
+
+/// Frame jobs of at most `per_job` frames, each of one episode, ids from
+/// `next_id` on. A batch with a transition lacking its state or scene is
+/// refused whole (nothing half-done).
+pub fn jobs_of(batch: &TransitionBatch, per_job: usize, next_id: &mut u64) -> Result<Vec<FrameJob>, JobError> {
+    let mut jobs: Vec<FrameJob> = Vec::new();
+    for t in &batch.transitions {
+        let state = t.sim_state.clone().ok_or(JobError::NoState { seq: t.seq })?;
+        let frame = FrameState { seq: t.seq, state };
+        match jobs.last_mut() {
+            Some(j) if j.episode == t.episode && j.frames.len() < per_job => j.frames.push(frame),
+            _ => {
+                let scene = batch.scene(t.episode).ok_or(JobError::NoScene { episode: t.episode })?.clone();
+                jobs.push(FrameJob { job_id: 0, actor: batch.actor, episode: t.episode, scene, frames: vec![frame] });
+            }
+        }
+    }
+    for j in &mut jobs {
+        j.job_id = *next_id;
+        *next_id += 1;
+    }
+    Ok(jobs)
+}
+
+/// Whether a replica's answer is the embedding of exactly this job.
+pub fn answers(job: &FrameJob, e: &FrameEmbeddings) -> bool {
+    e.is_consistent() && e.job_id == job.job_id && e.actor == job.actor && e.seqs.len() == job.frames.len() && e.seqs.iter().zip(&job.frames).all(|(s, f)| *s == f.seq)
+}
+
+/// Counts for the heartbeat.
+#[derive(Default)]
+pub struct FrameFigures {
+    pub frames_published: AtomicU64,
+    pub jobs_published: AtomicU64,
+    pub jobs_resent: AtomicU64,
+    pub stale_results: AtomicU64,
+    pub replicas: AtomicU64,
+    pub queued: AtomicU64,
+}
+
+enum Event {
+    Batch(TransitionBatch),
+    Join(String),
+    Leave(String),
+    Done { id: u64, replica: String, result: Result<FrameEmbeddings, String> },
+    Retry { id: u64, replica: String },
+}
+
+/// Runs the frame dispatch until shutdown.
+pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()> {
+    let cfg: VleSection = svc.config.vle.clone();
+    let keys: Keys = svc.keys.clone();
+    let m = &svc.metrics;
+    let jobs_total = m.counter_vec("router_frame_jobs_total", "Frame jobs by outcome", &["outcome"]);
+    let frames_total = m.counter_vec("router_frames_embedded_total", "Frames embedded and passed to the learner, by replica", &["replica"]);
+    let bad_batches = m.counter_vec("router_frame_batches_refused_total", "Transition batches whose frames could not be made into jobs", &["reason"]);
+    let replicas_gauge = m.gauge("router_labeller_replicas", "Live labeller replicas");
+    let queued_gauge = m.gauge("router_frame_jobs_queued", "Frame jobs waiting for a replica");
+
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Event>();
+    let (t, malformed, topic) = (tx.clone(), m.malformed.clone(), keys.transitions());
+    let _transitions = svc
+        .session
+        .declare_subscriber(keys.transitions())
+        .callback(move |s| {
+            if let Some(b) = decode_counted::<TransitionBatch>(&malformed, &topic, &s.payload().to_bytes()) {
+                let _ = t.send(Event::Batch(b));
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe transitions: {e}"))?;
+    let (t, k) = (tx.clone(), keys.clone());
+    let _alive = svc
+        .session
+        .liveliness()
+        .declare_subscriber(keys.alive_any("labeller"))
+        .history(true)
+        .callback(move |s| {
+            if let Some(name) = k.instance_of(s.key_expr().as_str()) {
+                let _ = t.send(if s.kind() == SampleKind::Put { Event::Join(name) } else { Event::Leave(name) });
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("follow labeller liveliness: {e}"))?;
+    let publisher = svc
+        .session
+        .declare_publisher(keys.embeddings())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .map_err(|e| anyhow::anyhow!("declare embeddings publisher: {e}"))?;
+
+    let mut pool: Pool<FrameJob> = Pool::new(cfg.max_inflight);
+    let mut next_id = 0u64;
+    let timeout = Duration::from_secs_f64(cfg.job_timeout_s);
+    loop {
+        let ev = tokio::select! {
+            ev = rx.recv() => match ev { Some(ev) => ev, None => break },
+            _ = svc.shutdown.wait() => break,
+        };
+        match ev {
+            Event::Batch(b) => match jobs_of(&b, cfg.frames_per_job, &mut next_id) {
+                Ok(jobs) => jobs.into_iter().for_each(|j| pool.submit(j.job_id, j)),
+                Err(e) => {
+                    let reason = match e {
+                        JobError::NoState { .. } => "no_state",
+                        JobError::NoScene { .. } => "no_scene",
+                    };
+                    bad_batches.with_label_values(&[reason]).inc();
+                    tracing::warn!(error = %e, "transition batch refused for embedding");
+                }
+            },
+            Event::Join(r) => {
+                if pool.join(&r) {
+                    tracing::info!(replica = %r, "labeller replica joined");
+                }
+            }
+            Event::Leave(r) => {
+                let n = pool.leave(&r);
+                jobs_total.with_label_values(&["resent"]).inc_by(n as u64);
+                figures.jobs_resent.fetch_add(n as u64, Ordering::Relaxed);
+                tracing::warn!(replica = %r, resent = n, "labeller replica left; its jobs go to the others");
+            }
+            Event::Done { id, replica, result: Ok(e) } => match pool.complete(id) {
+                Some(job) if answers(&job, &e) => {
+                    publisher.put(encode(&e)).await.map_err(|e| anyhow::anyhow!("publish embeddings: {e}"))?;
+                    jobs_total.with_label_values(&["done"]).inc();
+                    frames_total.with_label_values(&[&replica]).inc_by(e.seqs.len() as u64);
+                    figures.frames_published.fetch_add(e.seqs.len() as u64, Ordering::Relaxed);
+                    figures.jobs_published.fetch_add(1, Ordering::Relaxed);
+                }
+                Some(job) => {
+                    tracing::warn!(job = id, %replica, "an answer that does not match its job; sending the job again");
+                    jobs_total.with_label_values(&["mismatched"]).inc();
+                    pool.submit(id, job);
+                }
+                None => {
+                    jobs_total.with_label_values(&["stale"]).inc();
+                    figures.stale_results.fetch_add(1, Ordering::Relaxed);
+                }
+            },
+            Event::Done { id, replica, result: Err(e) } => {
+                jobs_total.with_label_values(&["failed"]).inc();
+                tracing::warn!(job = id, %replica, error = %e, "frame job failed; it goes back in the queue shortly");
+                // The job stays counted at the replica for a moment, so a
+                // replica that is going away is not sent it straight back.
+                let t = tx.clone();
+                tokio::spawn(async move {
+                    tokio::time::sleep(Duration::from_millis(500)).await;
+                    let _ = t.send(Event::Retry { id, replica });
+                });
+            }
+            Event::Retry { id, replica } => {
+                if pool.fail(id, &replica) {
+                    jobs_total.with_label_values(&["resent"]).inc();
+                    figures.jobs_resent.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        while let Some((replica, id, job)) = pool.next() {
+            let (session, key, t) = (svc.session.clone(), keys.labeller_embed(&replica), tx.clone());
+            tokio::spawn(async move {
+                let result = ask(&session, key, &job, timeout).await;
+                let _ = t.send(Event::Done { id, replica, result });
+            });
+        }
+        replicas_gauge.set(pool.replicas() as f64);
+        queued_gauge.set(pool.queued() as f64);
+        figures.replicas.store(pool.replicas() as u64, Ordering::Relaxed);
+        figures.queued.store(pool.queued() as u64, Ordering::Relaxed);
+    }
+    Ok(())
+}
+
+async fn ask(session: &zenoh::Session, key: String, job: &FrameJob, timeout: Duration) -> Result<FrameEmbeddings, String> {
+    let replies = session.get(key).payload(encode(job)).timeout(timeout).await.map_err(|e| format!("query: {e}"))?;
+    let reply = replies.recv_async().await.map_err(|_| format!("no reply within {timeout:?}"))?;
+    decode_reply::<FrameEmbeddings>(&reply)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use roved_proto::{Doubles, EpisodeScene, Floats, Transition};
+
+    fn tr(seq: u64, episode: u64) -> Transition {
+        Transition {
+            seq,
+            episode,
+            t: 0,
+            obs: Floats(vec![]),
+            action: Floats(vec![]),
+            next_obs: Floats(vec![]),
+            terminated: false,
+            truncated: false,
+            gt_reward: 0.0,
+            success: false,
+            sim_state: Some(Doubles(vec![seq as f64])),
+        }
+    }
+
+    fn scene(episode: u64) -> EpisodeScene {
+        EpisodeScene { episode, data: Doubles(vec![episode as f64; 2]) }
+    }
+
+    #[test]
+    fn batches_are_cut_per_episode_and_size_with_fresh_ids() {
+        let b = TransitionBatch { actor: 2, transitions: (0..7).map(|s| tr(s, if s < 5 { 1 } else { 2 })).collect(), scenes: vec![scene(1), scene(2)] };
+        let mut id = 10;
+        let jobs = jobs_of(&b, 2, &mut id).unwrap();
+        let shape: Vec<(u64, u64, Vec<u64>)> = jobs.iter().map(|j| (j.job_id, j.episode, j.frames.iter().map(|f| f.seq).collect())).collect();
+        assert_eq!(shape, [(10, 1, vec![0, 1]), (11, 1, vec![2, 3]), (12, 1, vec![4]), (13, 2, vec![5, 6])]);
+        assert_eq!(id, 14);
+        assert_eq!(jobs[3].scene, Doubles(vec![2.0; 2]));
+        assert_eq!(jobs[0].frames[1].state, Doubles(vec![1.0]));
+        assert!(jobs.iter().all(|j| j.actor == 2));
+    }
+
+    #[test]
+    fn a_batch_without_state_or_scene_is_refused_whole() {
+        let mut id = 0;
+        let mut b = TransitionBatch { actor: 0, transitions: vec![tr(0, 1), Transition { sim_state: None, ..tr(1, 1) }], scenes: vec![scene(1)] };
+        assert_eq!(jobs_of(&b, 25, &mut id), Err(JobError::NoState { seq: 1 }));
+        b.transitions.pop();
+        b.scenes.clear();
+        assert_eq!(jobs_of(&b, 25, &mut id), Err(JobError::NoScene { episode: 1 }));
+        assert_eq!(id, 0, "no ids used");
+    }
+
+    #[test]
+    fn only_an_exact_answer_is_accepted() {
+        let b = TransitionBatch { actor: 0, transitions: vec![tr(4, 1), tr(5, 1)], scenes: vec![scene(1)] };
+        let job = jobs_of(&b, 25, &mut 3).unwrap().remove(0);
+        let ok = FrameEmbeddings { job_id: 3, actor: 0, seqs: vec![4, 5], dim: 2, data: Floats(vec![1.0, 0.0, 0.0, 1.0]), replica: "r".into(), backbone: "roved".into() };
+        assert!(answers(&job, &ok));
+        assert!(!answers(&job, &FrameEmbeddings { seqs: vec![5, 4], ..ok.clone() }));
+        assert!(!answers(&job, &FrameEmbeddings { job_id: 4, ..ok.clone() }));
+        assert!(!answers(&job, &FrameEmbeddings { data: Floats(vec![1.0; 3]), ..ok }));
+    }
+}
