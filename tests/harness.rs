@@ -158,11 +158,15 @@ pub fn fig(summary: &serde_json::Value, svc: &str, f: &str) -> f64 {
 }
 
 
-/// The pid of the running process whose command line has every one of
-/// `parts` (e.g. a binary, `--instance`, its name, a run directory).
-pub fn pid_of(parts: &[&str]) -> Option<i32> {
+/// The pid of the running process started in `cwd` whose command line has
+/// every one of `parts` (e.g. a binary, `--instance`, its name).
+pub fn pid_of(cwd: &std::path::Path, parts: &[&str]) -> Option<i32> {
+    let cwd = std::fs::canonicalize(cwd).ok()?;
     std::fs::read_dir("/proc").ok()?.filter_map(|e| e.ok()).find_map(|e| {
         let pid: i32 = e.file_name().to_str()?.parse().ok()?;
+        if std::fs::read_link(e.path().join("cwd")).ok()? != cwd {
+            return None;
+        }
         let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
         let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
         parts.iter().all(|p| args.iter().any(|a| a.contains(p))).then_some(pid)

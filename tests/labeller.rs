@@ -39,7 +39,8 @@ fn a_replica_killed_mid_run_loses_no_frame_and_embeds_none_twice() {
         run.dir.0.display()
     );
     let rd = run.dir.0.join("runs").join(name);
-    let pid = pid_of(&["roved-labeller", "labeller-0", &rd.display().to_string()]).expect("labeller-0's process");
+    // The launcher runs it in the test's directory with `--instance labeller-0`.
+    let pid = pid_of(&run.dir.0, &["roved-labeller", "labeller-0"]).expect("labeller-0's process");
     // SAFETY: a signal to a process this test's launcher started.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
     let killed_after = frames(1);

@@ -65,7 +65,17 @@ impl Keys {
     pub fn labeller_embed(&self, instance: &str) -> String {
         self.key(&format!("labeller/{instance}/embed"))
     }
-    /// The instance named by a liveliness key of [`Keys::alive_any`].
+    /// Liveliness token of a labeller replica ready for frame jobs (declared
+    /// once its model is loaded and its queryable is up).
+    pub fn labeller_ready(&self, instance: &str) -> String {
+        self.key(&format!("ready/labeller/{instance}"))
+    }
+    /// Every ready labeller replica's token.
+    pub fn labeller_ready_any(&self) -> String {
+        self.key("ready/labeller/*")
+    }
+    /// The instance named by a liveliness key of [`Keys::alive_any`] or
+    /// [`Keys::labeller_ready_any`].
     pub fn instance_of(&self, alive_key: &str) -> Option<String> {
         alive_key.rsplit('/').next().filter(|s| !s.is_empty()).map(str::to_string)
     }

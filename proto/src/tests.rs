@@ -206,4 +206,6 @@ fn frame_embeddings_consistency_and_instance_keys() {
     let k = Keys::new("run").unwrap();
     assert_eq!(k.labeller_embed("labeller-2"), "roved/run/labeller/labeller-2/embed");
     assert_eq!(k.instance_of(&k.alive("labeller", "labeller-2")).as_deref(), Some("labeller-2"));
+    assert_eq!(k.instance_of(&k.labeller_ready("labeller-2")).as_deref(), Some("labeller-2"));
+    assert_eq!(k.labeller_ready_any(), "roved/run/ready/labeller/*");
 }

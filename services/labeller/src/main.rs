@@ -63,6 +63,14 @@ async fn main() -> anyhow::Result<()> {
         .declare_queryable(svc.keys.labeller_embed(&svc.instance))
         .await
         .map_err(|e| anyhow::anyhow!("declare queryable: {e}"))?;
+    // Only now may the router send work: the model is loaded and the
+    // queryable is up.
+    let _ready = svc
+        .session
+        .liveliness()
+        .declare_token(svc.keys.labeller_ready(&svc.instance))
+        .await
+        .map_err(|e| anyhow::anyhow!("declare readiness token: {e}"))?;
     tracing::info!(backbone, dim, frame_size = svc.config.vle.frame_size(), "serving frame jobs");
     let t = time.clone();
     svc.spawn_heartbeat(move || {

@@ -99,7 +99,7 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
     let _alive = svc
         .session
         .liveliness()
-        .declare_subscriber(keys.alive_any("labeller"))
+        .declare_subscriber(keys.labeller_ready_any())
         .history(true)
         .callback(move |s| {
             if let Some(name) = k.instance_of(s.key_expr().as_str()) {

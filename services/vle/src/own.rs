@@ -1,8 +1,12 @@
 //! roved's own VLE, trained here by `roved vle pretrain` (see
 //! [`crate::pretrain`]) because no CLIP-like weights can be downloaded:
 //!
-//! - F_I: a small CNN on 64 x 64 frames (four stride-2 convolutions, two
-//!   linear layers), sized so that rendering, not embedding, is the cost;
+//! - F_I: a small CNN on 64 x 64 frames (four 2 x 2 stride-2 convolutions
+//!   with ReLU, two linear layers), sized so that rendering, not embedding,
+//!   is the cost. A 2 x 2 stride-2 convolution sees each input pixel once,
+//!   so it is computed exactly as a matrix product on 2 x 2 patches (fast
+//!   forward and backward in candle, whose CPU transposed convolution is
+//!   slow);
 //! - F_L: the pretrained all-MiniLM-L6-v2 sentence encoder, frozen, with a
 //!   learned linear projection into the same space.
 //!
@@ -15,34 +19,61 @@ use crate::minilm::SentenceEncoder;
 use crate::preprocess::{resize_bicubic, Rgb8};
 use crate::BackboneError;
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, VarMap};
+use candle_nn::{Linear, VarBuilder, VarMap};
 use std::path::Path;
 
 /// Side of the frames the image tower takes.
 pub const IMAGE_SIZE: usize = 64;
 /// Size of the embeddings.
 pub const EMBED_DIM: usize = 128;
-/// Output channels of the four convolutions (kernel 4, stride 2, pad 1:
-/// 64 -> 32 -> 16 -> 8 -> 4).
-const CHANNELS: [usize; 4] = [16, 32, 64, 128];
+/// Output channels of the four 2 x 2 stride-2 convolutions
+/// (64 -> 32 -> 16 -> 8 -> 4 pixels a side).
+const CHANNELS: [usize; 4] = [32, 64, 128, 128];
 const HIDDEN: usize = 256;
 /// all-MiniLM-L6-v2's width.
 pub const TEXT_DIM: usize = 384;
 
+/// A 2 x 2 stride-2 convolution, weights in the usual `[out, in, 2, 2]`
+/// layout, on channels-last maps `[n, h, w, in]` -> `[n, h/2, w/2, out]`.
+struct PatchConv {
+    /// `[in * 4, out]`: the weight flattened as (in, ky, kx), transposed.
+    w: Tensor,
+    b: Tensor,
+}
+
+impl PatchConv {
+    fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
+        // PyTorch's Conv2d default init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+        let bound = 1.0 / ((cin * 4) as f64).sqrt();
+        let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
+        let w = vb.get_with_hints((cout, cin, 2, 2), "weight", init)?;
+        let b = vb.get_with_hints(cout, "bias", init)?;
+        Ok(PatchConv { w: w.reshape((cout, cin * 4))?.t()?, b })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, h, w, c) = x.dims4()?;
+        // [n, h/2, 2, w/2, 2, c] -> [n, h/2, w/2, c, 2, 2]: each output
+        // pixel's patch, ordered as the weight's (in, ky, kx).
+        let p = x.reshape((n, h / 2, 2, w / 2, 2, c))?.permute((0, 1, 3, 5, 2, 4))?.contiguous()?;
+        let p = p.reshape((n * (h / 2) * (w / 2), c * 4))?;
+        p.matmul(&self.w)?.broadcast_add(&self.b)?.reshape((n, h / 2, w / 2, ()))
+    }
+}
+
 /// The image tower F_I (before normalisation).
 pub struct ImageTower {
-    convs: Vec<Conv2d>,
+    convs: Vec<PatchConv>,
     fc1: Linear,
     fc2: Linear,
 }
 
 impl ImageTower {
     pub fn new(vb: VarBuilder) -> Result<Self> {
-        let cfg = Conv2dConfig { stride: 2, padding: 1, ..Default::default() };
         let mut convs = Vec::new();
         let mut cin = 3;
         for (i, &c) in CHANNELS.iter().enumerate() {
-            convs.push(candle_nn::conv2d(cin, c, 4, cfg, vb.pp(format!("conv{i}")))?);
+            convs.push(PatchConv::new(cin, c, vb.pp(format!("conv{i}")))?);
             cin = c;
         }
         let side = IMAGE_SIZE >> CHANNELS.len();
@@ -53,7 +84,7 @@ impl ImageTower {
 
     /// Features `[n, EMBED_DIM]` of pixels `[n, 3, 64, 64]` ([`frame_pixels`]).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
+        let mut h = x.permute((0, 2, 3, 1))?; // channels last
         for c in &self.convs {
             h = c.forward(&h)?.relu()?;
         }
@@ -187,6 +218,21 @@ mod tests {
         let big = Rgb8 { width: 96, height: 96, data: vec![51; 96 * 96 * 3] };
         let p = frame_pixels(&[big]);
         assert!(p.iter().all(|&v| (v - (0.2 - 0.5) / 0.25).abs() < 1e-6));
+    }
+
+    #[test]
+    fn a_patch_conv_is_candles_2x2_stride_2_convolution() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let pc = PatchConv::new(3, 5, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+        let x = Tensor::randn(0f32, 1f32, (2, 3, 8, 6), &dev).unwrap();
+        let w = vm.data().lock().unwrap()["weight"].as_tensor().clone();
+        let b = vm.data().lock().unwrap()["bias"].as_tensor().clone();
+        let cfg = candle_nn::Conv2dConfig { stride: 2, ..Default::default() };
+        let want = candle_nn::Conv2d::new(w, Some(b), cfg).forward(&x).unwrap(); // n, 5, 4, 3
+        let got = pc.forward(&x.permute((0, 2, 3, 1)).unwrap()).unwrap().permute((0, 3, 1, 2)).unwrap();
+        let d: f32 = (got - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+        assert!(d < 1e-5, "{d}");
     }
 
     #[test]
