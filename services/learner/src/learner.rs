@@ -542,6 +542,31 @@ mod tests {
     }
 
     #[test]
+    fn embeddings_wait_for_their_transitions_and_are_stored_once() {
+        let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
+        let emb = |seqs: Vec<u64>| {
+            let data = seqs.iter().flat_map(|&s| [s as f32, 1.0]).collect();
+            FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into() }
+        };
+        feed(&mut l, 0, 10);
+        // Steps 8..12: two stored now, two wait for their transitions.
+        l.add_embeddings(&emb(vec![8, 9, 10, 11]));
+        assert_eq!((l.replay.embedded(), l.missing_embeddings()), (2, 8));
+        feed(&mut l, 10, 12);
+        assert_eq!((l.replay.embedded(), l.missing_embeddings()), (4, 8));
+        let i = l.replay.slot_of(0, 11).unwrap();
+        assert_eq!(l.replay.embedding(i), Some(&[11.0, 1.0][..]));
+        // Again for 9: counted, not stored over the first.
+        l.add_embeddings(&FrameEmbeddings { data: Floats(vec![-1.0, -1.0]), ..emb(vec![9]) });
+        assert_eq!(l.replay.embedding(l.replay.slot_of(0, 9).unwrap()), Some(&[9.0, 1.0][..]));
+        // Inconsistent sizes are refused whole.
+        l.add_embeddings(&FrameEmbeddings { dim: 3, ..emb(vec![0, 1]) });
+        assert_eq!(l.embeddings, EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1 });
+        l.add_embeddings(&emb((0..8).collect()));
+        assert_eq!(l.missing_embeddings(), 0);
+    }
+
+    #[test]
     fn a_checkpoint_restores_the_run_where_it_stopped() {
         let c = cfg(Method::Pebble);
         let mut l = Learner::new(&c, 3, 2).unwrap();

@@ -62,6 +62,8 @@ pub struct FrameFigures {
     pub stale_results: AtomicU64,
     pub replicas: AtomicU64,
     pub queued: AtomicU64,
+    /// Milliseconds from the first job sent to the latest result passed on.
+    pub busy_ms: AtomicU64,
 }
 
 enum Event {
@@ -118,6 +120,7 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
     let mut pool: Pool<FrameJob> = Pool::new(cfg.max_inflight);
     let mut next_id = 0u64;
     let timeout = Duration::from_secs_f64(cfg.job_timeout_s);
+    let mut first_sent: Option<std::time::Instant> = None;
     loop {
         let ev = tokio::select! {
             ev = rx.recv() => match ev { Some(ev) => ev, None => break },
@@ -153,6 +156,9 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
                     frames_total.with_label_values(&[&replica]).inc_by(e.seqs.len() as u64);
                     figures.frames_published.fetch_add(e.seqs.len() as u64, Ordering::Relaxed);
                     figures.jobs_published.fetch_add(1, Ordering::Relaxed);
+                    if let Some(t) = first_sent {
+                        figures.busy_ms.store(t.elapsed().as_millis() as u64, Ordering::Relaxed);
+                    }
                 }
                 Some(job) => {
                     tracing::warn!(job = id, %replica, "an answer that does not match its job; sending the job again");
@@ -183,6 +189,7 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
             }
         }
         while let Some((replica, id, job)) = pool.next() {
+            first_sent.get_or_insert_with(std::time::Instant::now);
             let (session, key, t) = (svc.session.clone(), keys.labeller_embed(&replica), tx.clone());
             tokio::spawn(async move {
                 let result = ask(&session, key, &job, timeout).await;

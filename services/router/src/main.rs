@@ -41,6 +41,7 @@ async fn main() -> anyhow::Result<()> {
             ("stale_results".into(), g(&f.stale_results)),
             ("labeller_replicas".into(), g(&f.replicas)),
             ("jobs_queued".into(), g(&f.queued)),
+            ("embedding_busy_s".into(), g(&f.busy_ms) / 1000.0),
         ];
         (v, false)
     });

@@ -78,6 +78,13 @@ pub fn pretraining_tasks() -> Vec<&'static str> {
     SENTENCES.iter().map(|(t, _)| *t).filter(|t| !EVAL_TASKS.contains(t)).collect()
 }
 
+/// Eight pretraining tasks held out to choose pretraining settings on tasks
+/// the model has not seen, without looking at the evaluation tasks: every
+/// fifth of [`pretraining_tasks`] from the third on (a fixed rule).
+pub fn validation_tasks() -> Vec<&'static str> {
+    pretraining_tasks().into_iter().skip(2).step_by(5).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -90,6 +97,9 @@ mod tests {
         let pre = pretraining_tasks();
         assert_eq!(pre.len(), 42);
         assert!(pre.iter().all(|t| !EVAL_TASKS.contains(t)));
+        let val = validation_tasks();
+        assert_eq!(val.len(), 8);
+        assert!(val.iter().all(|t| pre.contains(t)));
         let mut names: Vec<_> = SENTENCES.iter().map(|(t, _)| *t).collect();
         names.dedup();
         assert_eq!(names.len(), 50, "sorted and unique");

@@ -23,7 +23,7 @@ use roved_labeller::{episodes, Worker};
 use roved_proto::{Doubles, FrameJob, FrameState};
 use roved_vle::minilm::SentenceEncoder;
 use roved_vle::pretrain::{pretrain, Kind, PretrainConfig, TrainEpisode};
-use roved_vle::tasks::{pretraining_tasks, sentence, EVAL_TASKS, SENTENCES};
+use roved_vle::tasks::{pretraining_tasks, sentence, validation_tasks, EVAL_TASKS, SENTENCES};
 use roved_vle::{Backbone, BackboneSpec};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -44,6 +44,12 @@ enum Plan {
     Train,
     /// Report: 2 expert, 2 noisy 0.5, 2 random; every step.
     Report,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum TaskSet {
+    Eval,
+    Validation,
 }
 
 #[derive(Subcommand)]
@@ -77,6 +83,15 @@ enum Cmd {
         jobs: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Weight of the sentence-free ranking term (0: off).
+        #[arg(long, default_value_t = 0.0)]
+        generic_weight: f64,
+        /// Also rank goal frames over early expert frames.
+        #[arg(long)]
+        goal_over_early: bool,
+        /// Leave the validation tasks out (to choose settings with `report --tasks validation`).
+        #[arg(long)]
+        hold_out_validation: bool,
     },
     /// Measure the VLE on the evaluation tasks.
     Report {
@@ -95,6 +110,9 @@ enum Cmd {
         jobs: usize,
         #[arg(long, default_value_t = 7)]
         seed: u64,
+        /// Which tasks: the 8 evaluation tasks, or the 8 held-out validation tasks.
+        #[arg(long, value_enum, default_value = "eval")]
+        tasks: TaskSet,
     },
     /// Frames rendered and embedded per second by `replicas` processes at once.
     Throughput {
@@ -119,8 +137,17 @@ enum Cmd {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().cmd {
         Cmd::Collect { task, dir, plan, venv, seed } => collect(&task, &dir, plan, &venv, seed),
-        Cmd::Pretrain { venv, data, out, steps, jobs, seed } => run_pretrain(&venv, &data, &out, steps, jobs, seed),
-        Cmd::Report { venv, weights, data, out, pairs, jobs, seed } => run_report(&venv, &weights, &data, &out, pairs, jobs, seed),
+        Cmd::Pretrain { venv, data, out, steps, jobs, seed, generic_weight, goal_over_early, hold_out_validation } => {
+            let cfg = PretrainConfig { steps, seed, generic_weight, goal_over_early, ..Default::default() };
+            run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation)
+        }
+        Cmd::Report { venv, weights, data, out, pairs, jobs, seed, tasks } => {
+            let list = match tasks {
+                TaskSet::Eval => EVAL_TASKS.to_vec(),
+                TaskSet::Validation => validation_tasks(),
+            };
+            run_report(&venv, &weights, &data, &out, &list, pairs, jobs, seed)
+        }
         Cmd::Throughput { venv, backbone, weights, frames, replicas, worker } => {
             if worker {
                 throughput_worker(&venv, &backbone, &weights, frames)
@@ -192,9 +219,14 @@ fn task_index(task: &str) -> usize {
     SENTENCES.iter().position(|(t, _)| *t == task).expect("a Meta-World task")
 }
 
-fn run_pretrain(venv: &Path, data: &Path, out: &Path, steps: usize, jobs: usize, seed: u64) -> anyhow::Result<()> {
-    let tasks = pretraining_tasks();
-    collect_all(venv, data, &tasks, "train", jobs, seed)?;
+fn run_pretrain(venv: &Path, data: &Path, out: &Path, cfg: &PretrainConfig, jobs: usize, hold_out_validation: bool) -> anyhow::Result<()> {
+    let steps = cfg.steps;
+    let mut tasks = pretraining_tasks();
+    if hold_out_validation {
+        let val = validation_tasks();
+        tasks.retain(|t| !val.contains(t));
+    }
+    collect_all(venv, data, &tasks, "train", jobs, cfg.seed)?;
     let mut train = Vec::new();
     let mut frames = 0;
     for t in &tasks {
@@ -207,10 +239,9 @@ fn run_pretrain(venv: &Path, data: &Path, out: &Path, steps: usize, jobs: usize,
     let experts_ok = train.iter().filter(|e| e.kind == Kind::Expert && e.success_at.is_some()).count();
     println!("pretraining on {} tasks, {} episodes, {frames} frames ({experts_ok} expert episodes reached success)", tasks.len(), train.len());
     let text = sentences_features(venv)?;
-    let cfg = PretrainConfig { steps, seed, ..Default::default() };
     let started = Instant::now();
     let mut logs = Vec::new();
-    let vm = pretrain(&train, &text, &cfg, |l| {
+    let vm = pretrain(&train, &text, cfg, |l| {
         logs.push(*l);
         if l.step % 100 == 0 || l.step + 1 == steps {
             let recent = &logs[logs.len().saturating_sub(50)..];
@@ -238,16 +269,17 @@ fn run_pretrain(venv: &Path, data: &Path, out: &Path, steps: usize, jobs: usize,
     Ok(())
 }
 
-fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, pairs: usize, jobs: usize, seed: u64) -> anyhow::Result<()> {
-    collect_all(venv, data, &EVAL_TASKS, "report", jobs, seed)?;
+#[allow(clippy::too_many_arguments)]
+fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, tasks: &[&str], pairs: usize, jobs: usize, seed: u64) -> anyhow::Result<()> {
+    collect_all(venv, data, tasks, "report", jobs, seed)?;
     let vle = roved_vle::load(&BackboneSpec::Roved { weights: weights.to_path_buf(), venv: venv.to_path_buf() })?;
     std::fs::create_dir_all(out)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut rows = Vec::new();
     let mut curves = serde_json::Map::new();
-    for task in EVAL_TASKS {
+    for &task in tasks {
         let eps: Vec<Episode> = episodes::load(data, task)?;
-        let text = vle.embed_sentences(&[sentence(task).expect("eval task sentence")])?;
+        let text = vle.embed_sentences(&[sentence(task).expect("a task sentence")])?;
         let rewards: Vec<Vec<f32>> = eps.iter().map(|e| -> anyhow::Result<Vec<f32>> { Ok(roved_vle::vle_rewards(&vle.embed_frames(&e.frames)?, &text)) }).collect::<Result<_, _>>()?;
         // Spearman along expert trajectories, up to the first success.
         let mut rhos = Vec::new();
@@ -269,7 +301,10 @@ fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, pairs: usize
         println!("{task:<18} spearman {:?}  label accuracy {:.3} on {counted} pairs  (experts reaching success: {succ}/2)", rhos.iter().map(|r| (r * 1000.0).round() / 1000.0).collect::<Vec<_>>(), agree);
         rows.push(serde_json::json!({"task": task, "spearman": rhos, "label_accuracy": agree, "pairs": counted, "expert_successes": succ}));
     }
-    let report = serde_json::json!({"weights": weights.display().to_string(), "seed": seed, "segment_len": 50, "tasks": rows});
+    let accs: Vec<f64> = rows.iter().filter_map(|r| r["label_accuracy"].as_f64()).collect();
+    let mean = accs.iter().sum::<f64>() / accs.len().max(1) as f64;
+    println!("mean label accuracy {mean:.3}");
+    let report = serde_json::json!({"weights": weights.display().to_string(), "seed": seed, "segment_len": 50, "mean_label_accuracy": mean, "tasks": rows});
     std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
     std::fs::write(out.join("curves.json"), serde_json::to_string(&curves)?)?;
     let script = out.join(".plot_vle.py");
