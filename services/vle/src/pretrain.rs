@@ -15,11 +15,6 @@
 //!   and `softplus(-(s(o_goal) - s(o_neg)) / rank_temperature)` against the
 //!   task's own sentence, so that later expert frames sit closer to it.
 //!
-//! With `generic_weight > 0`, the time-contrastive term is also applied
-//! against the sentence-free embedding `F_L(0)` (the text projection's bias
-//! alone), weighted so: a task-independent notion of progress that unseen
-//! sentences, whose projected part is least reliable, still carry.
-//!
 //! Frames are shifted by up to `shift` pixels (edges repeated) as
 //! augmentation. The MiniLM sentence features are computed once, outside.
 
@@ -59,14 +54,12 @@ pub struct PretrainConfig {
     pub rank_temperature: f64,
     pub min_gap: u32,
     pub shift: i32,
-    pub generic_weight: f64,
-    pub goal_over_early: bool,
     pub seed: u64,
 }
 
 impl Default for PretrainConfig {
     fn default() -> Self {
-        PretrainConfig { steps: 1500, tasks_per_batch: 32, lr: 3e-4, weight_decay: 1e-4, temperature: 0.1, rank_temperature: 0.05, min_gap: 10, shift: 4, generic_weight: 0.0, goal_over_early: false, seed: 1 }
+        PretrainConfig { steps: 1500, tasks_per_batch: 32, lr: 3e-4, weight_decay: 1e-4, temperature: 0.1, rank_temperature: 0.05, min_gap: 10, shift: 4, seed: 1 }
     }
 }
 
@@ -175,21 +168,10 @@ pub fn pretrain(data: &[TrainEpisode], text_features: &Tensor, cfg: &PretrainCon
         let labels = Tensor::arange(0u32, n as u32, &dev)?;
         let nce = ((candle_nn::loss::cross_entropy(&logits, &labels)? + candle_nn::loss::cross_entropy(&logits.t()?, &labels)?)? * 0.5)?;
         let col = |c: usize| own.narrow(1, c, 1);
-        let mut pairs = vec![(col(1)? - col(0)?)?, (col(2)? - col(3)?)?];
-        if cfg.goal_over_early {
-            pairs.push((col(2)? - col(0)?)?);
-        }
-        let margins = Tensor::cat(&pairs, 1)?; // n x 2 (or 3)
+        let margins = Tensor::cat(&[(col(1)? - col(0)?)?, (col(2)? - col(3)?)?], 1)?; // n x 2
         let softplus = |x: &Tensor| -> Result<Tensor> { (x.neg()?.exp()? + 1.0)?.log() };
         let rank = softplus(&(&margins / cfg.rank_temperature)?)?.mean_all()?;
-        let mut loss = (&nce + &rank)?;
-        if cfg.generic_weight > 0.0 {
-            let generic = model.embed_text_features(&Tensor::zeros((1, text_features.dim(1)?), DType::F32, &dev)?)?; // 1, d
-            let g = img.broadcast_mul(&generic.unsqueeze(0)?)?.sum(D::Minus1)?; // n, 4
-            let gc = |c: usize| g.narrow(1, c, 1);
-            let gm = Tensor::cat(&[(gc(1)? - gc(0)?)?, (gc(2)? - gc(3)?)?], 1)?;
-            loss = (loss + (softplus(&(&gm / cfg.rank_temperature)?)?.mean_all()? * cfg.generic_weight)?)?;
-        }
+        let loss = (&nce + &rank)?;
         opt.backward_step(&loss)?;
         let m: Vec<f32> = margins.flatten_all()?.to_vec1()?;
         let best: Vec<u32> = logits.argmax(1)?.to_vec1()?;

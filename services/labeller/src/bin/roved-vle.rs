@@ -83,12 +83,6 @@ enum Cmd {
         jobs: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Weight of the sentence-free ranking term (0: off).
-        #[arg(long, default_value_t = 0.0)]
-        generic_weight: f64,
-        /// Also rank goal frames over early expert frames.
-        #[arg(long)]
-        goal_over_early: bool,
         /// Leave the validation tasks out (to choose settings with `report --tasks validation`).
         #[arg(long)]
         hold_out_validation: bool,
@@ -137,8 +131,8 @@ enum Cmd {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().cmd {
         Cmd::Collect { task, dir, plan, venv, seed } => collect(&task, &dir, plan, &venv, seed),
-        Cmd::Pretrain { venv, data, out, steps, jobs, seed, generic_weight, goal_over_early, hold_out_validation } => {
-            let cfg = PretrainConfig { steps, seed, generic_weight, goal_over_early, ..Default::default() };
+        Cmd::Pretrain { venv, data, out, steps, jobs, seed, hold_out_validation } => {
+            let cfg = PretrainConfig { steps, seed, ..Default::default() };
             run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation)
         }
         Cmd::Report { venv, weights, data, out, pairs, jobs, seed, tasks } => {
