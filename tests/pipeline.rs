@@ -7,14 +7,19 @@ use std::time::Duration;
 use zenoh::Wait;
 
 /// Garbage on every input topic and queryable of every service.
-fn send_garbage(run: &Run, name: &str) -> Vec<String> {
-    let keys = roved_proto::Keys::new(name).unwrap();
+/// A Zenoh session connected to every service of the run.
+fn garbage_session(run: &Run) -> zenoh::Session {
     let z = roved_runtime::config::ZenohSection {
         connect: (0..4).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(),
         ..Default::default()
     };
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
     std::thread::sleep(Duration::from_millis(300));
+    session
+}
+
+fn send_garbage(session: &zenoh::Session, name: &str) -> Vec<String> {
+    let keys = roved_proto::Keys::new(name).unwrap();
     let garbage: &[&[u8]] = &[b"", b"\xff\xfe garbage", &[0x92, 0x63, 0x01], &roved_proto::encode(&42u8)];
     for g in garbage {
         for key in [keys.transitions(), keys.control(), keys.policy_weights()] {
@@ -30,7 +35,6 @@ fn send_garbage(run: &Run, name: &str) -> Vec<String> {
             }
         }
     }
-    session.close().wait().unwrap();
     errors
 }
 
@@ -61,10 +65,13 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
         http_get(&metrics(i), "/metrics").and_then(|t| metric(&t, "roved_malformed_messages_total", &label)).is_some_and(|v| v >= 1.0)
     };
     // A counter once seen stays seen: the tiny run may end soon after.
+    // One session for all of it: the tiny run can be over in seconds, and
+    // each counter must be scraped while its service is still up.
+    let session = garbage_session(&run);
     let mut errors = Vec::new();
     let mut seen = std::collections::HashSet::new();
     let all_counted = wait_until(Duration::from_secs(40), || {
-        errors.extend(send_garbage(&run, name));
+        errors.extend(send_garbage(&session, name));
         for (i, topic) in &expect {
             if counted(*i, topic) {
                 seen.insert((*i, *topic));
@@ -72,6 +79,7 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
         }
         seen.len() == expect.len()
     });
+    session.close().wait().unwrap();
     let missing: Vec<_> = expect.iter().filter(|e| !seen.contains(e)).collect();
     assert!(all_counted, "garbage not counted on {missing:?}");
     assert!(errors.len() >= 2, "router and oracle answer a malformed query with an error: {errors:?}");

@@ -442,7 +442,9 @@ mod tests {
         }
         for engine in [Engine::Fused, Engine::Candle] {
             let mut ens = RewardEnsemble::new(&cfg, &ComputeSection { engine, ..Default::default() }, 3).unwrap();
-            let s = ens.train(&prefs, 150, &mut rng).unwrap();
+            // 300 steps: with candle's unseeded init, 150 left the loss at
+            // 0.50-0.51x its start in some runs, right at the bound.
+            let s = ens.train(&prefs, 300, &mut rng).unwrap();
             assert!(s.last_loss < 0.5 * s.first_loss, "{engine:?}: {s:?}");
             assert!(s.accuracy > 0.85, "{engine:?}: {s:?}");
             let r = ens.predict(&[0.9, 0.0, 0.0, -0.9, 0.0, 0.0], 2).unwrap();
