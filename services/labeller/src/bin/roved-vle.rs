@@ -42,8 +42,7 @@ struct Cli {
 enum Plan {
     /// Pretraining: 2 expert, noisy 0.3, noisy 1.0, random; a frame every 5 steps.
     Train,
-    /// Pretraining, twice the episodes: 4 expert, 2 noisy 0.3, 2 noisy 1.0, 2 random.
-    TrainLarge,
+
     /// Report: 2 expert, 2 noisy 0.5, 2 random; every step.
     Report,
 }
@@ -85,9 +84,6 @@ enum Cmd {
         jobs: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Twice the episodes per task (plan train-large).
-        #[arg(long)]
-        large: bool,
         /// Leave the validation tasks out (to choose settings with `report --tasks validation`).
         #[arg(long)]
         hold_out_validation: bool,
@@ -136,9 +132,9 @@ enum Cmd {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().cmd {
         Cmd::Collect { task, dir, plan, venv, seed } => collect(&task, &dir, plan, &venv, seed),
-        Cmd::Pretrain { venv, data, out, steps, jobs, seed, hold_out_validation, large } => {
+        Cmd::Pretrain { venv, data, out, steps, jobs, seed, hold_out_validation } => {
             let cfg = PretrainConfig { steps, seed, ..Default::default() };
-            run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation, large)
+            run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation)
         }
         Cmd::Report { venv, weights, data, out, pairs, jobs, seed, tasks } => {
             let list = match tasks {
@@ -167,7 +163,6 @@ fn collect(task: &str, dir: &Path, plan: Plan, venv: &Path, seed: u64) -> anyhow
     let mut env = MetaWorld::with_camera(task, seed, false, &camera()).with_context(|| format!("task {task}"))?;
     let (runs, every): (&[(Behaviour, usize)], u32) = match plan {
         Plan::Train => (&[(Behaviour::Expert, 2), (Behaviour::Noisy(0.3), 1), (Behaviour::Noisy(1.0), 1), (Behaviour::Random, 1)], 5),
-        Plan::TrainLarge => (&[(Behaviour::Expert, 4), (Behaviour::Noisy(0.3), 2), (Behaviour::Noisy(1.0), 2), (Behaviour::Random, 2)], 5),
         Plan::Report => (&[(Behaviour::Expert, 2), (Behaviour::Noisy(0.5), 2), (Behaviour::Random, 2)], 1),
     };
     let mut all = Vec::new();
@@ -219,14 +214,14 @@ fn task_index(task: &str) -> usize {
     SENTENCES.iter().position(|(t, _)| *t == task).expect("a Meta-World task")
 }
 
-fn run_pretrain(venv: &Path, data: &Path, out: &Path, cfg: &PretrainConfig, jobs: usize, hold_out_validation: bool, large: bool) -> anyhow::Result<()> {
+fn run_pretrain(venv: &Path, data: &Path, out: &Path, cfg: &PretrainConfig, jobs: usize, hold_out_validation: bool) -> anyhow::Result<()> {
     let steps = cfg.steps;
     let mut tasks = pretraining_tasks();
     if hold_out_validation {
         let val = validation_tasks();
         tasks.retain(|t| !val.contains(t));
     }
-    collect_all(venv, data, &tasks, if large { "train-large" } else { "train" }, jobs, cfg.seed)?;
+    collect_all(venv, data, &tasks, "train", jobs, cfg.seed)?;
     let mut train = Vec::new();
     let mut frames = 0;
     for t in &tasks {
