@@ -155,7 +155,7 @@ impl<'a> Actor<'a> {
             } else {
                 self.policy.sample(&obs, &mut self.rng)?
             };
-            let sim_state = if states { Some(Doubles(env.snapshot()?.state)) } else { None };
+            let sim_state = if states { Some(Doubles(env.sim_state()?)) } else { None };
             let step = env.step(&action)?;
             batch.push(Transition {
                 seq,

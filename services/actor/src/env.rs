@@ -43,6 +43,10 @@ pub trait Env {
     fn snapshot(&self) -> Result<SimSnapshot, EnvError> {
         Err(EnvError::Python("this environment has no simulator state to snapshot".into()))
     }
+    /// The step's simulator state alone (the scene changes only at reset).
+    fn sim_state(&self) -> Result<Vec<f64>, EnvError> {
+        Ok(self.snapshot()?.state)
+    }
 }
 
 /// Makes the venv's packages importable and sets MUJOCO_GL; call before
@@ -135,13 +139,14 @@ impl MetaWorld {
 impl MetaWorld {
     /// The current episode's scene and step's state.
     fn snapshot_now(&self) -> Result<SimSnapshot, EnvError> {
-        Python::attach(|py| -> Result<SimSnapshot, EnvError> {
-            let env = self.env.bind(py);
-            let get = |m: &str| -> Result<Vec<f64>, EnvError> {
-                let b = env.call_method0(m)?;
-                Ok(f64s(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
-            };
-            Ok(SimSnapshot { scene: get("scene")?, state: get("state")? })
+        Ok(SimSnapshot { scene: self.doubles("scene")?, state: self.doubles("state")? })
+    }
+
+    /// The float64 bytes a helper method returns.
+    fn doubles(&self, method: &str) -> Result<Vec<f64>, EnvError> {
+        Python::attach(|py| -> Result<Vec<f64>, EnvError> {
+            let b = self.env.bind(py).call_method0(method)?;
+            Ok(f64s(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
         })
     }
 
@@ -195,6 +200,10 @@ impl Env for MetaWorld {
 
     fn snapshot(&self) -> Result<SimSnapshot, EnvError> {
         self.snapshot_now()
+    }
+
+    fn sim_state(&self) -> Result<Vec<f64>, EnvError> {
+        self.doubles("state")
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {

@@ -1,10 +1,12 @@
 use super::*;
-use crate::env::Step;
+use crate::env::{SimSnapshot, Step};
 
-/// A 5-step episodic toy env: obs = [t], reward = t, success at t >= 3.
+/// A 5-step episodic toy env: obs = [t], reward = t, success at t >= 3;
+/// its "simulator state" is [t], its scene [resets so far].
 struct Toy {
     t: u32,
     actions: Vec<Vec<f32>>,
+    resets: u32,
 }
 
 impl Env for Toy {
@@ -16,7 +18,11 @@ impl Env for Toy {
     }
     fn reset(&mut self) -> Result<Vec<f32>, EnvError> {
         self.t = 0;
+        self.resets += 1;
         Ok(vec![0.0; 39])
+    }
+    fn snapshot(&self) -> Result<SimSnapshot, EnvError> {
+        Ok(SimSnapshot { scene: vec![self.resets as f64], state: vec![self.t as f64] })
     }
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
         self.actions.push(action.to_vec());
@@ -37,7 +43,7 @@ fn cfg() -> RunConfig {
 }
 
 fn toy() -> Toy {
-    Toy { t: 0, actions: vec![] }
+    Toy { t: 0, actions: vec![], resets: 0 }
 }
 
 #[test]
@@ -118,4 +124,35 @@ fn policy_is_hot_swapped_by_version() {
     let (mut env, mut eval) = (toy(), toy());
     actor.run(&mut env, &mut eval, &mut |_| {}).unwrap();
     assert_eq!(actor.policy.version(), Some(1));
+}
+
+#[test]
+fn with_frames_each_transition_carries_its_obs_state_and_each_batch_its_scene() {
+    let mut cfg = cfg();
+    cfg.run.total_env_steps = 12;
+    let controls = Controls::default();
+    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
+    let never = || false;
+    let run = |cfg: &RunConfig| {
+        let mut actor = Actor::new(cfg, 0, 39, 4, &controls, &never).unwrap();
+        let mut batches = vec![];
+        actor.run(&mut toy(), &mut toy(), &mut |o| if let Outgoing::Transitions(b) = o { batches.push(b) }).unwrap();
+        batches
+    };
+    // Without labeller replicas nothing extra goes on the wire.
+    assert!(run(&cfg).iter().all(|b| b.scenes.is_empty() && b.transitions.iter().all(|t| t.sim_state.is_none())));
+    cfg.vle.replicas = 2;
+    let batches = run(&cfg);
+    for b in &batches {
+        // A batch never spans episodes, and carries that episode's scene
+        // (the toy's scene is the reset count: episode e had reset e + 1).
+        let e = b.transitions[0].episode;
+        assert!(b.transitions.iter().all(|t| t.episode == e));
+        assert_eq!(b.scenes, vec![EpisodeScene { episode: e, data: Doubles(vec![(e + 1) as f64]) }]);
+        for t in &b.transitions {
+            // The state of obs, i.e. before the step: [t].
+            assert_eq!(t.sim_state, Some(Doubles(vec![t.t as f64])), "seq {}", t.seq);
+        }
+    }
+    assert_eq!(batches.iter().map(|b| b.transitions.len()).sum::<usize>(), 12);
 }
