@@ -96,10 +96,18 @@ pub mod tempdir {
     }
 }
 
+impl Run {
+    /// A fresh directory and ports for `procs` processes (the launcher's
+    /// monitor included): Zenoh on `base..base+procs`, metrics after them.
+    pub fn new(name: &str, procs: u16) -> Run {
+        let base = free_ports(2 * procs);
+        Run { dir: tempdir::Dir::new(name), base, metrics_base: base + procs }
+    }
+}
+
+/// The tiny PEBBLE run: oracle, router, learner, actor and the launcher.
 pub fn start(name: &str) -> (Run, std::process::Child) {
-    let dir = tempdir::Dir::new(name);
-    let base = free_ports(10);
-    let run = Run { dir, base, metrics_base: base + 5 };
+    let run = Run::new(name, 5);
     let child = train(&run, name, &[]);
     (run, child)
 }

@@ -10,10 +10,9 @@ use std::time::Duration;
 #[test]
 fn a_replica_killed_mid_run_loses_no_frame_and_embeds_none_twice() {
     let name = "replicas";
-    let dir = tempdir::Dir::new(name);
-    let base = free_ports(16);
-    // Processes: labeller-0, labeller-1, router, learner, actor, launcher.
-    let run = Run { dir, base, metrics_base: base + 8 };
+    // Processes: labeller-0, labeller-1, router, learner, actor, launcher
+    // (ports for 8).
+    let run = Run::new(name, 8);
     let weights = workspace_root().join("services/vle/weights/roved-vle.safetensors");
     let steps = 1500u64;
     let sets = [

@@ -120,9 +120,7 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
 #[test]
 fn a_stopped_run_resumes_from_its_checkpoint() {
     let name = "resume";
-    let dir = tempdir::Dir::new(name);
-    let base = free_ports(10);
-    let run = Run { dir, base, metrics_base: base + 5 };
+    let run = Run::new(name, 5);
     // First half: 1500 of the 3000 steps (one feedback round after warm-up at 500, one at 1100).
     finish(&run, train(&run, name, &["--set", "run.total_env_steps=1500"]));
     let first = summary(&run, name);

@@ -65,7 +65,7 @@ impl<'de> Deserialize<'de> for Doubles {
 /// `gt_reward` and `success` are the simulator's ground truth. They are for
 /// the scripted oracle and for evaluation metrics only: the learner stores
 /// them as its reward solely in the `sac-gt` baseline.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Transition {
     /// Global step index of this actor, starting at 0, contiguous.
     pub seq: u64,

@@ -9,7 +9,7 @@ use clap::Parser;
 use roved_actor::actor::{Actor, Controls, Outgoing};
 use roved_actor::env::{init_python, Env, MetaWorld};
 use roved_proto::{encode, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
-use roved_runtime::{service::decode_counted, Service, ServiceArgs};
+use roved_runtime::{Service, ServiceArgs};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -49,37 +49,27 @@ async fn main() -> anyhow::Result<()> {
 
     let controls = Arc::new(Controls::default());
     let got_control = Arc::new(tokio::sync::Notify::new());
-    let (c, n, malformed, topic) = (controls.clone(), got_control.clone(), svc.metrics.malformed.clone(), svc.keys.control());
+    let (c, n) = (controls.clone(), got_control.clone());
     let _control = svc
-        .session
-        .declare_subscriber(svc.keys.control())
-        .callback(move |s| {
-            if let Some(rc) = decode_counted::<RunControl>(&malformed, &topic, &s.payload().to_bytes()) {
-                c.allowed_env_steps.fetch_max(rc.allowed_env_steps, Ordering::Relaxed);
-                c.start_seq.store(rc.start_seq, Ordering::Relaxed);
-                c.start_episode.store(rc.start_episode, Ordering::Relaxed);
-                if rc.stop {
-                    c.stop.store(true, Ordering::Relaxed);
-                }
-                n.notify_one();
+        .subscribe(svc.keys.control(), move |rc: RunControl| {
+            c.allowed_env_steps.fetch_max(rc.allowed_env_steps, Ordering::Relaxed);
+            c.start_seq.store(rc.start_seq, Ordering::Relaxed);
+            c.start_episode.store(rc.start_episode, Ordering::Relaxed);
+            if rc.stop {
+                c.stop.store(true, Ordering::Relaxed);
             }
+            n.notify_one();
         })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe control: {e}"))?;
-    let (c, malformed, topic) = (controls.clone(), svc.metrics.malformed.clone(), svc.keys.policy_weights());
+        .await?;
+    let c = controls.clone();
     let _weights = svc
-        .session
-        .declare_subscriber(svc.keys.policy_weights())
-        .callback(move |s| {
-            if let Some(w) = decode_counted::<WeightSnapshot>(&malformed, &topic, &s.payload().to_bytes()) {
-                let mut slot = c.weights.lock().unwrap();
-                if slot.as_ref().is_none_or(|cur| w.version > cur.version) {
-                    *slot = Some(w);
-                }
+        .subscribe(svc.keys.policy_weights(), move |w: WeightSnapshot| {
+            let mut slot = c.weights.lock().unwrap();
+            if slot.as_ref().is_none_or(|cur| w.version > cur.version) {
+                *slot = Some(w);
             }
         })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe weights: {e}"))?;
+        .await?;
 
     let steps = Arc::new(AtomicU64::new(0));
     let s = steps.clone();

@@ -139,6 +139,7 @@ enum Mode {
 }
 
 struct Running {
+    service: String,
     name: String,
     child: Child,
 }
@@ -316,7 +317,7 @@ fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, 
         .kill_on_drop(true)
         .spawn()
         .with_context(|| format!("starting {} (build it: cargo build --release)", bin.display()))?;
-    Ok(Running { name: p.name.clone(), child })
+    Ok(Running { service: p.service.clone(), name: p.name.clone(), child })
 }
 
 /// Removes services that exited (recording their exit codes); a failed
@@ -326,7 +327,7 @@ fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>) -
     running.retain_mut(|r| match r.child.try_wait() {
         Ok(Some(status)) => {
             exits.insert(r.name.clone(), status.code());
-            if r.name.starts_with("labeller-") {
+            if r.service == "labeller" {
                 // Replicas may leave while a run goes on: the router gives
                 // their work to the others.
                 println!("labeller replica {} left ({status}); the run goes on", r.name);

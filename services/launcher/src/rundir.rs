@@ -89,11 +89,11 @@ pub struct Summary {
 }
 
 impl Summary {
-    /// Keeps the latest heartbeat per service; labeller replicas, many of
-    /// one service, are kept per instance.
+    /// Keeps the latest heartbeat per instance. The launcher names each
+    /// singleton's instance after its service (`learner`, `actor`, ...) and
+    /// replicas `labeller-<i>`.
     pub fn observe(&mut self, hb: Heartbeat) {
-        let key = if hb.service == "labeller" { hb.instance.clone() } else { hb.service.clone() };
-        self.latest.insert(key, hb);
+        self.latest.insert(hb.instance.clone(), hb);
     }
 
     pub fn figure(&self, service: &str, name: &str) -> Option<f64> {

@@ -11,7 +11,7 @@ use roved_proto::{
     encode, FrameEmbeddings, LabelBatch, ModelKind, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
     META_WORLD_OBS_DIM,
 };
-use roved_runtime::{service::{decode_counted, decode_reply}, Service, ServiceArgs};
+use roved_runtime::{service::decode_reply, Service, ServiceArgs};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -38,32 +38,10 @@ async fn main() -> anyhow::Result<()> {
     let keys = svc.keys.clone();
 
     let (tx, rx) = mpsc::channel::<TransitionBatch>();
-    let malformed = svc.metrics.malformed.clone();
-    let topic = keys.transitions();
-    let _sub = svc
-        .session
-        .declare_subscriber(keys.transitions())
-        .callback(move |sample| {
-            if let Some(b) = decode_counted::<TransitionBatch>(&malformed, &topic, &sample.payload().to_bytes()) {
-                let _ = tx.send(b);
-            }
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe transitions: {e}"))?;
-
+    let _sub = svc.subscribe(keys.transitions(), move |b: TransitionBatch| drop(tx.send(b))).await?;
     // Frame embeddings are stored as they come; SAC never waits for them.
     let (etx, erx) = mpsc::channel::<FrameEmbeddings>();
-    let (malformed, topic) = (svc.metrics.malformed.clone(), keys.embeddings());
-    let _emb = svc
-        .session
-        .declare_subscriber(keys.embeddings())
-        .callback(move |sample| {
-            if let Some(e) = decode_counted::<FrameEmbeddings>(&malformed, &topic, &sample.payload().to_bytes()) {
-                let _ = etx.send(e);
-            }
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe embeddings: {e}"))?;
+    let _emb = svc.subscribe(keys.embeddings(), move |e: FrameEmbeddings| drop(etx.send(e))).await?;
 
     let figures: Figures = Arc::new(Mutex::new((vec![], false)));
     let f = figures.clone();

@@ -6,7 +6,7 @@ use clap::Parser;
 use anyhow::Context;
 use roved_oracle::{ledger::Ledger, store::GtStore, outcome_label, teacher::{ScriptedTeacher, TeacherParams}, Gateway};
 use roved_proto::{encode, ErrorReply, OracleRequest, TransitionBatch};
-use roved_runtime::{service::decode_counted, Service, ServiceArgs};
+use roved_runtime::{Service, ServiceArgs};
 use std::sync::{Arc, Mutex};
 
 /// Meta-World episodes are 500 steps.
@@ -39,18 +39,7 @@ async fn main() -> anyhow::Result<()> {
     used_gauge.set(gateway.lock().unwrap().used() as f64);
 
     let g = gateway.clone();
-    let malformed = svc.metrics.malformed.clone();
-    let topic = svc.keys.transitions();
-    let _sub = svc
-        .session
-        .declare_subscriber(svc.keys.transitions())
-        .callback(move |s| {
-            if let Some(b) = decode_counted::<TransitionBatch>(&malformed, &topic, &s.payload().to_bytes()) {
-                g.lock().unwrap().observe(&b);
-            }
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe transitions: {e}"))?;
+    let _sub = svc.subscribe(svc.keys.transitions(), move |b: TransitionBatch| g.lock().unwrap().observe(&b)).await?;
 
     let queryable = svc
         .session

@@ -2,7 +2,7 @@ use super::*;
 use crate::ledger::Ledger;
 use crate::store::GtStore;
 use crate::teacher::{ScriptedTeacher, TeacherLabel, TeacherParams};
-use roved_proto::{Floats, Preference, SegmentPair, SegmentRef, Transition};
+use roved_proto::{Preference, SegmentPair, SegmentRef, Transition};
 
 fn teacher(preset: &str) -> ScriptedTeacher {
     ScriptedTeacher::new(TeacherParams::preset(preset).unwrap(), 7)
@@ -92,14 +92,9 @@ fn stream(n: u64) -> TransitionBatch {
                 seq,
                 episode: seq / 10,
                 t: (seq % 10) as u32,
-                obs: Floats(vec![]),
-                action: Floats(vec![]),
-                next_obs: Floats(vec![]),
-                terminated: false,
                 truncated: seq % 10 == 9,
                 gt_reward: seq as f32,
-                success: false,
-                sim_state: None,
+                ..Default::default()
             })
             .collect(),
         scenes: vec![],

@@ -9,7 +9,7 @@
 use crate::pool::Pool;
 use roved_proto::{encode, FrameEmbeddings, FrameJob, FrameState, Keys, TransitionBatch};
 use roved_runtime::config::VleSection;
-use roved_runtime::service::{decode_counted, decode_reply};
+use roved_runtime::service::decode_reply;
 use roved_runtime::Service;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -86,17 +86,8 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
     let queued_gauge = m.gauge("router_frame_jobs_queued", "Frame jobs waiting for a replica");
 
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Event>();
-    let (t, malformed, topic) = (tx.clone(), m.malformed.clone(), keys.transitions());
-    let _transitions = svc
-        .session
-        .declare_subscriber(keys.transitions())
-        .callback(move |s| {
-            if let Some(b) = decode_counted::<TransitionBatch>(&malformed, &topic, &s.payload().to_bytes()) {
-                let _ = t.send(Event::Batch(b));
-            }
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe transitions: {e}"))?;
+    let t = tx.clone();
+    let _transitions = svc.subscribe(keys.transitions(), move |b: TransitionBatch| drop(t.send(Event::Batch(b)))).await?;
     let (t, k) = (tx.clone(), keys.clone());
     let _alive = svc
         .session
@@ -216,19 +207,7 @@ mod tests {
     use roved_proto::{Doubles, EpisodeScene, Floats, Transition};
 
     fn tr(seq: u64, episode: u64) -> Transition {
-        Transition {
-            seq,
-            episode,
-            t: 0,
-            obs: Floats(vec![]),
-            action: Floats(vec![]),
-            next_obs: Floats(vec![]),
-            terminated: false,
-            truncated: false,
-            gt_reward: 0.0,
-            success: false,
-            sim_state: Some(Doubles(vec![seq as f64])),
-        }
+        Transition { seq, episode, sim_state: Some(Doubles(vec![seq as f64])), ..Default::default() }
     }
 
     fn scene(episode: u64) -> EpisodeScene {

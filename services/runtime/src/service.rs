@@ -80,6 +80,26 @@ impl Service {
         decode_counted(&self.metrics.malformed, topic, payload)
     }
 
+    /// Subscribes to `key`: each well-formed message goes to `f` (on a Zenoh
+    /// thread); a malformed one is counted under `key`, logged and dropped.
+    /// Keep the returned subscriber alive for as long as messages matter.
+    pub async fn subscribe<T, F>(&self, key: String, f: F) -> Result<zenoh::pubsub::Subscriber<()>, StartError>
+    where
+        T: DeserializeOwned,
+        F: Fn(T) + Send + Sync + 'static,
+    {
+        let (malformed, topic) = (self.metrics.malformed.clone(), key.clone());
+        self.session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| {
+                if let Some(msg) = decode_counted::<T>(&malformed, &topic, &sample.payload().to_bytes()) {
+                    f(msg);
+                }
+            })
+            .await
+            .map_err(|e| StartError::Zenoh(format!("subscribe {key}: {e}")))
+    }
+
     /// Publishes a [`Heartbeat`] every second with the figures `f` returns
     /// (and whether the service is finished), until shutdown.
     pub fn spawn_heartbeat<F>(&self, f: F)
