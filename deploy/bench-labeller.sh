@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Labeller throughput (issue 4): frames rendered from simulator state and
+# Labeller throughput: frames rendered from simulator state and
 # embedded per second, for each backbone at its resolution, with 1 and 2
 # replica processes at once (`roved vle throughput`; CLIP backbones with
 # random paper-size weights), then inside real runs with 1 and 2 labeller

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The learner benchmark (issue 3, BENCHMARKS.md): one SAC update, one
+# The learner benchmark (recorded in BENCHMARKS.md): one SAC update, one
 # reward-ensemble step and relabelling 100k transitions, timed for roved's
 # fused and candle engines and for the PyTorch reference, same threads.
 #

@@ -1,4 +1,4 @@
-//! Labeller replicas end to end (issue 4): the actor sends simulator
+//! Labeller replicas end to end: the actor sends simulator
 //! states, the router spreads frame jobs over two replicas by load, the
 //! learner stores each frame's embedding with its transition. One replica
 //! is killed with SIGKILL mid-run: its in-flight jobs go to the other, and
@@ -70,7 +70,7 @@ fn a_replica_killed_mid_run_loses_no_frame_and_embeds_none_twice() {
     assert!(embedded.data().iter().all(|&b| b == 1));
     let e = st.tensor("embeddings").unwrap();
     assert_eq!(e.shape(), [steps as usize, 128]);
-    let v: Vec<f32> = e.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let v: Vec<f32> = roved_proto::le::decode(e.data());
     let rows: Vec<&[f32]> = v.chunks_exact(128).collect();
     for r in &rows {
         let n: f32 = r.iter().map(|x| x * x).sum();

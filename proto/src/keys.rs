@@ -28,9 +28,13 @@ impl Keys {
         format!("{}/{rest}", self.prefix)
     }
 
-    /// actor -> learner, oracle: [`crate::TransitionBatch`].
+    /// actor -> learner, oracle, router: [`crate::TransitionBatch`].
     pub fn transitions(&self) -> String {
         self.key("transitions")
+    }
+    /// actor -> router (frames to render): [`crate::StateBatch`].
+    pub fn states(&self) -> String {
+        self.key("states")
     }
     /// actor -> anyone: [`crate::EpisodeResult`].
     pub fn episodes(&self) -> String {

@@ -9,6 +9,7 @@
 //! Key expressions live in [`keys`], namespaced by run id.
 
 pub mod keys;
+pub mod le;
 pub mod messages;
 
 pub use keys::Keys;
@@ -17,7 +18,7 @@ pub use messages::*;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Version of the message schema. Bump it on any incompatible change.
-pub const SCHEMA_VERSION: u16 = 2;
+pub const SCHEMA_VERSION: u16 = 3;
 
 /// Largest payload any service accepts (64 MiB); larger inputs are refused
 /// before any decoding work is done.

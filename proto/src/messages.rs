@@ -1,5 +1,6 @@
 //! Message types. Each is plain data; see the crate docs for the encoding.
 
+use crate::le::{self, LeNumber};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 /// A vector of `f32` carried as raw little-endian bytes (about 30x cheaper
@@ -7,28 +8,30 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Floats(pub Vec<f32>);
 
+/// Serialises numbers as one MessagePack bin of little-endian bytes.
+fn serialize_le<T: LeNumber, S: Serializer>(values: &[T], s: S) -> Result<S::Ok, S::Error> {
+    serde_bytes::Bytes::new(&le::encode(values)).serialize(s)
+}
+
+/// Reads what [`serialize_le`] wrote; a length that is not a whole number
+/// of values is malformed.
+fn deserialize_le<'de, T: LeNumber, D: Deserializer<'de>>(d: D) -> Result<Vec<T>, D::Error> {
+    let bytes = serde_bytes::ByteBuf::deserialize(d)?;
+    if !le::is_whole::<T>(&bytes) {
+        return Err(serde::de::Error::custom(format!("number buffer of {} bytes is not a multiple of {}", bytes.len(), T::SIZE)));
+    }
+    Ok(le::decode(&bytes))
+}
+
 impl Serialize for Floats {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let mut bytes = Vec::with_capacity(self.0.len() * 4);
-        for v in &self.0 {
-            bytes.extend_from_slice(&v.to_le_bytes());
-        }
-        serde_bytes::Bytes::new(&bytes).serialize(s)
+        serialize_le(&self.0, s)
     }
 }
 
 impl<'de> Deserialize<'de> for Floats {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let bytes = serde_bytes::ByteBuf::deserialize(d)?;
-        if bytes.len() % 4 != 0 {
-            return Err(serde::de::Error::custom(format!(
-                "float buffer of {} bytes is not a multiple of 4",
-                bytes.len()
-            )));
-        }
-        Ok(Floats(
-            bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-        ))
+        deserialize_le(d).map(Floats)
     }
 }
 
@@ -45,18 +48,13 @@ pub struct Doubles(pub Vec<f64>);
 
 impl Serialize for Doubles {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let bytes: Vec<u8> = self.0.iter().flat_map(|v| v.to_le_bytes()).collect();
-        serde_bytes::Bytes::new(&bytes).serialize(s)
+        serialize_le(&self.0, s)
     }
 }
 
 impl<'de> Deserialize<'de> for Doubles {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let bytes = serde_bytes::ByteBuf::deserialize(d)?;
-        if bytes.len() % 8 != 0 {
-            return Err(serde::de::Error::custom(format!("double buffer of {} bytes is not a multiple of 8", bytes.len())));
-        }
-        Ok(Doubles(bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()))
+        deserialize_le(d).map(Doubles)
     }
 }
 
@@ -82,42 +80,35 @@ pub struct Transition {
     pub truncated: bool,
     pub gt_reward: f32,
     pub success: bool,
-    /// The simulator state of `obs` (MuJoCo's full physics state and site
-    /// positions), from which a labeller re-renders frame o_t; present when
-    /// the run renders frames (`RunConfig::renders_frames`).
-    pub sim_state: Option<Doubles>,
 }
 
 /// Transitions are sent in small batches to keep the message rate low.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TransitionBatch {
     pub actor: u32,
     pub transitions: Vec<Transition>,
-    /// The scene (the task's per-episode placements) of every episode the
-    /// transitions belong to, when they carry `sim_state`: each batch is
-    /// self-contained, so a replica joining mid-run can render any of it.
-    pub scenes: Vec<EpisodeScene>,
 }
 
-/// What a task randomises in the MuJoCo model once per episode.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeScene {
-    pub episode: u64,
-    pub data: Doubles,
-}
-
-impl TransitionBatch {
-    /// The scene of `episode`, if the batch carries it.
-    pub fn scene(&self, episode: u64) -> Option<&Doubles> {
-        self.scenes.iter().find(|s| s.episode == episode).map(|s| &s.data)
-    }
-}
-
-/// One frame to render: the step it belongs to and its simulator state.
+/// One frame to render: the step it belongs to and the simulator state of
+/// its observation (MuJoCo's full physics state and site positions).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameState {
     pub seq: u64,
     pub state: Doubles,
+}
+
+/// Actor -> whoever renders frames (the router's labeller dispatch): the
+/// simulator states of one batch of transitions, sent on their own key
+/// (`Keys::states`) when the run renders frames, so the learner and the
+/// oracle gateway never receive them. A batch holds steps of one episode
+/// and carries that episode's scene (what the task randomises in the model
+/// once per episode), so every batch can be rendered on its own.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateBatch {
+    pub actor: u32,
+    pub episode: u64,
+    pub scene: Doubles,
+    pub frames: Vec<FrameState>,
 }
 
 /// Router -> one labeller replica: render these frames of one episode and

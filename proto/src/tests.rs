@@ -17,7 +17,6 @@ fn transition(seq: u64) -> Transition {
         truncated: true,
         gt_reward: 4.5,
         success: true,
-        sim_state: Some(Doubles(vec![0.1, -2.5e-300, f64::MAX, 7.0])),
     }
 }
 
@@ -37,10 +36,15 @@ fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError
     }
     let pair = SegmentPair { pair_id: 9, left: seg(0), right: seg(100) };
     case(
-        TransitionBatch {
+        TransitionBatch { actor: 1, transitions: vec![transition(0), Transition { gt_reward: -0.5, ..transition(1) }] },
+        &mut f,
+    );
+    case(
+        StateBatch {
             actor: 1,
-            transitions: vec![transition(0), Transition { sim_state: None, ..transition(1) }],
-            scenes: vec![EpisodeScene { episode: 3, data: Doubles(vec![1.0 / 3.0; 5]) }],
+            episode: 3,
+            scene: Doubles(vec![1.0 / 3.0; 5]),
+            frames: vec![FrameState { seq: 0, state: Doubles(vec![0.1, -2.5e-300, f64::MAX, 7.0]) }, FrameState { seq: 1, state: Doubles(vec![]) }],
         },
         &mut f,
     );
@@ -112,7 +116,7 @@ fn every_message_round_trips() {
         check(&bytes).unwrap();
         n += 1;
     });
-    assert_eq!(n, 13);
+    assert_eq!(n, 14);
 }
 
 #[test]
@@ -148,7 +152,7 @@ fn wrong_version_is_refused() {
 
 #[test]
 fn oversized_input_is_refused_before_decoding() {
-    let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect(), scenes: vec![] });
+    let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect() });
     assert_eq!(
         decode_with_limit::<TransitionBatch>(&bytes, 100),
         Err(DecodeError::TooLarge { size: bytes.len(), limit: 100 })

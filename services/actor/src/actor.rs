@@ -2,13 +2,13 @@
 //! for the seed steps, then with the latest policy; honours the learner's
 //! step allowance; evaluates every `eval_every` steps.
 
-use crate::env::{Env, EnvError};
+use roved_sim::{Env, EnvError};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roved_nn::{snapshot, GaussianPolicy};
-use roved_proto::{Doubles, EpisodeResult, EpisodeScene, EvalResult, Floats, Transition, TransitionBatch, WeightSnapshot};
+use roved_proto::{Doubles, EpisodeResult, EvalResult, Floats, FrameState, StateBatch, Transition, TransitionBatch, WeightSnapshot};
 use roved_runtime::config::RunConfig;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
@@ -28,6 +28,9 @@ pub struct Controls {
 /// What the actor sends out.
 pub enum Outgoing {
     Transitions(TransitionBatch),
+    /// The simulator states of the transitions just sent (runs that render
+    /// frames only).
+    States(StateBatch),
     Episode(EpisodeResult),
     Eval(EvalResult),
 }
@@ -127,25 +130,17 @@ impl<'a> Actor<'a> {
         let mut episode = self.controls.start_episode.load(Ordering::Relaxed);
         let mut t = 0u32;
         let (mut ep_return, mut ep_success) = (0f32, false);
-        let mut batch: Vec<Transition> = Vec::with_capacity(cfg.actor.transition_batch);
-        let actor_id = self.actor_id;
-        // With frames to render, each transition carries the state of its
-        // obs and each batch its episode's scene (batches end at episode ends).
+        let mut batch = Batch { actor: self.actor_id, transitions: Vec::with_capacity(cfg.actor.transition_batch), states: Vec::new(), scene: None };
+        // With frames to render, the state of each transition's obs goes out
+        // too, with its episode's scene (batches end at episode ends).
         let states = cfg.renders_frames();
-        let mut scene = if states { Some(env.snapshot()?.scene) } else { None };
-        let flush = |batch: &mut Vec<Transition>, scene: &Option<Vec<f64>>, out: &mut dyn FnMut(Outgoing)| {
-            if !batch.is_empty() {
-                let scenes = match scene {
-                    Some(s) => vec![EpisodeScene { episode: batch[0].episode, data: Doubles(s.clone()) }],
-                    None => vec![],
-                };
-                out(Outgoing::Transitions(TransitionBatch { actor: actor_id, transitions: std::mem::take(batch), scenes }));
-            }
-        };
+        if states {
+            batch.scene = Some(env.snapshot()?.scene);
+        }
         while seq < total && !self.stopped() {
             if seq >= self.controls.allowed_env_steps.load(Ordering::Relaxed) {
                 // The learner must see every step before it lets us go on.
-                flush(&mut batch, &scene, out);
+                batch.flush(out);
                 std::thread::sleep(Duration::from_millis(1));
                 continue;
             }
@@ -155,9 +150,11 @@ impl<'a> Actor<'a> {
             } else {
                 self.policy.sample(&obs, &mut self.rng)?
             };
-            let sim_state = if states { Some(Doubles(env.sim_state()?)) } else { None };
+            if states {
+                batch.states.push(FrameState { seq, state: Doubles(env.sim_state()?) });
+            }
             let step = env.step(&action)?;
-            batch.push(Transition {
+            batch.transitions.push(Transition {
                 seq,
                 episode,
                 t,
@@ -168,30 +165,29 @@ impl<'a> Actor<'a> {
                 truncated: step.truncated,
                 gt_reward: step.reward,
                 success: step.success,
-                sim_state,
             });
             ep_return += step.reward;
             ep_success |= step.success;
             seq += 1;
             t += 1;
-            if batch.len() >= cfg.actor.transition_batch {
-                flush(&mut batch, &scene, out);
+            if batch.transitions.len() >= cfg.actor.transition_batch {
+                batch.flush(out);
             }
             if step.terminated || step.truncated {
-                flush(&mut batch, &scene, out);
+                batch.flush(out);
                 out(Outgoing::Episode(EpisodeResult { actor: self.actor_id, episode, env_steps: seq, length: t, gt_return: ep_return, success: ep_success }));
                 obs = env.reset()?;
                 if states {
-                    scene = Some(env.snapshot()?.scene);
+                    batch.scene = Some(env.snapshot()?.scene);
                 }
                 (episode, t, ep_return, ep_success) = (episode + 1, 0, 0.0, false);
             }
             if seq % cfg.actor.eval_every == 0 {
-                flush(&mut batch, &scene, out);
+                batch.flush(out);
                 out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
             }
         }
-        flush(&mut batch, &scene, out);
+        batch.flush(out);
         if seq == total && seq % cfg.actor.eval_every != 0 && !(self.shutdown)() {
             out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
         }
@@ -232,6 +228,27 @@ impl<'a> Actor<'a> {
         };
         tracing::info!(env_steps, success_rate = r.success_rate, mean_return = r.mean_return, policy_version = r.policy_version, "evaluation");
         Ok(r)
+    }
+}
+
+/// The transitions (and their states) not sent yet: steps of one episode.
+struct Batch {
+    actor: u32,
+    transitions: Vec<Transition>,
+    states: Vec<FrameState>,
+    /// The current episode's scene, when the run renders frames.
+    scene: Option<Vec<f64>>,
+}
+
+impl Batch {
+    fn flush(&mut self, out: &mut dyn FnMut(Outgoing)) {
+        let Some(first) = self.transitions.first() else { return };
+        let episode = first.episode;
+        out(Outgoing::Transitions(TransitionBatch { actor: self.actor, transitions: std::mem::take(&mut self.transitions) }));
+        if let Some(scene) = &self.scene {
+            let frames = std::mem::take(&mut self.states);
+            out(Outgoing::States(StateBatch { actor: self.actor, episode, scene: Doubles(scene.clone()), frames }));
+        }
     }
 }
 

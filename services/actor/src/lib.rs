@@ -1,5 +1,4 @@
-//! The roved actor: real Meta-World through pyo3 ([`env`]) and the acting
-//! loop ([`actor`]), which is plain code tested without Zenoh.
+//! The roved actor: the acting loop ([`actor`]), plain code tested without
+//! Zenoh on any [`roved_sim::Env`]; `main.rs` runs it on real Meta-World.
 
 pub mod actor;
-pub mod env;

@@ -7,7 +7,7 @@
 use anyhow::Context;
 use clap::Parser;
 use roved_actor::actor::{Actor, Controls, Outgoing};
-use roved_actor::env::{init_python, Env, MetaWorld};
+use roved_sim::{init_python, Env, MetaWorld};
 use roved_proto::{encode, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
 use roved_runtime::{Service, ServiceArgs};
 use std::path::PathBuf;
@@ -83,8 +83,9 @@ async fn main() -> anyhow::Result<()> {
     }
 
     let publisher = |key: String| svc.session.declare_publisher(key).congestion_control(CongestionControl::Block).wait();
-    let (p_tr, p_ep, p_ev) = (
+    let (p_tr, p_st, p_ep, p_ev) = (
         publisher(svc.keys.transitions()).map_err(|e| anyhow::anyhow!("{e}"))?,
+        publisher(svc.keys.states()).map_err(|e| anyhow::anyhow!("{e}"))?,
         publisher(svc.keys.episodes()).map_err(|e| anyhow::anyhow!("{e}"))?,
         publisher(svc.keys.eval()).map_err(|e| anyhow::anyhow!("{e}"))?,
     );
@@ -100,6 +101,7 @@ async fn main() -> anyhow::Result<()> {
                     steps.store(b.transitions.last().map(|t| t.seq + 1).unwrap_or(0), Ordering::Relaxed);
                     p_tr.put(encode(b)).wait()
                 }
+                Outgoing::States(s) => p_st.put(encode(s)).wait(),
                 Outgoing::Episode(e) => p_ep.put(encode(e)).wait(),
                 Outgoing::Eval(e) => p_ev.put(encode(e)).wait(),
             };
@@ -111,7 +113,7 @@ async fn main() -> anyhow::Result<()> {
     })?;
     tracing::info!(steps = total, "actor done");
     tokio::time::sleep(Duration::from_millis(200)).await;
-    drop((p_tr, p_ep, p_ev));
+    drop((p_tr, p_st, p_ep, p_ev));
     svc.close().await;
     Ok(())
 }

@@ -7,7 +7,7 @@ pub mod episodes;
 pub mod report;
 pub mod rollouts;
 
-use roved_actor::env::{Camera, EnvError, MetaWorld, SimSnapshot};
+use roved_sim::{Camera, EnvError, MetaWorld, SimSnapshot};
 use roved_proto::{FrameEmbeddings, FrameJob, Floats};
 use roved_runtime::config::{BackboneKind, RunConfig};
 use roved_vle::preprocess::Rgb8;
@@ -61,7 +61,7 @@ impl Worker {
     pub fn new(task: &str, camera: Camera, backbone: Box<dyn Backbone>, instance: &str) -> Result<Self, EnvError> {
         let mut env = MetaWorld::with_camera(task, 0, false, &camera)?;
         // gymnasium renders only after a reset.
-        roved_actor::env::Env::reset(&mut env)?;
+        roved_sim::Env::reset(&mut env)?;
         Ok(Worker { env, backbone, instance: instance.to_string(), camera, time: WorkTime::default() })
     }
 

@@ -6,9 +6,9 @@
 
 use anyhow::Context;
 use clap::Parser;
-use roved_actor::env::init_python;
+use roved_sim::init_python;
 use roved_labeller::{backbone_spec, camera, Worker};
-use roved_proto::{encode, ErrorReply, FrameJob};
+use roved_proto::FrameJob;
 use roved_runtime::{Service, ServiceArgs};
 use std::sync::{mpsc, Arc, Mutex};
 
@@ -58,11 +58,8 @@ async fn main() -> anyhow::Result<()> {
         }
     });
     let (dim, backbone) = ready_rx.await.context("labeller worker thread")??;
-    let queryable = svc
-        .session
-        .declare_queryable(svc.keys.labeller_embed(&svc.instance))
-        .await
-        .map_err(|e| anyhow::anyhow!("declare queryable: {e}"))?;
+    let key = svc.keys.labeller_embed(&svc.instance);
+    let queryable = svc.queryable(&key).await?;
     // Only now may the router send work: the model is loaded and the
     // queryable is up.
     let _ready = svc
@@ -85,28 +82,34 @@ async fn main() -> anyhow::Result<()> {
         (v, false)
     });
     let frames = svc.metrics.counter_vec("labeller_frames_total", "Frames rendered and embedded", &["backbone"]);
-    let topic = svc.keys.labeller_embed(&svc.instance);
-    while let Some((query, job)) = svc.next_request::<FrameJob>(&queryable, &topic).await {
-        let (reply_tx, reply_rx) = tokio::sync::oneshot::channel();
+    let (jobs, shutdown) = (&jobs, &svc.shutdown);
+    // A replica whose worker thread stopped cannot serve: it exits (and its
+    // readiness token goes), so the router sends its jobs elsewhere.
+    let worker_gone = || {
+        tracing::error!("the worker thread stopped; exiting");
+        shutdown.trigger();
+        "the worker thread stopped".to_string()
+    };
+    svc.serve_on(queryable, &key, |job: FrameJob| {
         let n = job.frames.len() as u64;
-        if jobs.send((job, reply_tx)).is_err() {
-            anyhow::bail!("the worker thread stopped");
-        }
-        match reply_rx.await {
-            Ok(Ok(e)) => {
-                frames.with_label_values(&[backbone]).inc_by(n);
-                if let Err(e) = query.reply(query.key_expr().clone(), encode(&e)).await {
-                    tracing::warn!(error = %e, "reply failed");
+        let frames = &frames;
+        async move {
+            let (reply_tx, reply_rx) = tokio::sync::oneshot::channel();
+            jobs.send((job, reply_tx)).map_err(|_| worker_gone())?;
+            match reply_rx.await {
+                Ok(Ok(e)) => {
+                    frames.with_label_values(&[backbone]).inc_by(n);
+                    Ok(e)
                 }
+                Ok(Err(message)) => {
+                    tracing::warn!(error = %message, "frame job failed");
+                    Err(message)
+                }
+                Err(_) => Err(worker_gone()),
             }
-            Ok(Err(message)) => {
-                tracing::warn!(error = %message, "frame job failed");
-                let _ = query.reply_err(encode(&ErrorReply { message })).await;
-            }
-            Err(_) => anyhow::bail!("the worker thread stopped"),
         }
-    }
-    drop(queryable);
+    })
+    .await;
     svc.close().await;
     Ok(())
 }

@@ -1,4 +1,4 @@
-//! The VLE report's measures (issue 4), plain functions:
+//! The VLE report's measures, plain functions:
 //! Spearman's rank correlation of VLE reward with time along expert
 //! trajectories, and the agreement of VLE preference labels (Eq. 4) with
 //! the scripted `oracle` teacher on segment pairs.
@@ -71,7 +71,7 @@ pub fn label_agreement(pairs: &[(Seg, Seg)], gt: &[Vec<f32>], vle: &[Vec<f32>]) 
         if oracle == 0.0 {
             continue;
         }
-        let l = roved_vle::vle_label(&vle[a.episode][a.start..a.start + a.len], &vle[b.episode][b.start..b.start + b.len]);
+        let l = roved_pref::vle::label(&vle[a.episode][a.start..a.start + a.len], &vle[b.episode][b.start..b.start + b.len]);
         counted += 1;
         if (l == 1.0 && oracle > 0.0) || (l == 0.0 && oracle < 0.0) {
             agree += 1;

@@ -1,11 +1,11 @@
-//! Rollouts with frames, for VLE pretraining and the VLE report (issue 4):
+//! Rollouts with frames, for VLE pretraining and the VLE report:
 //! Meta-World's scripted expert (`metaworld.policies`), the expert with
 //! Gaussian action noise, and uniform random actions.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use roved_actor::env::{Env, EnvError, MetaWorld};
+use roved_sim::{Env, EnvError, MetaWorld};
 use roved_vle::preprocess::Rgb8;
 
 /// Who acts.

@@ -1,9 +1,9 @@
 //! A labeller's worker renders a job's frames from simulator state in its
 //! own Meta-World and embeds them: the embeddings equal those of the frames
 //! the acting env rendered at the time. (Its own test binary: one
-//! rendering env per process, FACTS.md.)
+//! rendering env per process.)
 
-use roved_actor::env::{init_python, Camera, Env, MetaWorld};
+use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_labeller::Worker;
 use roved_proto::{Doubles, FrameJob, FrameState};
 use roved_vle::preprocess::Rgb8;

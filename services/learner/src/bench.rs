@@ -180,8 +180,8 @@ mod tests {
         // Reward step: 3 members x 12,800 rows x (fwd + bwd) x 2.
         let f = reward_flops(&RewardConfig::default(), 43);
         assert_eq!(f, 2.0 * 3.0 * 12_800.0 * (142_336.0 + 142_336.0 + 131_328.0));
-        // The SAC update is about 2.3 GFLOP at batch 512 (issue 3 says ~2.7
-        // counting the critics' unused weight gradients in the actor step).
+        // The SAC update is about 2.3 GFLOP at batch 512 (~2.7 when the
+        // critics' unused weight gradients in the actor step are counted).
         let s = sac_flops(&SacConfig::default(), 512);
         assert!((2.2e9..2.5e9).contains(&s), "{s}");
     }

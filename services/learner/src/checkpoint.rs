@@ -5,11 +5,13 @@
 //! engine, every optimizer's moments and step count), the same weights per
 //! network for inspection (`actor`, `critic`, `reward-{i}.safetensors`),
 //! the replay buffer (with its frame embeddings) and the preference buffer
-//! (safetensors of their columns) and `state.json` (step counters, oracle budget seen, entropy
-//! statistics). candle's optimizer does not expose its moments, so a run of
+//! (safetensors of their columns) and `state.json` (step counters, the
+//! feedback rounds' state with a round still outstanding, the oracle budget
+//! seen, entropy statistics). candle's optimizer does not expose its moments, so a run of
 //! engine `candle` restarts them on resume, as after a critic reset.
 
 use crate::entropy::RunningMeanStd;
+use crate::feedback::FeedbackState;
 use crate::learner::Learner;
 use crate::replay::Columns;
 use candle_core::{DType, Device, Tensor};
@@ -22,23 +24,22 @@ use std::path::Path;
 pub enum CheckpointError {
     #[error("checkpoint {path}: {message}")]
     Bad { path: String, message: String },
-    #[error(transparent)]
+    #[error("checkpoint: {0}")]
     Candle(#[from] candle_core::Error),
-    #[error(transparent)]
-    Io(#[from] std::io::Error),
+    #[error("checkpoint {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.display().to_string(), source }
 }
 
 #[derive(Serialize, Deserialize)]
 struct State {
     received: u64,
     processed: u64,
-    interact: u64,
-    feedback_at: Option<u64>,
     reward_trained: bool,
-    next_pair_id: u64,
-    next_request_id: u64,
-    oracle_used: u64,
-    oracle_budget: u64,
+    feedback: FeedbackState,
     sac_updates: u64,
     entropy: (f64, f64, f64),
 }
@@ -53,9 +54,13 @@ impl Learner {
     pub fn save_checkpoint(&self, dir: &Path) -> Result<(), CheckpointError> {
         let tmp = dir.with_extension("tmp");
         let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp)?;
-        self.save_weights(&tmp)?;
-        candle_core::safetensors::save(&self.network_tensors()?, tmp.join("networks.safetensors"))?;
+        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+        self.save_weights(&tmp).map_err(|e| match e {
+            crate::LearnerError::Compute(c) => CheckpointError::Candle(c),
+            other => CheckpointError::Bad { path: tmp.display().to_string(), message: other.to_string() },
+        })?;
+        let nets = self.sac.tensors()?.into_iter().chain(self.reward.tensors()?).collect::<HashMap<_, _>>();
+        candle_core::safetensors::save(&nets, tmp.join("networks.safetensors"))?;
         let c = self.replay.columns();
         let (o, r) = (self.replay.obs_dim(), self.replay.row_dim());
         let n = c.rewards.len();
@@ -80,19 +85,15 @@ impl Learner {
         let state = State {
             received: self.received,
             processed: self.processed,
-            interact: self.interact,
-            feedback_at: self.feedback_at,
             reward_trained: self.reward_trained,
-            next_pair_id: self.next_pair_id,
-            next_request_id: self.next_request_id,
-            oracle_used: self.oracle_used,
-            oracle_budget: self.oracle_budget,
+            feedback: self.feedback.state(),
             sac_updates: self.sac.updates(),
             entropy: (self.entropy_stats.mean, self.entropy_stats.var, self.entropy_stats.count),
         };
-        std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state).expect("state serialises"))?;
+        let state_file = tmp.join("state.json");
+        std::fs::write(&state_file, serde_json::to_string_pretty(&state).expect("state serialises")).map_err(io(&state_file))?;
         let _ = std::fs::remove_dir_all(dir);
-        std::fs::rename(&tmp, dir)?;
+        std::fs::rename(&tmp, dir).map_err(io(dir))?;
         Ok(())
     }
 
@@ -108,7 +109,7 @@ impl Learner {
         let sized = |e: candle_core::Error| bad(format!("networks.safetensors: {e} (was it written with the same network sizes?)"));
         self.sac.set_tensors(&nets).map_err(sized)?;
         self.reward.set_tensors(&nets).map_err(sized)?;
-        let t = candle_core::safetensors::load(dir.join("buffers.safetensors"), &Device::Cpu)?;
+        let t = candle_core::safetensors::load(dir.join("buffers.safetensors"), &Device::Cpu).map_err(|e| bad(format!("buffers.safetensors: {e}")))?;
         let get = |k: &str| t.get(k).ok_or_else(|| bad(format!("buffers.safetensors lacks {k}")));
         let f32s = |k: &str| -> Result<Vec<f32>, CheckpointError> { Ok(get(k)?.flatten_all()?.to_vec1::<f32>()?) };
         let i64s = |k: &str| -> Result<Vec<u64>, CheckpointError> {
@@ -136,13 +137,8 @@ impl Learner {
         self.prefs.right_mass = f32s("pref_right_mass")?;
         self.received = s.received;
         self.processed = s.processed;
-        self.interact = s.interact;
-        self.feedback_at = s.feedback_at;
         self.reward_trained = s.reward_trained;
-        self.next_pair_id = s.next_pair_id;
-        self.next_request_id = s.next_request_id;
-        self.oracle_used = s.oracle_used;
-        self.oracle_budget = s.oracle_budget;
+        self.feedback.restore(s.feedback, &self.replay);
         self.sac.set_updates(s.sac_updates);
         self.entropy_stats = RunningMeanStd { mean: s.entropy.0, var: s.entropy.1, count: s.entropy.2 };
         self.rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.rng_seed() ^ s.processed);

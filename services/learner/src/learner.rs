@@ -15,18 +15,23 @@
 //!    reward;
 //! 5. `sac-gt`, `s >= seed`: one SAC update on the simulator's reward.
 
-use crate::pairs;
-use crate::replay::{EmbeddingOutcome, ReplayBuffer, Segment};
-use crate::reward_model::{PreferenceBuffer, RewardEnsemble, RewardTrainStats};
-use crate::sac::{Sac, UpdateStats};
+use crate::embeddings::EmbeddingJoin;
 use crate::entropy::{intrinsic_reward, RunningMeanStd};
-use candle_core::Result;
+use crate::feedback::Feedback;
+use crate::pairs;
+use crate::replay::ReplayBuffer;
+use crate::reward_model::{PreferenceBuffer, RewardEnsemble, RewardTrainStats};
+use crate::sac::Sac;
+use crate::stats::Stats;
+use crate::LearnerError;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, SegmentPair, TransitionBatch};
+use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, ModelKind, TransitionBatch, WeightSnapshot};
 use roved_runtime::config::{Method, PairSampling, RunConfig};
 use std::collections::HashMap;
-use std::time::{Duration, Instant};
+use std::time::Instant;
+
+type Result<T> = std::result::Result<T, LearnerError>;
 
 const RNG_SALT: u64 = 0x1ea2_4e20;
 
@@ -35,7 +40,8 @@ const RNG_SALT: u64 = 0x1ea2_4e20;
 pub enum Work {
     /// Nothing to do until more transitions (or the pending labels) arrive.
     Idle,
-    /// Ask the router to label these pairs, then call [`Learner::apply_labels`].
+    /// Ask the router to label these pairs, then call [`Learner::apply_labels`]
+    /// with the answer (or [`Learner::abandon_labels`]).
     Query(LabelRequest),
     /// One env step was processed (with `updates` SAC updates).
     Stepped { updates: u64 },
@@ -43,61 +49,25 @@ pub enum Work {
     Finished,
 }
 
-/// Where the learner's time went.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct Timing {
-    /// SAC updates (without the entropy reward's k-NN search).
-    pub sac: Duration,
-    /// The k-NN state-entropy reward of the unsupervised phase.
-    pub entropy: Duration,
-    pub reward_train: Duration,
-    pub relabel: Duration,
-    pub pair_sampling: Duration,
-}
-
-struct Pending {
-    request_id: u64,
-    pairs: HashMap<u64, (Segment, Segment)>,
-    first: bool,
-}
-
+/// The learner's algorithm: its networks and buffers, with the feedback
+/// rounds ([`Feedback`]), the embedding join ([`EmbeddingJoin`]) and its
+/// statistics ([`Stats`]) as parts of their own.
 pub struct Learner {
     cfg: RunConfig,
-    pub replay: ReplayBuffer,
-    pub sac: Sac,
-    pub reward: RewardEnsemble,
-    pub prefs: PreferenceBuffer,
+    pub(crate) replay: ReplayBuffer,
+    pub(crate) sac: Sac,
+    pub(crate) reward: RewardEnsemble,
+    pub(crate) prefs: PreferenceBuffer,
     pub(crate) entropy_stats: RunningMeanStd,
     pub(crate) rng: ChaCha8Rng,
+    /// Transitions stored (the next expected `seq`).
     pub(crate) received: u64,
+    /// Env steps processed by the schedule.
     pub(crate) processed: u64,
-    pub(crate) interact: u64,
-    pub(crate) feedback_at: Option<u64>,
     pub(crate) reward_trained: bool,
-    pending: Option<Pending>,
-    pub(crate) next_pair_id: u64,
-    pub(crate) next_request_id: u64,
-    pub oracle_used: u64,
-    pub oracle_budget: u64,
-    pub timing: Timing,
-    pub reward_history: Vec<RewardTrainStats>,
-    pub last_update: UpdateStats,
-    pub rejected_transitions: u64,
-    /// Embeddings of transitions not received yet, by (actor, seq).
-    early_embeddings: HashMap<(u32, u64), Vec<f32>>,
-    pub embeddings: EmbeddingCounts,
-}
-
-/// What became of the frame embeddings the learner was sent.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct EmbeddingCounts {
-    pub stored: u64,
-    /// For a transition that had one already (not stored again).
-    pub duplicates: u64,
-    /// For a transition no longer (or never) in the buffer.
-    pub unknown: u64,
-    /// Of a size other than the buffer's embeddings, or an inconsistent message.
-    pub malformed: u64,
+    pub(crate) feedback: Feedback,
+    embeddings: EmbeddingJoin,
+    stats: Stats,
 }
 
 impl Learner {
@@ -112,26 +82,20 @@ impl Learner {
             rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ RNG_SALT),
             received: 0,
             processed: 0,
-            interact: 0,
-            feedback_at: None,
             reward_trained: false,
-            pending: None,
-            next_pair_id: 0,
-            next_request_id: 0,
-            oracle_used: 0,
-            oracle_budget: cfg.oracle.budget,
-            timing: Timing::default(),
-            reward_history: Vec::new(),
-            last_update: UpdateStats::default(),
-            rejected_transitions: 0,
-            early_embeddings: HashMap::new(),
-            embeddings: EmbeddingCounts::default(),
+            feedback: Feedback::new(&cfg.feedback, cfg.oracle.budget),
+            embeddings: EmbeddingJoin::default(),
+            stats: Stats::default(),
             cfg: cfg.clone(),
         })
     }
 
     pub(crate) fn rng_seed(&self) -> u64 {
         self.cfg.run.seed ^ RNG_SALT
+    }
+
+    pub fn config(&self) -> &RunConfig {
+        &self.cfg
     }
 
     pub fn received(&self) -> u64 {
@@ -142,8 +106,43 @@ impl Learner {
         self.processed
     }
 
+    pub fn replay(&self) -> &ReplayBuffer {
+        &self.replay
+    }
+
+    pub fn prefs(&self) -> &PreferenceBuffer {
+        &self.prefs
+    }
+
+    pub fn sac(&self) -> &Sac {
+        &self.sac
+    }
+
+    pub fn reward(&self) -> &RewardEnsemble {
+        &self.reward
+    }
+
+    pub fn feedback(&self) -> &Feedback {
+        &self.feedback
+    }
+
+    pub fn embeddings(&self) -> &EmbeddingJoin {
+        &self.embeddings
+    }
+
+    pub fn stats(&self) -> &Stats {
+        &self.stats
+    }
+
+    /// Whether a round's labels are outstanding.
     pub fn awaiting_labels(&self) -> bool {
-        self.pending.is_some()
+        self.feedback.pending().is_some()
+    }
+
+    /// The outstanding round's request (asked again after a lost reply, or
+    /// after a resume from a checkpoint taken while it was outstanding).
+    pub fn pending_request(&self) -> Option<&LabelRequest> {
+        self.feedback.pending()
     }
 
     /// The actor may step while its count is below this (flow control).
@@ -155,19 +154,15 @@ impl Learner {
     /// PEBBLE stores the learned reward (0 until the model is trained).
     /// Transitions out of order or of the wrong size are counted and dropped.
     pub fn add_transitions(&mut self, batch: &TransitionBatch) -> Result<()> {
-        let accepted: Vec<_> = batch
-            .transitions
-            .iter()
-            .filter(|t| {
-                let ok = t.seq == self.received;
-                if ok {
-                    self.received += 1;
-                } else {
-                    self.rejected_transitions += 1;
-                }
-                ok
-            })
-            .collect();
+        let mut accepted = Vec::with_capacity(batch.transitions.len());
+        for t in &batch.transitions {
+            if t.seq == self.received {
+                self.received += 1;
+                accepted.push(t);
+            } else {
+                self.stats.rejected_transitions += 1;
+            }
+        }
         let rewards: Vec<f32> = match self.cfg.run.method {
             Method::SacGt => accepted.iter().map(|t| t.gt_reward).collect(),
             Method::Pebble if self.reward_trained => {
@@ -186,48 +181,17 @@ impl Learner {
         };
         for (t, r) in accepted.iter().zip(rewards) {
             if !self.replay.push(batch.actor, t, r) {
-                self.rejected_transitions += 1;
+                self.stats.rejected_transitions += 1;
             }
         }
-        if !self.early_embeddings.is_empty() {
-            let received = self.received;
-            let ready: Vec<(u32, u64)> = self.early_embeddings.keys().filter(|(_, seq)| *seq < received).copied().collect();
-            for key in ready {
-                let e = self.early_embeddings.remove(&key).expect("present");
-                self.store_embedding(key.0, key.1, &e);
-            }
-        }
+        self.embeddings.release(self.received, &mut self.replay);
         Ok(())
     }
 
-    /// Stores a labeller's frame embeddings F_I(o_t) with their
-    /// transitions; those of transitions not received yet wait for them.
-    /// Each transition keeps the first embedding it gets.
+    /// Stores a labeller's frame embeddings F_I(o_t) with their transitions
+    /// ([`EmbeddingJoin::offer`]).
     pub fn add_embeddings(&mut self, e: &FrameEmbeddings) {
-        if !e.is_consistent() {
-            self.embeddings.malformed += 1;
-            return;
-        }
-        let d = e.dim as usize;
-        for (k, &seq) in e.seqs.iter().enumerate() {
-            let v = &e.data.0[k * d..(k + 1) * d];
-            if seq >= self.received {
-                if self.early_embeddings.insert((e.actor, seq), v.to_vec()).is_some() {
-                    self.embeddings.duplicates += 1;
-                }
-            } else {
-                self.store_embedding(e.actor, seq, v);
-            }
-        }
-    }
-
-    fn store_embedding(&mut self, actor: u32, seq: u64, v: &[f32]) {
-        match self.replay.set_embedding(actor, seq, v) {
-            EmbeddingOutcome::Stored => self.embeddings.stored += 1,
-            EmbeddingOutcome::Duplicate => self.embeddings.duplicates += 1,
-            EmbeddingOutcome::Unknown => self.embeddings.unknown += 1,
-            EmbeddingOutcome::WrongSize => self.embeddings.malformed += 1,
-        }
+        self.embeddings.offer(e, self.received, &mut self.replay);
     }
 
     /// Stored transitions still waiting for their frame embedding.
@@ -239,13 +203,11 @@ impl Learner {
         self.cfg.actor.num_seed_steps + self.cfg.unsup.steps
     }
 
-    fn budget_left(&self) -> u64 {
-        self.oracle_budget.saturating_sub(self.oracle_used)
-    }
-
-    /// The next piece of work; see the module docs for the schedule.
+    /// The next piece of work; see the module docs for the schedule. While
+    /// a round's labels are outstanding the schedule waits (B-Pref), unless
+    /// `feedback.train_while_waiting`.
     pub fn poll(&mut self) -> Result<Work> {
-        if self.pending.is_some() {
+        if self.awaiting_labels() && !self.cfg.feedback.train_while_waiting {
             return Ok(Work::Idle);
         }
         if self.processed >= self.cfg.run.total_env_steps {
@@ -265,26 +227,38 @@ impl Learner {
             }
             Method::Pebble => {
                 let warm = self.warmup_end();
-                if s >= warm && self.feedback_at != Some(s) {
-                    let first = s == warm;
-                    let due = first || (self.interact >= self.cfg.feedback.every && self.budget_left() > 0);
-                    if due {
-                        self.feedback_at = Some(s);
-                        if let Some(req) = self.start_round(first)? {
-                            return Ok(Work::Query(req));
+                if let Some(first) = self.feedback.due(s, warm) {
+                    if let Some(req) = self.start_round(s, first)? {
+                        // Waiting, step s is done once the labels are in;
+                        // training on, it is done now.
+                        if self.cfg.feedback.train_while_waiting {
+                            self.pebble_step(s, warm, seed)?;
                         }
+                        return Ok(Work::Query(req));
                     }
                 }
-                if s >= warm {
-                    updates += self.sac_updates(RewardSource::Stored)?;
-                } else if s >= seed {
-                    updates += self.sac_updates(RewardSource::Entropy)?;
-                }
+                updates += self.pebble_step(s, warm, seed)?;
+                return Ok(Work::Stepped { updates });
             }
         }
-        self.interact += 1;
+        self.feedback.step();
         self.processed += 1;
         Ok(Work::Stepped { updates })
+    }
+
+    /// PEBBLE's update(s) of step `s` (entropy reward during the
+    /// unsupervised phase, the learned reward after it) and the step's end.
+    fn pebble_step(&mut self, s: u64, warm: u64, seed: u64) -> Result<u64> {
+        let updates = if s >= warm {
+            self.sac_updates(RewardSource::Stored)?
+        } else if s >= seed {
+            self.sac_updates(RewardSource::Entropy)?
+        } else {
+            0
+        };
+        self.feedback.step();
+        self.processed += 1;
+        Ok(updates)
     }
 
     fn sac_updates(&mut self, source: RewardSource) -> Result<u64> {
@@ -307,43 +281,30 @@ impl Learner {
                 let d = self.replay.obs_dim();
                 let k = self.cfg.unsup.k.min(self.replay.len() - 1);
                 entropy_reward = intrinsic_reward(&batch.obs, self.replay.all_obs(), d, k, &mut self.entropy_stats)?;
-                self.timing.entropy += start.elapsed();
+                self.stats.timing.entropy += start.elapsed();
                 &entropy_reward
             }
         };
         let start = Instant::now();
-        self.last_update = self.sac.update(&batch, reward, &mut self.rng)?;
-        self.timing.sac += start.elapsed();
+        self.stats.last_update = self.sac.update(&batch, reward, &mut self.rng)?;
+        self.stats.timing.sac += start.elapsed();
         Ok(())
     }
 
-    /// Samples the pairs of a feedback round; `None` if there are none to ask.
-    fn start_round(&mut self, first: bool) -> Result<Option<LabelRequest>> {
+    /// Samples the pairs of the round of step `s` from the newest
+    /// `feedback.query_window_episodes` episodes; `None` if there are none
+    /// to ask.
+    fn start_round(&mut self, s: u64, first: bool) -> Result<Option<LabelRequest>> {
         let start = Instant::now();
-        let wanted = if first { self.cfg.feedback.initial_pairs } else { self.cfg.feedback.pairs_per_round };
-        let n = (wanted as u64).min(self.budget_left()) as usize;
-        let len = self.cfg.reward.segment_len as usize;
+        let n = self.feedback.wanted(first);
+        let (len, window) = (self.cfg.reward.segment_len as usize, self.cfg.feedback.query_window_episodes);
         let chosen = if first || self.cfg.feedback.sampling == PairSampling::Uniform {
-            pairs::uniform(&self.replay, n, len, &mut self.rng)
+            pairs::uniform(&self.replay, n, len, window, &mut self.rng)
         } else {
-            pairs::by_disagreement(&self.replay, &self.reward, n, self.cfg.feedback.candidate_factor, len, &mut self.rng)?
+            pairs::by_disagreement(&self.replay, &self.reward, n, self.cfg.feedback.candidate_factor, len, window, &mut self.rng)?
         };
-        self.timing.pair_sampling += start.elapsed();
-        if chosen.is_empty() {
-            return Ok(None);
-        }
-        let mut wire = Vec::with_capacity(chosen.len());
-        let mut kept = HashMap::with_capacity(chosen.len());
-        for (l, r) in chosen {
-            let pair_id = self.next_pair_id;
-            self.next_pair_id += 1;
-            wire.push(SegmentPair { pair_id, left: l.at, right: r.at });
-            kept.insert(pair_id, (l, r));
-        }
-        let request_id = self.next_request_id;
-        self.next_request_id += 1;
-        self.pending = Some(Pending { request_id, pairs: kept, first });
-        Ok(Some(LabelRequest { request_id, pairs: wire }))
+        self.stats.timing.pair_sampling += start.elapsed();
+        Ok(self.feedback.open(s, first, chosen))
     }
 
     /// Takes the labels of the pending round: stores the labelled pairs,
@@ -351,23 +312,20 @@ impl Learner {
     /// first round resets the critic. Returns the reward-training stats, or
     /// `None` if the batch was not for the pending request.
     pub fn apply_labels(&mut self, batch: &LabelBatch) -> Result<Option<RewardTrainStats>> {
-        match &self.pending {
-            Some(p) if p.request_id == batch.request_id => {}
-            _ => return Ok(None),
-        }
-        let pending = self.pending.take().expect("checked above");
-        self.oracle_used = batch.oracle_used;
-        self.oracle_budget = batch.oracle_budget;
+        let Some(pending) = self.feedback.close(batch) else { return Ok(None) };
+        let mut seen = std::collections::HashSet::new();
         for label in &batch.labels {
-            if let (Some(pref), Some((l, r))) = (label.preference, pending.pairs.get(&label.pair_id)) {
-                self.prefs.push(&l.rows, &r.rows, pref.right_mass());
+            if let (Some(pref), Some((l, r))) = (label.preference, pending.segments.get(&label.pair_id)) {
+                if seen.insert(label.pair_id) {
+                    self.prefs.push(&l.rows, &r.rows, pref.right_mass());
+                }
             }
         }
         let start = Instant::now();
         let stats = self.reward.train(&self.prefs, self.cfg.reward.steps_per_update, &mut self.rng)?;
-        self.timing.reward_train += start.elapsed();
+        self.stats.timing.reward_train += start.elapsed();
         self.reward_trained = !self.prefs.is_empty();
-        self.reward_history.push(stats);
+        self.stats.reward_history.push(stats);
         self.relabel()?;
         if pending.first {
             self.sac.reset_critic()?;
@@ -375,16 +333,13 @@ impl Learner {
                 self.one_update(RewardSource::Stored)?;
             }
         }
-        self.interact = 0;
         Ok(Some(stats))
     }
 
     /// Gives up on the pending round (no labels came): training goes on and
-    /// the next round is tried `feedback.every` steps later.
-    pub fn abandon_labels(&mut self) {
-        if self.pending.take().is_some() {
-            self.interact = 0;
-        }
+    /// the next round is due `feedback.every` steps after this one started.
+    pub fn abandon_labels(&mut self) -> bool {
+        self.feedback.abandon()
     }
 
     fn relabel(&mut self) -> Result<()> {
@@ -394,8 +349,27 @@ impl Learner {
         let start = Instant::now();
         let reward = &self.reward;
         self.replay.relabel(10_000, |rows, n| reward.predict(rows, n))?;
-        self.timing.relabel += start.elapsed();
+        self.stats.timing.relabel += start.elapsed();
         Ok(())
+    }
+
+    /// The current policy as a weight snapshot (version: SAC updates).
+    pub fn policy_snapshot(&self) -> Result<WeightSnapshot> {
+        Ok(WeightSnapshot { kind: ModelKind::Policy, version: self.sac.updates(), env_steps: self.processed, tensors: self.sac.actor_snapshot()? })
+    }
+
+    /// Every figure the heartbeat reports about the algorithm.
+    pub fn figures(&self) -> Vec<(String, f64)> {
+        let mut v = vec![
+            ("env_steps".to_string(), self.processed as f64),
+            ("received".into(), self.received as f64),
+            ("updates".into(), self.sac.updates() as f64),
+            ("prefs".into(), self.prefs.len() as f64),
+        ];
+        v.extend(self.feedback.figures());
+        v.extend(self.stats.figures());
+        v.extend(self.embeddings.figures(&self.replay));
+        v
     }
 
     /// Every network's parameters (and the fused engine's optimizer state):
@@ -410,7 +384,7 @@ impl Learner {
     /// safetensors file per network with [`roved_nn::Mlp`]'s names
     /// (`actor`, `critic` with `q1.`/`q2.`, `reward-{i}`).
     pub fn save_weights(&self, dir: &std::path::Path) -> Result<()> {
-        std::fs::create_dir_all(dir)?;
+        std::fs::create_dir_all(dir).map_err(|e| LearnerError::io(dir, e))?;
         let all = self.network_tensors()?;
         let mut files = vec![("actor.".to_string(), "actor.safetensors".to_string()), ("critic.".into(), "critic.safetensors".into())];
         files.extend((0..self.cfg.reward.ensemble).map(|i| (format!("reward.{i}."), format!("reward-{i}.safetensors"))));
@@ -432,6 +406,7 @@ enum RewardSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::embeddings::EmbeddingCounts;
     use roved_proto::{Floats, Label, LabelSource, OracleBackend, OracleOutcome, Preference, Transition};
 
     fn cfg(method: Method) -> RunConfig {
@@ -470,10 +445,9 @@ mod tests {
                 truncated: seq % 50 == 49,
                 gt_reward: 7.0,
                 success: false,
-                sim_state: None,
             })
             .collect();
-        l.add_transitions(&TransitionBatch { actor: 0, transitions, scenes: vec![] }).unwrap();
+        l.add_transitions(&TransitionBatch { actor: 0, transitions }).unwrap();
     }
 
     /// Drives the learner to the end, answering every query "right wins".
@@ -519,7 +493,7 @@ mod tests {
         // Updates: none in the seed steps, one per step afterwards, plus
         // the updates right after the critic reset.
         assert_eq!(l.sac.updates(), 900 + 2);
-        assert_eq!(l.reward_history.len(), 3);
+        assert_eq!(l.stats().reward_history().len(), 3);
         // The replay was relabelled with the learned reward, never the 7.0 ground truth.
         assert!(l.replay.rewards().iter().all(|&r| r != 7.0 && r.abs() <= 1.0));
     }
@@ -561,7 +535,7 @@ mod tests {
         assert_eq!(l.replay.embedding(l.replay.slot_of(0, 9).unwrap()), Some(&[9.0, 1.0][..]));
         // Inconsistent sizes are refused whole.
         l.add_embeddings(&FrameEmbeddings { dim: 3, ..emb(vec![0, 1]) });
-        assert_eq!(l.embeddings, EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1 });
+        assert_eq!(l.embeddings().counts(), EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1 });
         l.add_embeddings(&emb((0..8).collect()));
         assert_eq!(l.missing_embeddings(), 0);
     }
@@ -590,7 +564,7 @@ mod tests {
         l.save_checkpoint(&dir).unwrap();
         let mut back = Learner::new(&c, 3, 2).unwrap();
         back.load_checkpoint(&dir).unwrap();
-        assert_eq!((back.processed(), back.received(), back.sac.updates(), back.oracle_used), (l.processed(), l.received(), l.sac.updates(), 18));
+        assert_eq!((back.processed(), back.received(), back.sac.updates(), back.feedback().oracle_used()), (l.processed(), l.received(), l.sac.updates(), 18));
         assert_eq!(back.prefs.len(), 18);
         assert_eq!(back.replay.rewards(), l.replay.rewards());
         assert_eq!(back.next_episode(), l.received().div_ceil(50));
@@ -614,6 +588,6 @@ mod tests {
         feed(&mut l, 0, 10);
         feed(&mut l, 20, 30);
         feed(&mut l, 10, 12);
-        assert_eq!((l.received(), l.rejected_transitions), (12, 10));
+        assert_eq!((l.received(), l.stats().rejected_transitions()), (12, 10));
     }
 }

@@ -1,14 +1,31 @@
 //! The roved learner: replay buffer, SAC, PEBBLE's unsupervised
 //! pre-training and the preference-trained reward ensemble. Plain library
 //! code, tested without Zenoh; `main.rs` wires it to the other services.
+//!
+//! - [`learner`]: the algorithm as a state machine ([`Learner`]), with its
+//!   parts: [`feedback`] (label rounds and budget), [`embeddings`] (frame
+//!   embeddings joined to their transitions), [`stats`] (figures);
+//! - [`driver`]: the learner thread's loop ([`Driver`]): inbox, outbox,
+//!   label requests that never stall it, and [`cadence`] (weights and
+//!   checkpoints);
+//! - the maths: [`replay`], [`sac`], [`entropy`], [`reward_model`],
+//!   [`pairs`]; persistence: [`checkpoint`].
 
 pub mod bench;
+pub mod cadence;
 pub mod checkpoint;
+pub mod driver;
+pub mod embeddings;
 pub mod entropy;
+pub mod error;
+pub mod feedback;
 pub mod learner;
 pub mod pairs;
 pub mod replay;
 pub mod reward_model;
 pub mod sac;
+pub mod stats;
 
+pub use driver::{Driver, Inbox, LabelAnswer, Outbox};
+pub use error::LearnerError;
 pub use learner::{Learner, Work};

@@ -1,6 +1,8 @@
 //! Choosing segment pairs to query (PEBBLE): uniform, or the N pairs on
 //! which the reward ensemble disagrees most (std of P[sigma_1 > sigma_0]
-//! across members) out of a larger uniform pool.
+//! across members) out of a larger uniform pool. Both draw from the newest
+//! `window` episodes of the replay buffer (0: all of it), as B-Pref draws
+//! from the last 100 episodes its reward model keeps.
 
 use crate::replay::{ReplayBuffer, Segment};
 use crate::reward_model::RewardEnsemble;
@@ -8,9 +10,9 @@ use candle_core::Result;
 use rand::Rng;
 
 /// Up to `n` uniformly drawn pairs (fewer if the buffer has no segments).
-pub fn uniform(replay: &ReplayBuffer, n: usize, len: usize, rng: &mut impl Rng) -> Vec<(Segment, Segment)> {
+pub fn uniform(replay: &ReplayBuffer, n: usize, len: usize, window: u64, rng: &mut impl Rng) -> Vec<(Segment, Segment)> {
     (0..n)
-        .map_while(|_| Some((replay.sample_segment(rng, len)?, replay.sample_segment(rng, len)?)))
+        .map_while(|_| Some((replay.sample_segment(rng, len, window)?, replay.sample_segment(rng, len, window)?)))
         .collect()
 }
 
@@ -33,9 +35,10 @@ pub fn by_disagreement(
     n: usize,
     factor: usize,
     len: usize,
+    window: u64,
     rng: &mut impl Rng,
 ) -> Result<Vec<(Segment, Segment)>> {
-    let pool = uniform(replay, n * factor, len, rng);
+    let pool = uniform(replay, n * factor, len, window, rng);
     if pool.len() <= n {
         return Ok(pool);
     }

@@ -1,6 +1,6 @@
 //! The replay buffer: a ring of transitions in flat `f32` columns, with
 //! each transition's frozen frame embedding F_I(o_t) once a labeller has
-//! made it (issue 4; the VLE's trainable adapters run on top of these).
+//! made it (the VLE's trainable adapters run on top of these).
 
 use candle_core::Result;
 use rand::Rng;
@@ -234,14 +234,17 @@ impl ReplayBuffer {
         (oldest + k) % self.capacity
     }
 
-    /// A uniformly drawn segment of `len` consecutive steps of one episode,
-    /// or `None` if the buffer holds no such run (after `tries` draws).
-    pub fn sample_segment(&self, rng: &mut impl Rng, len: usize) -> Option<Segment> {
-        if self.len < len || len == 0 {
+    /// A uniformly drawn segment of `len` consecutive steps of one episode
+    /// among the newest `window_episodes` episodes (the one in progress
+    /// counts; 0: the whole buffer), or `None` if they hold no such run
+    /// (after 1,000 draws).
+    pub fn sample_segment(&self, rng: &mut impl Rng, len: usize, window_episodes: u64) -> Option<Segment> {
+        let lo = self.window_start(window_episodes);
+        if self.len < lo + len || len == 0 {
             return None;
         }
         for _ in 0..1000 {
-            let k = rng.gen_range(0..=self.len - len);
+            let k = rng.gen_range(lo..=self.len - len);
             let (first, last) = (self.pos(k), self.pos(k + len - 1));
             let contiguous = self.actor[first] == self.actor[last]
                 && self.episode[first] == self.episode[last]
@@ -251,6 +254,40 @@ impl ReplayBuffer {
             }
         }
         None
+    }
+
+    /// The age index (0 = oldest) of the first stored step of the newest
+    /// `window` episodes. Episode ids grow with age for one actor, so this
+    /// is a binary search.
+    fn window_start(&self, window: u64) -> usize {
+        if window == 0 || self.len == 0 {
+            return 0;
+        }
+        let newest = self.episode[self.pos(self.len - 1)];
+        let Some(first_kept) = (newest + 1).checked_sub(window) else { return 0 };
+        let (mut lo, mut hi) = (0, self.len);
+        while lo < hi {
+            let mid = (lo + hi) / 2;
+            if self.episode[self.pos(mid)] < first_kept {
+                lo = mid + 1;
+            } else {
+                hi = mid;
+            }
+        }
+        lo
+    }
+
+    /// The stored segment `at` refers to, if all its steps are still stored
+    /// (consecutive, one actor and episode).
+    pub fn segment(&self, at: &SegmentRef) -> Option<Segment> {
+        let len = at.len as usize;
+        let first = self.slot_of(at.actor, at.start_seq)?;
+        let last = self.slot_of(at.actor, at.start_seq + at.len.checked_sub(1)? as u64)?;
+        if self.episode[first] != self.episode[last] {
+            return None;
+        }
+        let k = (first + self.capacity - self.pos(0)) % self.capacity;
+        Some(self.segment_at(k, len))
     }
 
     fn segment_at(&self, k: usize, len: usize) -> Segment {
@@ -361,7 +398,6 @@ mod tests {
             truncated: false,
             gt_reward: 0.0,
             success: false,
-            sim_state: None,
         }
     }
 
@@ -375,13 +411,59 @@ mod tests {
         assert_eq!(b.rewards().iter().map(|&r| r as u64).min(), Some(15));
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         for _ in 0..200 {
-            let s = b.sample_segment(&mut rng, 3).unwrap();
+            let s = b.sample_segment(&mut rng, 3, 0).unwrap();
             let first = s.at.start_seq;
             assert!(first >= 15 && first / 4 == (first + 2) / 4, "segment {first} crosses an episode");
             assert_eq!(s.rows, vec![first as f32, first as f32, -(first as f32), (first + 1) as f32, (first + 1) as f32, -((first + 1) as f32), (first + 2) as f32, (first + 2) as f32, -((first + 2) as f32)]);
         }
-        assert!(b.sample_segment(&mut rng, 5).is_none(), "episodes are 4 long");
+        assert!(b.sample_segment(&mut rng, 5, 0).is_none(), "episodes are 4 long");
         assert!(!b.push(0, &Transition { action: Floats(vec![]), ..tr(1, 1) }, 0.0));
+    }
+
+    #[test]
+    fn queries_come_from_the_newest_episodes_only() {
+        // 30 steps, episodes of 4: ids 0..=7, the newest (7) in progress.
+        let mut b = ReplayBuffer::new(2, 1, 64);
+        for s in 0..30u64 {
+            b.push(0, &tr(s, s / 4), 0.0);
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let episodes = |b: &ReplayBuffer, rng: &mut rand_chacha::ChaCha8Rng, window| {
+            let mut seen: Vec<u64> = (0..400).map(|_| b.sample_segment(rng, 2, window).unwrap().at.start_seq / 4).collect();
+            seen.sort();
+            seen.dedup();
+            seen
+        };
+        assert_eq!(episodes(&b, &mut rng, 3), vec![5, 6, 7], "the last three, the one in progress included");
+        assert_eq!(episodes(&b, &mut rng, 0), (0..8).collect::<Vec<_>>(), "0: the whole buffer");
+        assert_eq!(episodes(&b, &mut rng, 100), (0..8).collect::<Vec<_>>(), "a window wider than the buffer");
+        // The one in progress has 2 steps: a 3-step segment fits in none.
+        assert!(b.sample_segment(&mut rng, 3, 1).is_none());
+        // After the ring wraps, the window is still counted in episodes.
+        let mut w = ReplayBuffer::new(2, 1, 10);
+        for s in 0..30u64 {
+            w.push(0, &tr(s, s / 4), 0.0);
+        }
+        assert_eq!(episodes(&w, &mut rng, 2), vec![6, 7]);
+    }
+
+    #[test]
+    fn a_segment_is_found_again_by_its_reference_while_stored() {
+        let mut b = ReplayBuffer::new(2, 1, 10);
+        for s in 0..25u64 {
+            b.push(0, &tr(s, s / 4), 0.0);
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let s = b.sample_segment(&mut rng, 3, 0).unwrap();
+        let again = b.segment(&s.at).unwrap();
+        assert_eq!((again.at, again.rows.clone()), (s.at, s.rows.clone()));
+        let at = |start_seq, len| SegmentRef { actor: 0, start_seq, len };
+        assert!(b.segment(&at(10, 2)).is_none(), "evicted");
+        assert!(b.segment(&at(21, 2)).is_some());
+        assert!(b.segment(&at(23, 3)).is_none(), "not received yet");
+        assert!(b.segment(&at(19, 2)).is_none(), "crosses an episode end");
+        assert!(b.segment(&at(20, 0)).is_none());
+        assert!(b.segment(&SegmentRef { actor: 1, ..at(20, 2) }).is_none(), "another actor");
     }
 
     #[test]

@@ -13,6 +13,7 @@ use rand::Rng;
 use rayon::prelude::*;
 use roved_nn::fused::{self, Adam, FusedMlp, Tape};
 use roved_nn::{snapshot, Activation, Mlp};
+use roved_pref::bt;
 use roved_runtime::config::{ComputeSection, Engine, RewardConfig};
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -234,20 +235,17 @@ impl RewardEnsemble {
                         let b = idx[member].len();
                         fused::on_this_thread(|| {
                             let ret = segment_returns(net.forward(x, x.len() / row_dim, tape), seg_len);
-                            // Eq. 2 with P = softmax(R0, R1) (Eq. 1); dloss/dRk = (Pk - yk) / (b m).
+                            // Eq. 2 with P = softmax(R0, R1) (Eq. 1), averaged over
+                            // the batch and the members: dloss/dRk = (Pk - yk) / (b m).
                             let scale = 1.0 / (b * m) as f32;
                             let (mut loss, mut p_right) = (0.0f64, Vec::with_capacity(pairs.len()));
                             d_r.clear();
                             for (r, &y1) in ret.chunks_exact(2).zip(y.iter()) {
-                                let top = r[0].max(r[1]);
-                                let lse = top + ((r[0] - top).exp() + (r[1] - top).exp()).ln();
-                                let (lp0, lp1) = (r[0] - lse, r[1] - lse);
-                                loss -= ((1.0 - y1) * lp0 + y1 * lp1) as f64;
-                                let p1 = lp1.exp();
-                                p_right.push(p1);
-                                let (d0, d1) = (((1.0 - p1) - (1.0 - y1)) * scale, (p1 - y1) * scale);
-                                d_r.extend(std::iter::repeat_n(d0, seg_len));
-                                d_r.extend(std::iter::repeat_n(d1, seg_len));
+                                let pl = bt::pair_loss(r[0], r[1], y1);
+                                loss += pl.loss as f64;
+                                p_right.push(pl.p_right);
+                                d_r.extend(std::iter::repeat_n(pl.d_r0 * scale, seg_len));
+                                d_r.extend(std::iter::repeat_n(pl.d_r1 * scale, seg_len));
                             }
                             let mut g = grads[member * threads + t].lock().expect("gradient sum");
                             net.backward_into(x, tape, d_r, Some(&mut g), true, None);
@@ -342,7 +340,7 @@ impl RewardEnsemble {
         let per = self.member_rewards(&rows, pairs.len() * 2 * seg_len)?;
         Ok(per
             .iter()
-            .map(|r| segment_returns(r, seg_len).chunks_exact(2).map(|p| 1.0 / (1.0 + (p[0] - p[1]).exp())).collect())
+            .map(|r| segment_returns(r, seg_len).chunks_exact(2).map(|p| bt::prob_right(p[0], p[1])).collect())
             .collect())
     }
 

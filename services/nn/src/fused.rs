@@ -3,7 +3,7 @@
 //!
 //! Why: candle's autograd runs an MLP's training step as dozens of small
 //! ops, each allocating its output, with elementwise kernels several times
-//! slower than PyTorch's (FACTS.md). roved's networks are plain dense stacks
+//! slower than PyTorch's (tanh ~6x, exp ~3x on this CPU). roved's networks are plain dense stacks
 //! with one activation per layer, so the whole backward pass is, per layer,
 //! one elementwise pass and two matrix products. This module writes that
 //! out:

@@ -5,7 +5,7 @@
 use clap::Parser;
 use anyhow::Context;
 use roved_oracle::{ledger::Ledger, store::GtStore, outcome_label, teacher::{ScriptedTeacher, TeacherParams}, Gateway};
-use roved_proto::{encode, ErrorReply, OracleRequest, TransitionBatch};
+use roved_proto::{OracleRequest, TransitionBatch};
 use roved_runtime::{Service, ServiceArgs};
 use std::sync::{Arc, Mutex};
 
@@ -24,7 +24,7 @@ async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let svc = Service::start("oracle", &args.service).await?;
     let cfg = &svc.config;
-    let params = TeacherParams::from_config(&cfg.teacher).map_err(anyhow::Error::msg)?;
+    let params = TeacherParams::from_config(&cfg.teacher)?;
     let ledger_path = svc.run_dir.join(&cfg.oracle.ledger);
     let ledger = Ledger::open(&ledger_path)?;
     tracing::info!(ledger = %ledger_path.display(), used = ledger.used(), budget = cfg.oracle.budget, ?params, "oracle ready");
@@ -41,38 +41,30 @@ async fn main() -> anyhow::Result<()> {
     let g = gateway.clone();
     let _sub = svc.subscribe(svc.keys.transitions(), move |b: TransitionBatch| g.lock().unwrap().observe(&b)).await?;
 
-    let queryable = svc
-        .session
-        .declare_queryable(svc.keys.oracle_query())
-        .await
-        .map_err(|e| anyhow::anyhow!("declare queryable: {e}"))?;
-
     let g = gateway.clone();
     svc.spawn_heartbeat(move || {
         let g = g.lock().unwrap();
         (vec![("oracle_used".into(), g.used() as f64), ("oracle_budget".into(), g.budget() as f64)], false)
     });
 
-    let topic = svc.keys.oracle_query();
-    while let Some((query, req)) = svc.next_request::<OracleRequest>(&queryable, &topic).await {
+    svc.serve(&svc.keys.oracle_query(), |req: OracleRequest| {
         let answered = gateway.lock().unwrap().answer(&req);
-        match answered {
+        let result = match answered {
             Ok((reply, fresh)) => {
                 for o in fresh {
                     queries.with_label_values(&["scripted", outcome_label(o)]).inc();
                 }
                 used_gauge.set(reply.used as f64);
-                if let Err(e) = query.reply(query.key_expr().clone(), encode(&reply)).await {
-                    tracing::warn!(error = %e, "reply failed");
-                }
+                Ok(reply)
             }
             Err(e) => {
                 tracing::error!(error = %e, ledger = %ledger_path.display(), "cannot write the ledger; refusing the request");
-                let _ = query.reply_err(encode(&ErrorReply { message: format!("ledger write failed: {e}") })).await;
+                Err(format!("ledger write failed: {e}"))
             }
-        }
-    }
-    drop(queryable);
+        };
+        std::future::ready(result)
+    })
+    .await?;
     svc.close().await;
     Ok(())
 }

@@ -44,7 +44,7 @@ impl GtStore {
                 continue;
             };
             let bytes = std::fs::read(&path)?;
-            let rewards = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let rewards = roved_proto::le::decode(&bytes);
             let file = std::fs::OpenOptions::new().write(true).open(&path)?;
             store.actors.insert(actor, ActorLog { rewards, episode_return: 0.0, file: Some(file) });
         }

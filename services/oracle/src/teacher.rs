@@ -36,10 +36,8 @@ impl TeacherParams {
     }
 
     /// The preset named in the config, with any field it sets on top.
-    pub fn from_config(c: &TeacherConfig) -> Result<Self, String> {
-        let mut p = Self::preset(&c.preset).ok_or_else(|| {
-            format!("teacher.preset {:?} is not one of oracle, mistake, noisy, skip, myopic, equal", c.preset)
-        })?;
+    pub fn from_config(c: &TeacherConfig) -> Result<Self, UnknownPreset> {
+        let mut p = Self::preset(&c.preset).ok_or_else(|| UnknownPreset(c.preset.clone()))?;
         p.beta = c.beta.unwrap_or(p.beta);
         p.gamma = c.gamma.unwrap_or(p.gamma);
         p.eps_mistake = c.eps_mistake.unwrap_or(p.eps_mistake);
@@ -48,6 +46,11 @@ impl TeacherParams {
         Ok(p)
     }
 }
+
+/// A `teacher.preset` that names none of B-Pref's presets.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("teacher.preset {0:?} is not one of oracle, mistake, noisy, skip, myopic, equal")]
+pub struct UnknownPreset(pub String);
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TeacherLabel {

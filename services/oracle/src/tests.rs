@@ -81,7 +81,7 @@ fn config_overrides_the_preset() {
     let p = TeacherParams::from_config(&c).unwrap();
     assert_eq!((p.beta, p.eps_mistake), (-1.0, 0.3));
     let bad = roved_runtime::config::TeacherConfig { preset: "wise".into(), ..Default::default() };
-    assert!(TeacherParams::from_config(&bad).unwrap_err().contains("wise"));
+    assert!(TeacherParams::from_config(&bad).unwrap_err().to_string().contains("\"wise\""));
 }
 
 fn stream(n: u64) -> TransitionBatch {
@@ -97,7 +97,6 @@ fn stream(n: u64) -> TransitionBatch {
                 ..Default::default()
             })
             .collect(),
-        scenes: vec![],
     }
 }
 

@@ -1,51 +1,34 @@
-//! The router's second job (issue 4): every transition's frame rendered
-//! and embedded once, by whichever labeller replica is free.
+//! The router's second job: every transition's frame rendered and embedded
+//! once, by whichever labeller replica is free.
 //!
-//! Transitions come in from the actor; [`jobs_of`] cuts them into frame
-//! jobs; a [`Pool`] picks a replica per job by outstanding load and takes
-//! back the jobs of a replica whose liveliness token goes away; each
-//! job's first valid result is published to the learner, once.
+//! Simulator states come in from the actor on their own key; [`jobs_of`]
+//! cuts each batch into frame jobs; a [`Pool`] picks a replica per job by
+//! outstanding load and takes back the jobs of a replica whose liveliness
+//! token goes away; each job's first valid result is published to the
+//! learner, once.
 
 use crate::pool::Pool;
-use roved_proto::{encode, FrameEmbeddings, FrameJob, FrameState, Keys, TransitionBatch};
+use roved_proto::{encode, FrameEmbeddings, FrameJob, Keys, StateBatch};
 use roved_runtime::config::VleSection;
-use roved_runtime::service::decode_reply;
+use roved_runtime::service::Client;
 use roved_runtime::Service;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use zenoh::sample::SampleKind;
 
-/// Why a batch's frames could not be made into jobs.
-#[derive(Debug, thiserror::Error, PartialEq, Eq)]
-pub enum JobError {
-    #[error("transition {seq} has no simulator state (is the actor's vle.replicas > 0?)")]
-    NoState { seq: u64 },
-    #[error("no scene for episode {episode} in the batch")]
-    NoScene { episode: u64 },
-}
-
-/// Frame jobs of at most `per_job` frames, each of one episode, ids from
-/// `next_id` on. A batch with a transition lacking its state or scene is
-/// refused whole (nothing half-done).
-pub fn jobs_of(batch: &TransitionBatch, per_job: usize, next_id: &mut u64) -> Result<Vec<FrameJob>, JobError> {
-    let mut jobs: Vec<FrameJob> = Vec::new();
-    for t in &batch.transitions {
-        let state = t.sim_state.clone().ok_or(JobError::NoState { seq: t.seq })?;
-        let frame = FrameState { seq: t.seq, state };
-        match jobs.last_mut() {
-            Some(j) if j.episode == t.episode && j.frames.len() < per_job => j.frames.push(frame),
-            _ => {
-                let scene = batch.scene(t.episode).ok_or(JobError::NoScene { episode: t.episode })?.clone();
-                jobs.push(FrameJob { job_id: 0, actor: batch.actor, episode: t.episode, scene, frames: vec![frame] });
-            }
-        }
-    }
-    for j in &mut jobs {
-        j.job_id = *next_id;
-        *next_id += 1;
-    }
-    Ok(jobs)
+/// Frame jobs of at most `per_job` frames of `batch` (one episode, with its
+/// scene), ids from `next_id` on.
+pub fn jobs_of(batch: &StateBatch, per_job: usize, next_id: &mut u64) -> Vec<FrameJob> {
+    batch
+        .frames
+        .chunks(per_job.max(1))
+        .map(|frames| {
+            let job_id = *next_id;
+            *next_id += 1;
+            FrameJob { job_id, actor: batch.actor, episode: batch.episode, scene: batch.scene.clone(), frames: frames.to_vec() }
+        })
+        .collect()
 }
 
 /// Whether a replica's answer is the embedding of exactly this job.
@@ -66,8 +49,24 @@ pub struct FrameFigures {
     pub busy_ms: AtomicU64,
 }
 
+impl FrameFigures {
+    /// The heartbeat's figures.
+    pub fn figures(&self) -> Vec<(String, f64)> {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed) as f64;
+        vec![
+            ("frames_published".to_string(), g(&self.frames_published)),
+            ("jobs_published".into(), g(&self.jobs_published)),
+            ("jobs_resent".into(), g(&self.jobs_resent)),
+            ("stale_results".into(), g(&self.stale_results)),
+            ("labeller_replicas".into(), g(&self.replicas)),
+            ("jobs_queued".into(), g(&self.queued)),
+            ("embedding_busy_s".into(), g(&self.busy_ms) / 1000.0),
+        ]
+    }
+}
+
 enum Event {
-    Batch(TransitionBatch),
+    Batch(StateBatch),
     Join(String),
     Leave(String),
     Done { id: u64, replica: String, result: Result<FrameEmbeddings, String> },
@@ -81,13 +80,12 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
     let m = &svc.metrics;
     let jobs_total = m.counter_vec("router_frame_jobs_total", "Frame jobs by outcome", &["outcome"]);
     let frames_total = m.counter_vec("router_frames_embedded_total", "Frames embedded and passed to the learner, by replica", &["replica"]);
-    let bad_batches = m.counter_vec("router_frame_batches_refused_total", "Transition batches whose frames could not be made into jobs", &["reason"]);
     let replicas_gauge = m.gauge("router_labeller_replicas", "Live labeller replicas");
     let queued_gauge = m.gauge("router_frame_jobs_queued", "Frame jobs waiting for a replica");
 
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Event>();
     let t = tx.clone();
-    let _transitions = svc.subscribe(keys.transitions(), move |b: TransitionBatch| drop(t.send(Event::Batch(b)))).await?;
+    let _states = svc.subscribe(keys.states(), move |b: StateBatch| drop(t.send(Event::Batch(b)))).await?;
     let (t, k) = (tx.clone(), keys.clone());
     let _alive = svc
         .session
@@ -112,23 +110,14 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
     let mut next_id = 0u64;
     let timeout = Duration::from_secs_f64(cfg.job_timeout_s);
     let mut first_sent: Option<std::time::Instant> = None;
+    let client: Client = svc.client();
     loop {
         let ev = tokio::select! {
             ev = rx.recv() => match ev { Some(ev) => ev, None => break },
             _ = svc.shutdown.wait() => break,
         };
         match ev {
-            Event::Batch(b) => match jobs_of(&b, cfg.frames_per_job, &mut next_id) {
-                Ok(jobs) => jobs.into_iter().for_each(|j| pool.submit(j.job_id, j)),
-                Err(e) => {
-                    let reason = match e {
-                        JobError::NoState { .. } => "no_state",
-                        JobError::NoScene { .. } => "no_scene",
-                    };
-                    bad_batches.with_label_values(&[reason]).inc();
-                    tracing::warn!(error = %e, "transition batch refused for embedding");
-                }
-            },
+            Event::Batch(b) => jobs_of(&b, cfg.frames_per_job, &mut next_id).into_iter().for_each(|j| pool.submit(j.job_id, j)),
             Event::Join(r) => {
                 if pool.join(&r) {
                     tracing::info!(replica = %r, "labeller replica joined");
@@ -181,9 +170,9 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
         }
         while let Some((replica, id, job)) = pool.next() {
             first_sent.get_or_insert_with(std::time::Instant::now);
-            let (session, key, t) = (svc.session.clone(), keys.labeller_embed(&replica), tx.clone());
+            let (client, key, t) = (client.clone(), keys.labeller_embed(&replica), tx.clone());
             tokio::spawn(async move {
-                let result = ask(&session, key, &job, timeout).await;
+                let result = client.ask::<_, FrameEmbeddings>(&key, &job, timeout).await.map_err(|e| e.to_string());
                 let _ = t.send(Event::Done { id, replica, result });
             });
         }
@@ -195,53 +184,32 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
     Ok(())
 }
 
-async fn ask(session: &zenoh::Session, key: String, job: &FrameJob, timeout: Duration) -> Result<FrameEmbeddings, String> {
-    let replies = session.get(key).payload(encode(job)).timeout(timeout).await.map_err(|e| format!("query: {e}"))?;
-    let reply = replies.recv_async().await.map_err(|_| format!("no reply within {timeout:?}"))?;
-    decode_reply::<FrameEmbeddings>(&reply)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use roved_proto::{Doubles, EpisodeScene, Floats, Transition};
+    use roved_proto::{Doubles, Floats, FrameState};
 
-    fn tr(seq: u64, episode: u64) -> Transition {
-        Transition { seq, episode, sim_state: Some(Doubles(vec![seq as f64])), ..Default::default() }
-    }
-
-    fn scene(episode: u64) -> EpisodeScene {
-        EpisodeScene { episode, data: Doubles(vec![episode as f64; 2]) }
+    fn states(actor: u32, episode: u64, seqs: std::ops::Range<u64>) -> StateBatch {
+        let frames = seqs.map(|seq| FrameState { seq, state: Doubles(vec![seq as f64]) }).collect();
+        StateBatch { actor, episode, scene: Doubles(vec![episode as f64; 2]), frames }
     }
 
     #[test]
-    fn batches_are_cut_per_episode_and_size_with_fresh_ids() {
-        let b = TransitionBatch { actor: 2, transitions: (0..7).map(|s| tr(s, if s < 5 { 1 } else { 2 })).collect(), scenes: vec![scene(1), scene(2)] };
+    fn batches_are_cut_by_size_with_fresh_ids_and_the_episode_scene() {
         let mut id = 10;
-        let jobs = jobs_of(&b, 2, &mut id).unwrap();
+        let jobs = jobs_of(&states(2, 1, 0..5), 2, &mut id);
         let shape: Vec<(u64, u64, Vec<u64>)> = jobs.iter().map(|j| (j.job_id, j.episode, j.frames.iter().map(|f| f.seq).collect())).collect();
-        assert_eq!(shape, [(10, 1, vec![0, 1]), (11, 1, vec![2, 3]), (12, 1, vec![4]), (13, 2, vec![5, 6])]);
-        assert_eq!(id, 14);
-        assert_eq!(jobs[3].scene, Doubles(vec![2.0; 2]));
+        assert_eq!(shape, [(10, 1, vec![0, 1]), (11, 1, vec![2, 3]), (12, 1, vec![4])]);
+        assert_eq!(id, 13);
+        assert!(jobs.iter().all(|j| j.actor == 2 && j.scene == Doubles(vec![1.0; 2])));
         assert_eq!(jobs[0].frames[1].state, Doubles(vec![1.0]));
-        assert!(jobs.iter().all(|j| j.actor == 2));
-    }
-
-    #[test]
-    fn a_batch_without_state_or_scene_is_refused_whole() {
-        let mut id = 0;
-        let mut b = TransitionBatch { actor: 0, transitions: vec![tr(0, 1), Transition { sim_state: None, ..tr(1, 1) }], scenes: vec![scene(1)] };
-        assert_eq!(jobs_of(&b, 25, &mut id), Err(JobError::NoState { seq: 1 }));
-        b.transitions.pop();
-        b.scenes.clear();
-        assert_eq!(jobs_of(&b, 25, &mut id), Err(JobError::NoScene { episode: 1 }));
-        assert_eq!(id, 0, "no ids used");
+        assert!(jobs_of(&states(0, 0, 0..0), 2, &mut id).is_empty());
+        assert_eq!(id, 13, "no ids used for an empty batch");
     }
 
     #[test]
     fn only_an_exact_answer_is_accepted() {
-        let b = TransitionBatch { actor: 0, transitions: vec![tr(4, 1), tr(5, 1)], scenes: vec![scene(1)] };
-        let job = jobs_of(&b, 25, &mut 3).unwrap().remove(0);
+        let job = jobs_of(&states(0, 1, 4..6), 25, &mut 3).remove(0);
         let ok = FrameEmbeddings { job_id: 3, actor: 0, seqs: vec![4, 5], dim: 2, data: Floats(vec![1.0, 0.0, 0.0, 1.0]), replica: "r".into(), backbone: "roved".into() };
         assert!(answers(&job, &ok));
         assert!(!answers(&job, &FrameEmbeddings { seqs: vec![5, 4], ..ok.clone() }));

@@ -4,11 +4,10 @@
 //! frame jobs over the labeller replicas ([`roved_router::frames`]).
 
 use clap::Parser;
-use roved_proto::{encode, ErrorReply, LabelRequest, OracleReply};
+use roved_proto::{LabelRequest, OracleReply};
 use roved_router::frames::{self, FrameFigures};
 use roved_router::Plan;
-use roved_runtime::{service::decode_reply, Service, ServiceArgs};
-use std::sync::atomic::Ordering;
+use roved_runtime::{Service, ServiceArgs};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -25,24 +24,12 @@ async fn main() -> anyhow::Result<()> {
     let svc = Arc::new(Service::start("router", &args.service).await?);
     let routed = svc.metrics.counter_vec("router_pairs_total", "Pairs routed, by decision", &["decision"]);
     let failures = svc.metrics.counter_vec("router_oracle_failures_total", "Oracle requests that failed", &["reason"]);
-    let queryable = svc
-        .session
-        .declare_queryable(svc.keys.router_label())
-        .await
-        .map_err(|e| anyhow::anyhow!("declare queryable: {e}"))?;
     let figures = Arc::new(FrameFigures::default());
     let f = figures.clone();
+    let state_bytes = svc.metrics.received_bytes.with_label_values(&[&svc.keys.states()]);
     svc.spawn_heartbeat(move || {
-        let g = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed) as f64;
-        let v = vec![
-            ("frames_published".to_string(), g(&f.frames_published)),
-            ("jobs_published".into(), g(&f.jobs_published)),
-            ("jobs_resent".into(), g(&f.jobs_resent)),
-            ("stale_results".into(), g(&f.stale_results)),
-            ("labeller_replicas".into(), g(&f.replicas)),
-            ("jobs_queued".into(), g(&f.queued)),
-            ("embedding_busy_s".into(), g(&f.busy_ms) / 1000.0),
-        ];
+        let mut v = f.figures();
+        v.push(("state_bytes_received".into(), state_bytes.get() as f64));
         (v, false)
     });
     let dispatch = svc.config.renders_frames().then(|| {
@@ -53,28 +40,26 @@ async fn main() -> anyhow::Result<()> {
             }
         })
     });
-    let topic = svc.keys.router_label();
     let timeout = Duration::from_secs_f64(svc.config.feedback.label_timeout_s);
-    while let Some((query, req)) = svc.next_request::<LabelRequest>(&queryable, &topic).await {
+    let oracle_key = svc.keys.oracle_query();
+    svc.serve(&svc.keys.router_label(), |req: LabelRequest| {
         let plan = Plan::oracle_only(&req);
         for (_, d) in &plan.decisions {
             routed.with_label_values(&[d.as_str()]).inc();
         }
-        match ask_oracle(&svc, &plan, req.request_id, timeout).await {
-            Ok(reply) => {
-                let batch = plan.labels(req.request_id, &reply);
-                if let Err(e) = query.reply(query.key_expr().clone(), encode(&batch)).await {
-                    tracing::warn!(error = %e, "reply to learner failed");
+        let (svc, failures, oracle_key) = (&svc, &failures, &oracle_key);
+        async move {
+            match svc.ask::<_, OracleReply>(oracle_key, &plan.oracle_request(req.request_id), timeout).await {
+                Ok(reply) => Ok(plan.labels(req.request_id, &reply)),
+                Err(e) => {
+                    failures.with_label_values(&["oracle"]).inc();
+                    tracing::error!(error = %e, request = req.request_id, "oracle request failed");
+                    Err(format!("oracle: {e}"))
                 }
             }
-            Err(e) => {
-                failures.with_label_values(&["oracle"]).inc();
-                tracing::error!(error = %e, request = req.request_id, "oracle request failed");
-                let _ = query.reply_err(encode(&ErrorReply { message: format!("oracle: {e}") })).await;
-            }
         }
-    }
-    drop(queryable);
+    })
+    .await?;
     if let Some(d) = dispatch {
         let _ = d.await;
     }
@@ -82,17 +67,4 @@ async fn main() -> anyhow::Result<()> {
         svc.close().await;
     }
     Ok(())
-}
-
-async fn ask_oracle(svc: &Service, plan: &Plan, request_id: u64, timeout: Duration) -> anyhow::Result<OracleReply> {
-    let req = plan.oracle_request(request_id);
-    let replies = svc
-        .session
-        .get(svc.keys.oracle_query())
-        .payload(encode(&req))
-        .timeout(timeout)
-        .await
-        .map_err(|e| anyhow::anyhow!("query: {e}"))?;
-    let reply = replies.recv_async().await.map_err(|_| anyhow::anyhow!("no oracle reply within {timeout:?}"))?;
-    decode_reply::<OracleReply>(&reply).map_err(anyhow::Error::msg)
 }

@@ -37,7 +37,8 @@ pub struct ServiceArgs {
     pub metrics_addr: String,
     #[arg(long, env = "ROVED_LOG_FORMAT", value_enum, default_value = "human")]
     pub log_format: LogFormat,
-    /// Instance name of this replica (default: service name and pid).
+    /// Instance name of this replica (default: $HOSTNAME when set, as in a
+    /// container, where every replica is pid 1; else service, host and pid).
     #[arg(long, env = "ROVED_INSTANCE")]
     pub instance: Option<String>,
     /// Directory of the run (ledgers, checkpoints). Default: runs_dir/name.
@@ -61,7 +62,7 @@ impl ServiceArgs {
         if let Some(f) = &self.zenoh_config {
             z.config_file = Some(f.display().to_string());
         }
-        config.validate().map_err(StartError::Invalid)?;
+        config.validate()?;
         Ok(config)
     }
 

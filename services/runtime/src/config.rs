@@ -215,8 +215,22 @@ pub struct FeedbackConfig {
     pub sampling: PairSampling,
     /// Candidate pool = this times N for disagreement sampling.
     pub candidate_factor: usize,
-    /// Seconds the learner waits for a round's labels.
+    /// Seconds the learner waits for one answer to a round's label request
+    /// (the router waits as long for the oracle's).
     pub label_timeout_s: f64,
+    /// Times a round's request is sent before the round is given up (a
+    /// lost or failed reply is asked again; the gateway's ledger makes a
+    /// repeated query free).
+    pub label_attempts: u32,
+    /// Whether SAC keeps updating while a round's labels are outstanding.
+    /// B-Pref's loop waits for them (false); heartbeats, weight publishing
+    /// and checkpoints go on either way.
+    pub train_while_waiting: bool,
+    /// Query segments are drawn from the newest this many episodes (the one
+    /// in progress counts), for uniform and disagreement sampling alike, as
+    /// B-Pref's reward model keeps its last 100 episodes; 0: the whole
+    /// replay buffer.
+    pub query_window_episodes: u64,
 }
 
 impl Default for FeedbackConfig {
@@ -228,6 +242,9 @@ impl Default for FeedbackConfig {
             sampling: PairSampling::Disagreement,
             candidate_factor: 10,
             label_timeout_s: 600.0,
+            label_attempts: 3,
+            train_while_waiting: false,
+            query_window_episodes: 100,
         }
     }
 }
@@ -306,7 +323,7 @@ impl Default for ComputeSection {
 
 impl ComputeSection {
     /// The CUDA ordinal of `device`, `None` for the CPU.
-    pub fn cuda_ordinal(&self) -> Result<Option<usize>, String> {
+    pub fn cuda_ordinal(&self) -> Result<Option<usize>, ConfigError> {
         match self.device.as_str() {
             "cpu" => Ok(None),
             "cuda" => Ok(Some(0)),
@@ -314,7 +331,7 @@ impl ComputeSection {
                 .strip_prefix("cuda:")
                 .and_then(|n| n.parse().ok())
                 .map(Some)
-                .ok_or_else(|| format!("compute.device {d:?} must be \"cpu\", \"cuda\" or \"cuda:N\"")),
+                .ok_or_else(|| ConfigError::invalid("compute.device", format!("{d:?} must be \"cpu\", \"cuda\" or \"cuda:N\""))),
         }
     }
 }
@@ -467,7 +484,7 @@ impl RunConfig {
             apply_override(&mut value, o).map_err(|m| err(format!("override {o:?}: {m}")))?;
         }
         let config: RunConfig = value.try_into().map_err(|e: toml::de::Error| err(e.to_string()))?;
-        config.validate().map_err(|m| err(m))?;
+        config.validate().map_err(|e| err(e.to_string()))?;
         Ok(config)
     }
 
@@ -487,8 +504,8 @@ impl RunConfig {
     }
 
     /// Range checks that serde cannot express.
-    pub fn validate(&self) -> Result<(), String> {
-        roved_proto::Keys::new(&self.run.name).map_err(|e| format!("run.name: {e}"))?;
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        roved_proto::Keys::new(&self.run.name).map_err(|e| ConfigError::invalid("run.name", e.to_string()))?;
         let positive = [
             ("sac.batch_size", self.sac.batch_size as u64),
             ("sac.hidden", self.sac.hidden as u64),
@@ -502,6 +519,7 @@ impl RunConfig {
             ("reward.layers", self.reward.layers as u64),
             ("feedback.every", self.feedback.every),
             ("feedback.candidate_factor", self.feedback.candidate_factor as u64),
+            ("feedback.label_attempts", self.feedback.label_attempts as u64),
             ("actor.transition_batch", self.actor.transition_batch as u64),
             ("actor.eval_every", self.actor.eval_every),
             ("actor.max_lead", self.actor.max_lead),
@@ -512,37 +530,62 @@ impl RunConfig {
         ];
         for (name, v) in positive {
             if v == 0 {
-                return Err(format!("{name} must be positive"));
+                return Err(ConfigError::invalid(name, "must be positive"));
             }
         }
         if !(0.0..1.0).contains(&self.sac.gamma) {
-            return Err("sac.gamma must be in [0, 1)".into());
+            return Err(ConfigError::invalid("sac.gamma", "must be in [0, 1)"));
         }
         if self.sac.log_std_min >= self.sac.log_std_max {
-            return Err("sac.log_std_min must be below sac.log_std_max".into());
+            return Err(ConfigError::invalid("sac.log_std_min", "must be below sac.log_std_max"));
         }
         if self.sac.replay_capacity < self.sac.batch_size {
-            return Err("sac.replay_capacity must hold at least one batch".into());
+            return Err(ConfigError::invalid("sac.replay_capacity", "must hold at least one batch"));
         }
         if self.compute.cuda_ordinal()?.is_some() && self.compute.engine == Engine::Fused {
-            return Err("compute.device: the fused engine runs on the CPU only; set compute.engine = \"candle\" for a GPU".into());
+            return Err(ConfigError::invalid("compute.device", "cannot be a GPU with the fused engine (it runs on the CPU only); set compute.engine = \"candle\" for a GPU"));
         }
         if !(self.vle.job_timeout_s > 0.0) {
-            return Err("vle.job_timeout_s must be positive".into());
+            return Err(ConfigError::invalid("vle.job_timeout_s", "must be positive"));
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
-            return Err(format!("zenoh.mode {:?} must be \"peer\" or \"client\"", self.zenoh.mode));
+            return Err(ConfigError::invalid("zenoh.mode", format!("{:?} must be \"peer\" or \"client\"", self.zenoh.mode)));
         }
         Ok(())
     }
 }
 
+/// A setting that is out of range or inconsistent with another.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field} {reason}")]
+pub struct ConfigError {
+    pub field: String,
+    pub reason: String,
+}
+
+impl ConfigError {
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        ConfigError { field: field.into(), reason: reason.into() }
+    }
+}
+
+/// Why a `--set section.field=value` override cannot be applied.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum OverrideError {
+    #[error("expected section.field=value")]
+    NoEquals,
+    #[error("empty key")]
+    EmptyKey,
+    #[error("{0} is not a table")]
+    NotATable(String),
+}
+
 /// Sets `a.b.c = value` in a TOML table, creating tables on the way.
-fn apply_override(root: &mut toml::Value, spec: &str) -> Result<(), String> {
-    let (path, raw) = spec.split_once('=').ok_or("expected section.field=value")?;
+fn apply_override(root: &mut toml::Value, spec: &str) -> Result<(), OverrideError> {
+    let (path, raw) = spec.split_once('=').ok_or(OverrideError::NoEquals)?;
     let parts: Vec<&str> = path.trim().split('.').collect();
     if parts.iter().any(|p| p.is_empty()) {
-        return Err("empty key".into());
+        return Err(OverrideError::EmptyKey);
     }
     let raw = raw.trim();
     let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
@@ -551,10 +594,10 @@ fn apply_override(root: &mut toml::Value, spec: &str) -> Result<(), String> {
         .unwrap_or_else(|| toml::Value::String(raw.to_string()));
     let mut node = root;
     for p in &parts[..parts.len() - 1] {
-        let table = node.as_table_mut().ok_or_else(|| format!("{p} is not a table"))?;
+        let table = node.as_table_mut().ok_or_else(|| OverrideError::NotATable(p.to_string()))?;
         node = table.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default()));
     }
-    let table = node.as_table_mut().ok_or("parent is not a table")?;
+    let table = node.as_table_mut().ok_or_else(|| OverrideError::NotATable(parts[..parts.len() - 1].join(".")))?;
     table.insert(parts[parts.len() - 1].to_string(), value);
     Ok(())
 }

@@ -28,6 +28,8 @@ pub enum StartError {
     Config { path: String, message: String },
     #[error("invalid setting: {0}")]
     Invalid(String),
+    #[error("invalid setting: {0}")]
+    Setting(#[from] config::ConfigError),
     #[error("zenoh: {0}")]
     Zenoh(String),
     #[error("cannot serve metrics on {addr}: {source}")]

@@ -12,6 +12,8 @@ pub struct Metrics {
     pub registry: Registry,
     /// Messages that could not be decoded, by topic.
     pub malformed: IntCounterVec,
+    /// Payload bytes received on subscriptions, by topic.
+    pub received_bytes: IntCounterVec,
 }
 
 impl Metrics {
@@ -24,7 +26,9 @@ impl Metrics {
         )
         .unwrap();
         registry.register(Box::new(malformed.clone())).unwrap();
-        Metrics { registry, malformed }
+        let received_bytes = IntCounterVec::new(Opts::new("received_bytes_total", "Payload bytes received on subscriptions"), &["topic"]).unwrap();
+        registry.register(Box::new(received_bytes.clone())).unwrap();
+        Metrics { registry, malformed, received_bytes }
     }
 
     /// Registers a counter family and returns it.

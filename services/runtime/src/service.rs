@@ -1,10 +1,15 @@
 //! [`Service`]: what a service's `main` gets after start-up — config, Zenoh
-//! session, metrics endpoint, shutdown flag and a liveliness token.
+//! session, metrics endpoint, shutdown flag and a liveliness token — and the
+//! one way every service talks: [`Service::subscribe`] (decode, count and
+//! drop malformed), [`Service::serve`] (a queryable: decode, count and drop
+//! malformed, reply) and [`Client::ask`] (typed request, timeout, typed reply
+//! or typed error).
 
 use crate::{args::zenoh_config, metrics::Metrics, RunConfig, ServiceArgs, Shutdown, StartError};
 use prometheus::IntCounterVec;
 use roved_proto::{DecodeError, ErrorReply, Heartbeat, Keys};
-use serde::de::DeserializeOwned;
+use serde::{de::DeserializeOwned, Serialize};
+use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -50,6 +55,69 @@ fn log_dropped(topic: &str, len: usize, e: &DecodeError) {
     tracing::warn!(topic, bytes = len, error = %e, "dropped a malformed message");
 }
 
+/// The instance name when none is given: `$HOSTNAME` when set (a
+/// container's hostname is its replica's name, and every replica is pid 1),
+/// else service, host and pid.
+pub fn default_instance(service: &str, hostname_env: Option<&str>, host: &str, pid: u32) -> String {
+    match hostname_env.map(str::trim).filter(|h| !h.is_empty()) {
+        Some(h) => h.to_string(),
+        None => format!("{service}-{host}-{pid}"),
+    }
+}
+
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into())
+}
+
+/// Why a request got no answer.
+#[derive(Debug, thiserror::Error)]
+pub enum AskError {
+    #[error("query {key}: {message}")]
+    Query { key: String, message: String },
+    #[error("no reply on {key} within {timeout:?}")]
+    NoReply { key: String, timeout: Duration },
+    #[error("{key} refused the request: {message}")]
+    Refused { key: String, message: String },
+    #[error("reply on {key}: {source}")]
+    Malformed { key: String, source: DecodeError },
+}
+
+/// Asks queryables: cheap to clone into tasks. Malformed replies are
+/// counted like malformed messages, under the key asked.
+#[derive(Clone)]
+pub struct Client {
+    session: zenoh::Session,
+    malformed: IntCounterVec,
+}
+
+impl Client {
+    /// Sends `req` to the queryable on `key` and waits at most `timeout`
+    /// for the first reply: the decoded reply, or why there is none (an
+    /// [`ErrorReply`] from the server is [`AskError::Refused`]).
+    pub async fn ask<Q: Serialize, R: DeserializeOwned>(&self, key: &str, req: &Q, timeout: Duration) -> Result<R, AskError> {
+        let replies = self
+            .session
+            .get(key)
+            .payload(roved_proto::encode(req))
+            .timeout(timeout)
+            .await
+            .map_err(|e| AskError::Query { key: key.to_string(), message: e.to_string() })?;
+        let reply = replies.recv_async().await.map_err(|_| AskError::NoReply { key: key.to_string(), timeout })?;
+        match reply.result() {
+            Ok(sample) => roved_proto::decode::<R>(&sample.payload().to_bytes()).map_err(|source| {
+                self.malformed.with_label_values(&[key]).inc();
+                AskError::Malformed { key: key.to_string(), source }
+            }),
+            Err(err) => {
+                let message = roved_proto::decode::<ErrorReply>(&err.payload().to_bytes())
+                    .map(|e| e.message)
+                    .unwrap_or_else(|_| "unreadable error reply".into());
+                Err(AskError::Refused { key: key.to_string(), message })
+            }
+        }
+    }
+}
+
 impl Service {
     /// Loads the config, sets up logs, opens the Zenoh session, serves
     /// metrics and declares this instance's liveliness token. Any failure
@@ -59,7 +127,9 @@ impl Service {
         let config = args.load_config()?;
         let keys = Keys::new(&config.run.name).map_err(|e| StartError::Invalid(e.to_string()))?;
         let run_dir = args.run_dir(&config);
-        let instance = args.instance.clone().unwrap_or_else(|| format!("{name}-{}", std::process::id()));
+        let instance = args.instance.clone().unwrap_or_else(|| {
+            default_instance(name, std::env::var("HOSTNAME").ok().as_deref(), &host_name(), std::process::id())
+        });
         let metrics = Metrics::new(name);
         let metrics_addr = metrics.serve(&args.metrics_addr).await?;
         let zconf = zenoh_config(&config.zenoh)?;
@@ -80,24 +150,92 @@ impl Service {
         decode_counted(&self.metrics.malformed, topic, payload)
     }
 
+    /// A [`Client`] on this service's session.
+    pub fn client(&self) -> Client {
+        Client { session: self.session.clone(), malformed: self.metrics.malformed.clone() }
+    }
+
+    /// [`Client::ask`] on this service's session.
+    pub async fn ask<Q: Serialize, R: DeserializeOwned>(&self, key: &str, req: &Q, timeout: Duration) -> Result<R, AskError> {
+        self.client().ask(key, req, timeout).await
+    }
+
     /// Subscribes to `key`: each well-formed message goes to `f` (on a Zenoh
     /// thread); a malformed one is counted under `key`, logged and dropped.
-    /// Keep the returned subscriber alive for as long as messages matter.
+    /// Payload bytes are counted per key. Keep the returned subscriber
+    /// alive for as long as messages matter.
     pub async fn subscribe<T, F>(&self, key: String, f: F) -> Result<zenoh::pubsub::Subscriber<()>, StartError>
     where
         T: DeserializeOwned,
         F: Fn(T) + Send + Sync + 'static,
     {
         let (malformed, topic) = (self.metrics.malformed.clone(), key.clone());
+        let bytes = self.metrics.received_bytes.with_label_values(&[&key]);
         self.session
             .declare_subscriber(key.clone())
             .callback(move |sample| {
-                if let Some(msg) = decode_counted::<T>(&malformed, &topic, &sample.payload().to_bytes()) {
+                let payload = sample.payload().to_bytes();
+                bytes.inc_by(payload.len() as u64);
+                if let Some(msg) = decode_counted::<T>(&malformed, &topic, &payload) {
                     f(msg);
                 }
             })
             .await
             .map_err(|e| StartError::Zenoh(format!("subscribe {key}: {e}")))
+    }
+
+    /// Declares the queryable on `key` (then [`Service::serve_on`] it).
+    /// Separate from serving for a service that must announce it is ready
+    /// only once the queryable is up.
+    pub async fn queryable(&self, key: &str) -> Result<Queryable, StartError> {
+        self.session.declare_queryable(key).await.map_err(|e| StartError::Zenoh(format!("declare queryable {key}: {e}")))
+    }
+
+    /// Serves requests on `key` until shutdown: [`Service::queryable`] and
+    /// [`Service::serve_on`].
+    pub async fn serve<Q, R, F, Fut>(&self, key: &str, handle: F) -> Result<(), StartError>
+    where
+        Q: DeserializeOwned,
+        R: Serialize,
+        F: FnMut(Q) -> Fut,
+        Fut: Future<Output = Result<R, String>>,
+    {
+        let q = self.queryable(key).await?;
+        self.serve_on(q, key, handle).await;
+        Ok(())
+    }
+
+    /// Serves `queryable` (declared on `key`) until shutdown, one request at
+    /// a time: a well-formed request goes to `handle`, whose answer is the
+    /// reply (an `Err` goes back as an [`ErrorReply`]); a malformed one is
+    /// counted, logged and answered with an [`ErrorReply`].
+    pub async fn serve_on<Q, R, F, Fut>(&self, queryable: Queryable, key: &str, mut handle: F)
+    where
+        Q: DeserializeOwned,
+        R: Serialize,
+        F: FnMut(Q) -> Fut,
+        Fut: Future<Output = Result<R, String>>,
+    {
+        loop {
+            let query = tokio::select! {
+                q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => return },
+                _ = self.shutdown.wait() => return,
+            };
+            let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+            let sent = match self.decode::<Q>(key, &payload) {
+                Some(req) => match handle(req).await {
+                    Ok(reply) => query.reply(query.key_expr().clone(), roved_proto::encode(&reply)).await,
+                    Err(message) => query.reply_err(roved_proto::encode(&ErrorReply { message })).await,
+                },
+                None => {
+                    let message = format!("malformed {}", std::any::type_name::<Q>().rsplit("::").next().unwrap_or("request"));
+                    query.reply_err(roved_proto::encode(&ErrorReply { message })).await
+                }
+            };
+            if let Err(e) = sent {
+                tracing::warn!(key, error = %e, "reply not sent");
+            }
+        }
     }
 
     /// Publishes a [`Heartbeat`] every second with the figures `f` returns
@@ -145,26 +283,6 @@ impl Service {
         true
     }
 
-    /// The next well-formed request on `queryable` (declared on `topic`),
-    /// or `None` at shutdown or when the queryable closes. A malformed
-    /// request is counted, logged and answered with an [`ErrorReply`].
-    pub async fn next_request<T: DeserializeOwned>(&self, queryable: &Queryable, topic: &str) -> Option<(zenoh::query::Query, T)> {
-        loop {
-            let query = tokio::select! {
-                q = queryable.recv_async() => q.ok()?,
-                _ = self.shutdown.wait() => return None,
-            };
-            let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-            match self.decode::<T>(topic, &payload) {
-                Some(req) => return Some((query, req)),
-                None => {
-                    let message = format!("malformed {}", std::any::type_name::<T>().rsplit("::").next().unwrap_or("request"));
-                    let _ = query.reply_err(roved_proto::encode(&ErrorReply { message })).await;
-                }
-            }
-        }
-    }
-
     pub fn uptime(&self) -> Duration {
         self.started.elapsed()
     }
@@ -183,16 +301,6 @@ impl Service {
 /// A queryable with the default FIFO handler.
 pub type Queryable = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
 
-/// The decoded body of a query reply, or the message of its error reply.
-pub fn decode_reply<T: DeserializeOwned>(reply: &zenoh::query::Reply) -> Result<T, String> {
-    match reply.result() {
-        Ok(sample) => roved_proto::decode::<T>(&sample.payload().to_bytes()).map_err(|e| e.to_string()),
-        Err(err) => Err(roved_proto::decode::<ErrorReply>(&err.payload().to_bytes())
-            .map(|e| e.message)
-            .unwrap_or_else(|_| "unreadable error reply".into())),
-    }
-}
-
 /// Whether any instance of `name` has a liveliness token.
 pub async fn is_alive(session: &zenoh::Session, keys: &Keys, name: &str) -> bool {
     match session.liveliness().get(keys.alive_any(name)).timeout(Duration::from_millis(500)).await {
@@ -205,5 +313,17 @@ pub async fn is_alive(session: &zenoh::Session, keys: &Keys, name: &str) -> bool
             false
         }
         Err(_) => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::default_instance;
+
+    #[test]
+    fn the_instance_name_is_the_hostname_in_a_container_else_host_and_pid() {
+        assert_eq!(default_instance("labeller", Some("roved-labeller-2"), "box", 1), "roved-labeller-2");
+        assert_eq!(default_instance("labeller", None, "box", 4242), "labeller-box-4242");
+        assert_eq!(default_instance("labeller", Some("  "), "box", 7), "labeller-box-7");
     }
 }

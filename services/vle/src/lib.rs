@@ -15,7 +15,7 @@ pub mod preprocess;
 pub mod rn50;
 pub mod tokenizer;
 
-pub use backbone::{load, vle_label, vle_rewards, Backbone, BackboneSpec, Clip};
+pub use backbone::{load, Backbone, BackboneSpec, Clip};
 pub use own::RovedVle;
 pub mod tasks;
 pub use clip::{BackboneError, HfClip};

@@ -73,7 +73,7 @@ fn a_checkpoint_missing_a_tensor_is_refused_with_the_conversion_hint() {
 #[test]
 fn both_backbones_serve_the_backbone_interface() {
     use roved_vle::preprocess::{clip_pixels, Rgb8};
-    use roved_vle::{vle_rewards, Backbone, Clip, HfClip};
+    use roved_vle::{Backbone, Clip, HfClip};
     let dev = Device::Cpu;
     let rn = load(&fixtures().join("rn50-tiny/model.safetensors")).unwrap();
     let rn_direct = load(&fixtures().join("rn50-tiny/model.safetensors")).unwrap();
@@ -96,7 +96,7 @@ fn both_backbones_serve_the_backbone_interface() {
         let txt: Vec<f32> = t["text_embeds"].get(0).unwrap().to_vec1().unwrap();
         // Eq. 3 over the two frames: cosines in [-1, 1], equal to the dot
         // products of the normalised embeddings.
-        let r = vle_rewards(&img, &txt);
+        let r = roved_pref::vle::rewards(&img, &txt).unwrap();
         for (k, r) in r.iter().enumerate() {
             let dot: f32 = img[k * 16..(k + 1) * 16].iter().zip(&txt).map(|(a, b)| a * b).sum();
             assert!((r - dot).abs() < 1e-5 && r.abs() <= 1.0, "{dir}: {r} vs {dot}");

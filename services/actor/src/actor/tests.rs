@@ -1,5 +1,5 @@
 use super::*;
-use crate::env::{SimSnapshot, Step};
+use roved_sim::{SimSnapshot, Step};
 
 /// A 5-step episodic toy env: obs = [t], reward = t, success at t >= 3;
 /// its "simulator state" is [t], its scene [resets so far].
@@ -63,6 +63,7 @@ fn streams_every_step_once_in_order_with_episodes_and_evals() {
             }
             Outgoing::Episode(e) => episodes.push(e),
             Outgoing::Eval(e) => evals.push(e),
+            Outgoing::States(_) => panic!("no states without labellers"),
         })
         .unwrap();
     assert_eq!(steps, 23);
@@ -127,7 +128,7 @@ fn policy_is_hot_swapped_by_version() {
 }
 
 #[test]
-fn with_frames_each_transition_carries_its_obs_state_and_each_batch_its_scene() {
+fn with_frames_each_batch_is_followed_by_its_states_and_episode_scene() {
     let mut cfg = cfg();
     cfg.run.total_env_steps = 12;
     let controls = Controls::default();
@@ -135,24 +136,31 @@ fn with_frames_each_transition_carries_its_obs_state_and_each_batch_its_scene() 
     let never = || false;
     let run = |cfg: &RunConfig| {
         let mut actor = Actor::new(cfg, 0, 39, 4, &controls, &never).unwrap();
-        let mut batches = vec![];
-        actor.run(&mut toy(), &mut toy(), &mut |o| if let Outgoing::Transitions(b) = o { batches.push(b) }).unwrap();
-        batches
+        let mut sent = vec![];
+        actor
+            .run(&mut toy(), &mut toy(), &mut |o| match o {
+                Outgoing::Transitions(b) => sent.push((b, None)),
+                Outgoing::States(s) => sent.last_mut().expect("states follow their transitions").1 = Some(s),
+                _ => {}
+            })
+            .unwrap();
+        sent
     };
-    // Without labeller replicas nothing extra goes on the wire.
-    assert!(run(&cfg).iter().all(|b| b.scenes.is_empty() && b.transitions.iter().all(|t| t.sim_state.is_none())));
+    // Without labeller replicas no states are sent.
+    assert!(run(&cfg).iter().all(|(_, s)| s.is_none()));
     cfg.vle.replicas = 2;
-    let batches = run(&cfg);
-    for b in &batches {
-        // A batch never spans episodes, and carries that episode's scene
-        // (the toy's scene is the reset count: episode e had reset e + 1).
+    let sent = run(&cfg);
+    for (b, s) in &sent {
+        // A batch never spans episodes; its states are those of its steps'
+        // observations (the toy's state before step t is [t]) with that
+        // episode's scene (the toy's scene is the reset count: episode e
+        // had reset e + 1).
         let e = b.transitions[0].episode;
         assert!(b.transitions.iter().all(|t| t.episode == e));
-        assert_eq!(b.scenes, vec![EpisodeScene { episode: e, data: Doubles(vec![(e + 1) as f64]) }]);
-        for t in &b.transitions {
-            // The state of obs, i.e. before the step: [t].
-            assert_eq!(t.sim_state, Some(Doubles(vec![t.t as f64])), "seq {}", t.seq);
-        }
+        let s = s.as_ref().expect("every batch has its states");
+        assert_eq!((s.actor, s.episode, &s.scene), (b.actor, e, &Doubles(vec![(e + 1) as f64])));
+        let want: Vec<FrameState> = b.transitions.iter().map(|t| FrameState { seq: t.seq, state: Doubles(vec![t.t as f64]) }).collect();
+        assert_eq!(s.frames, want);
     }
-    assert_eq!(batches.iter().map(|b| b.transitions.len()).sum::<usize>(), 12);
+    assert_eq!(sent.iter().map(|(b, _)| b.transitions.len()).sum::<usize>(), 12);
 }

@@ -10,13 +10,13 @@
 //!   replica processes at once.
 //!
 //! Collection runs one task per child process (one rendering env per
-//! process, FACTS.md), `--jobs` at a time, and is resumable.
+//! process: a second one would render black), `--jobs` at a time, and is resumable.
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
 use rand::SeedableRng;
-use roved_actor::env::{init_python, Camera, Env, MetaWorld};
+use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_labeller::report::{label_agreement, segment_pairs, spearman};
 use roved_labeller::rollouts::{rollouts, Behaviour, Episode};
 use roved_labeller::{episodes, Worker};
@@ -275,7 +275,7 @@ fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, tasks: &[&st
     for &task in tasks {
         let eps: Vec<Episode> = episodes::load(data, task)?;
         let text = vle.embed_sentences(&[sentence(task).expect("a task sentence")])?;
-        let rewards: Vec<Vec<f32>> = eps.iter().map(|e| -> anyhow::Result<Vec<f32>> { Ok(roved_vle::vle_rewards(&vle.embed_frames(&e.frames)?, &text)) }).collect::<Result<_, _>>()?;
+        let rewards: Vec<Vec<f32>> = eps.iter().map(|e| -> anyhow::Result<Vec<f32>> { roved_pref::vle::rewards(&vle.embed_frames(&e.frames)?, &text).context("frame and text embeddings of different sizes") }).collect::<Result<_, _>>()?;
         // Spearman along expert trajectories, up to the first success.
         let mut rhos = Vec::new();
         let mut task_curves = Vec::new();
@@ -346,26 +346,40 @@ fn throughput_worker(venv: &Path, backbone: &str, weights: &Path, frames: usize)
         "clip-vit-b32" | "clip-rn50" => roved_vle::backbone::random_clip(backbone == "clip-rn50")?,
         b => bail!("unknown backbone {b:?}"),
     };
+    anyhow::ensure!(frames > 0, "--frames must be positive");
     let side = if backbone == "roved" { 64 } else { 224 };
     init_python(venv, "egl")?;
     let cam = Camera { name: "corner".into(), width: side, height: side };
     let dim = bb.embed_dim();
     let mut worker = Worker::new("drawer-close-v3", cam, bb, "bench")?;
-    // The snapshots of a random rollout, made in a second, render-less env.
+    // The snapshots of a random rollout, made in a second, render-less env,
+    // episode by episode (each with its scene).
     let mut src = MetaWorld::new("drawer-close-v3", 3, false)?;
     src.reset()?;
-    let scene = src.snapshot()?.scene;
-    let mut states = Vec::new();
+    let mut episodes: Vec<(Vec<f64>, Vec<FrameState>)> = vec![(src.snapshot()?.scene, Vec::new())];
     for i in 0..frames {
-        states.push(FrameState { seq: i as u64, state: Doubles(src.snapshot()?.state) });
-        src.step(&[0.5, ((i as f32) * 0.1).sin(), 0.2, -0.5])?;
+        let ep = episodes.last_mut().expect("one episode at least");
+        ep.1.push(FrameState { seq: i as u64, state: Doubles(src.snapshot()?.state) });
+        let step = src.step(&[0.5, ((i as f32) * 0.1).sin(), 0.2, -0.5])?;
+        if step.terminated || step.truncated {
+            src.reset()?;
+            episodes.push((src.snapshot()?.scene, Vec::new()));
+        }
     }
-    let job = |frames: Vec<FrameState>| FrameJob { job_id: 0, actor: 0, episode: 0, scene: Doubles(scene.clone()), frames };
-    worker.embed(&job(states[..5.min(frames)].to_vec()))?; // warm-up
+    let jobs: Vec<FrameJob> = episodes
+        .iter()
+        .enumerate()
+        .flat_map(|(e, (scene, states))| {
+            states.chunks(25).map(move |c| FrameJob { job_id: 0, actor: 0, episode: e as u64, scene: Doubles(scene.clone()), frames: c.to_vec() })
+        })
+        .collect();
+    // Warm-up on the first few frames.
+    let warm = FrameJob { frames: jobs[0].frames[..5.min(jobs[0].frames.len())].to_vec(), ..jobs[0].clone() };
+    worker.embed(&warm)?;
     worker.time = Default::default();
     let t = Instant::now();
-    for chunk in states.chunks(25) {
-        worker.embed(&job(chunk.to_vec()))?;
+    for job in &jobs {
+        worker.embed(job)?;
     }
     let s = t.elapsed().as_secs_f64();
     let w = worker.time;

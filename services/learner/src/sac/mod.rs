@@ -32,7 +32,7 @@ pub enum Sac {
 /// The compute device of `compute` (an error names the fix when CUDA is
 /// asked for but not compiled in).
 pub fn device(compute: &ComputeSection) -> Result<Device> {
-    match compute.cuda_ordinal().map_err(::candle_core::Error::Msg)? {
+    match compute.cuda_ordinal().map_err(|e| ::candle_core::Error::Msg(e.to_string()))? {
         None => Ok(Device::Cpu),
         Some(i) => Device::new_cuda(i).map_err(|e| {
             ::candle_core::Error::Msg(format!(

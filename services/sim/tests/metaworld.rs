@@ -1,6 +1,6 @@
 //! The real simulator through pyo3 (needs the venv made by deploy/setup.sh).
 
-use roved_actor::env::{init_python, Env, MetaWorld};
+use roved_sim::{init_python, Env, MetaWorld};
 use std::path::PathBuf;
 
 fn venv() -> PathBuf {

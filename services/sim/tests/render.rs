@@ -1,8 +1,8 @@
 //! Frames re-rendered from a snapshot (scene + state) are the frames
-//! rendered at the time (issue 4: labellers re-render what the actor saw).
-//! Its own test binary: one rendering env per process (FACTS.md).
+//! rendered at the time (labellers re-render what the actor saw).
+//! Its own test binary: one rendering env per process.
 
-use roved_actor::env::{init_python, Camera, Env, MetaWorld};
+use roved_sim::{init_python, Camera, Env, MetaWorld};
 use std::path::PathBuf;
 
 fn venv() -> PathBuf {

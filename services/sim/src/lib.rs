@@ -1,7 +1,15 @@
 //! Real Meta-World v3 through pyo3: `gymnasium.make("Meta-World/MT1", ...)`
-//! for any task name Meta-World knows.
+//! for any task name Meta-World knows, its camera frames, and simulator
+//! snapshots (episode scene + step state) that another process re-renders
+//! pixel-identically. The actor steps it; labellers (and any service that
+//! needs frames) re-render from snapshots.
+//!
+//! Frames follow one rule everywhere: the corner cameras are turned
+//! upright (both axes reversed), and shadows, reflections and
+//! multisampling are off, so a frame depends only on the state and camera.
 
 use pyo3::prelude::*;
+use roved_proto::le;
 use pyo3::types::PyBytes;
 use std::ffi::CString;
 use std::path::{Path, PathBuf};
@@ -79,9 +87,6 @@ pub struct MetaWorld {
 
 const HELPER: &str = include_str!("../python/roved_env.py");
 
-fn floats(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-}
 
 /// Where frames are rendered from: a MuJoCo camera of the task's model and
 /// the frame size.
@@ -101,13 +106,6 @@ pub struct SimSnapshot {
     pub state: Vec<f64>,
 }
 
-fn f64s(b: &[u8]) -> Vec<f64> {
-    b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()
-}
-
-fn f64_bytes(v: &[f64]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
 
 impl MetaWorld {
     /// A Meta-World MT1 env of `task`, seeded at creation (Meta-World
@@ -117,8 +115,9 @@ impl MetaWorld {
         Self::make(task, seed, fixed_goal, None)
     }
 
-    /// The same, able to render frames from `camera` (one rendering env per
-    /// process: FACTS.md).
+    /// The same, able to render frames from `camera`. Keep one rendering env
+    /// per process: a render env garbage-collected after another made its
+    /// GL context leaves the new one rendering black.
     pub fn with_camera(task: &str, seed: u64, fixed_goal: bool, camera: &Camera) -> Result<Self, EnvError> {
         Self::make(task, seed, fixed_goal, Some(camera))
     }
@@ -146,7 +145,7 @@ impl MetaWorld {
     fn doubles(&self, method: &str) -> Result<Vec<f64>, EnvError> {
         Python::attach(|py| -> Result<Vec<f64>, EnvError> {
             let b = self.env.bind(py).call_method0(method)?;
-            Ok(f64s(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
+            Ok(le::decode(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
         })
     }
 
@@ -161,17 +160,17 @@ impl MetaWorld {
     /// The action of Meta-World's scripted expert for this task
     /// (`metaworld.policies`) at `obs`.
     pub fn expert_action(&self, obs: &[f32]) -> Result<Vec<f32>, EnvError> {
-        let bytes: Vec<u8> = obs.iter().flat_map(|a| a.to_le_bytes()).collect();
+        let bytes = le::encode(obs);
         Python::attach(|py| -> Result<Vec<f32>, EnvError> {
             let b = self.env.bind(py).call_method1("expert_action", (PyBytes::new(py, &bytes),))?;
-            Ok(floats(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
+            Ok(le::decode::<f32>(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes()))
         })
     }
 
     /// The frame of a snapshot taken in another env of the same task.
     pub fn render_snapshot(&mut self, snap: &SimSnapshot) -> Result<Vec<u8>, EnvError> {
         Python::attach(|py| -> Result<Vec<u8>, EnvError> {
-            let (scene, state) = (PyBytes::new(py, &f64_bytes(&snap.scene)), PyBytes::new(py, &f64_bytes(&snap.state)));
+            let (scene, state) = (PyBytes::new(py, &le::encode(&snap.scene)), PyBytes::new(py, &le::encode(&snap.state)));
             let b = self.env.bind(py).call_method1("render_state", (scene, state))?;
             Ok(b.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes().to_vec())
         })
@@ -190,7 +189,7 @@ impl Env for MetaWorld {
     fn reset(&mut self) -> Result<Vec<f32>, EnvError> {
         Python::attach(|py| -> Result<Vec<f32>, EnvError> {
             let obs = self.env.bind(py).call_method0("reset")?;
-            let obs = floats(obs.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes());
+            let obs = le::decode::<f32>(obs.cast::<PyBytes>().map_err(|e| EnvError::Python(e.to_string()))?.as_bytes());
             if obs.len() != self.obs_dim {
                 return Err(EnvError::Shape { got: obs.len(), want: self.obs_dim });
             }
@@ -210,11 +209,11 @@ impl Env for MetaWorld {
         if action.len() != self.action_dim {
             return Err(EnvError::Shape { got: action.len(), want: self.action_dim });
         }
-        let bytes: Vec<u8> = action.iter().flat_map(|a| a.to_le_bytes()).collect();
+        let bytes = le::encode(action);
         Python::attach(|py| -> Result<Step, EnvError> {
             let out = self.env.bind(py).call_method1("step", (PyBytes::new(py, &bytes),))?;
             let (obs, reward, terminated, truncated, success): (Bound<PyBytes>, f64, bool, bool, f64) = out.extract()?;
-            let obs = floats(obs.as_bytes());
+            let obs = le::decode::<f32>(obs.as_bytes());
             if obs.len() != self.obs_dim {
                 return Err(EnvError::Shape { got: obs.len(), want: self.obs_dim });
             }

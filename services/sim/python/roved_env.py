@@ -61,7 +61,7 @@ class Env:
         o = np.frombuffer(obs, dtype=np.float32).astype(np.float64)
         return np.clip(self.policy.get_action(o), -1.0, 1.0).astype(np.float32).tobytes()
 
-    # Frames, and the state that reproduces them elsewhere (issue 4).
+    # Frames, and the state that reproduces them elsewhere.
     # A scene is what a task randomises in the model once per episode (body
     # and site placements); a state is MuJoCo's full physics state plus the
     # site positions Meta-World writes each step. Both are float64 bytes.
@@ -83,7 +83,8 @@ class Env:
         """The current frame, height x width x 3 uint8 bytes, upright."""
         img = self.env.render()
         if self.camera.startswith("corner"):
-            # The corner cameras render rotated 180 degrees (FACTS.md).
+            # The corner cameras render rotated 180 degrees: reversing both
+            # axes turns them upright (a vertical flip alone mirrors them).
             img = img[::-1, ::-1]
         return np.ascontiguousarray(img).tobytes()
 

@@ -1,0 +1,89 @@
+//! The embedding join: each frame embedding F_I(o_t) a labeller made is
+//! stored with its transition in the replay buffer, once. An embedding may
+//! arrive before its transition; it waits here until the transition does.
+
+use crate::replay::{EmbeddingOutcome, ReplayBuffer};
+use roved_proto::FrameEmbeddings;
+use std::collections::HashMap;
+
+/// What became of the frame embeddings the learner was sent.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EmbeddingCounts {
+    pub stored: u64,
+    /// For a transition that had one already (not stored again).
+    pub duplicates: u64,
+    /// For a transition no longer (or never) in the buffer.
+    pub unknown: u64,
+    /// Of a size other than the buffer's embeddings, or an inconsistent message.
+    pub malformed: u64,
+}
+
+#[derive(Default)]
+pub struct EmbeddingJoin {
+    /// Embeddings of transitions not received yet, by (actor, seq).
+    early: HashMap<(u32, u64), Vec<f32>>,
+    counts: EmbeddingCounts,
+}
+
+impl EmbeddingJoin {
+    pub fn counts(&self) -> EmbeddingCounts {
+        self.counts
+    }
+
+    /// Stores `e`'s embeddings with their transitions; those of transitions
+    /// not received yet (`seq >= received`) wait for them. Each transition
+    /// keeps the first embedding it gets.
+    pub fn offer(&mut self, e: &FrameEmbeddings, received: u64, replay: &mut ReplayBuffer) {
+        if !e.is_consistent() {
+            self.counts.malformed += 1;
+            return;
+        }
+        let d = e.dim as usize;
+        for (k, &seq) in e.seqs.iter().enumerate() {
+            let v = &e.data.0[k * d..(k + 1) * d];
+            if seq >= received {
+                if self.early.insert((e.actor, seq), v.to_vec()).is_some() {
+                    self.counts.duplicates += 1;
+                }
+            } else {
+                self.store(e.actor, seq, v, replay);
+            }
+        }
+    }
+
+    /// Stores the waiting embeddings whose transitions have now arrived.
+    pub fn release(&mut self, received: u64, replay: &mut ReplayBuffer) {
+        if self.early.is_empty() {
+            return;
+        }
+        let ready: Vec<(u32, u64)> = self.early.keys().filter(|(_, seq)| *seq < received).copied().collect();
+        for key in ready {
+            if let Some(e) = self.early.remove(&key) {
+                self.store(key.0, key.1, &e, replay);
+            }
+        }
+    }
+
+    fn store(&mut self, actor: u32, seq: u64, v: &[f32], replay: &mut ReplayBuffer) {
+        match replay.set_embedding(actor, seq, v) {
+            EmbeddingOutcome::Stored => self.counts.stored += 1,
+            EmbeddingOutcome::Duplicate => self.counts.duplicates += 1,
+            EmbeddingOutcome::Unknown => self.counts.unknown += 1,
+            EmbeddingOutcome::WrongSize => self.counts.malformed += 1,
+        }
+    }
+
+    /// The heartbeat's figures (with the replay buffer's view of them).
+    pub fn figures(&self, replay: &ReplayBuffer) -> Vec<(String, f64)> {
+        let c = self.counts;
+        vec![
+            ("embedded".into(), replay.embedded() as f64),
+            ("embedding_missing".into(), (replay.len() - replay.embedded()) as f64),
+            ("embeddings_stored".into(), c.stored as f64),
+            ("embedding_duplicates".into(), c.duplicates as f64),
+            ("embedding_unknown".into(), c.unknown as f64),
+            ("embedding_malformed".into(), c.malformed as f64),
+            ("embedding_dim".into(), replay.emb_dim() as f64),
+        ]
+    }
+}

@@ -1,0 +1,192 @@
+//! Feedback rounds (PEBBLE's schedule, paper Sec. V-A): when a round of
+//! label requests starts, the one round in flight, and the oracle budget as
+//! the router last reported it. Plain bookkeeping; the learner samples the
+//! pairs and trains on the answers.
+
+use crate::replay::{ReplayBuffer, Segment};
+use roved_proto::{LabelBatch, LabelRequest, SegmentPair};
+use roved_runtime::config::FeedbackConfig;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+
+/// The round whose labels are outstanding.
+pub struct Pending {
+    pub request: LabelRequest,
+    /// Each pair's segments, by pair id.
+    pub segments: HashMap<u64, (Segment, Segment)>,
+    /// The first round (after it the critic is reset).
+    pub first: bool,
+}
+
+pub struct Feedback {
+    cfg: FeedbackConfig,
+    /// Env steps processed since the last round started.
+    interact: u64,
+    /// The step at which the last round started (a step holds one round).
+    last_round_at: Option<u64>,
+    pending: Option<Pending>,
+    next_pair_id: u64,
+    next_request_id: u64,
+    oracle_used: u64,
+    oracle_budget: u64,
+    rounds: u64,
+    abandoned: u64,
+}
+
+/// What a checkpoint keeps of [`Feedback`]; a pending round is kept as its
+/// request and found again in the replay buffer on resume.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeedbackState {
+    interact: u64,
+    last_round_at: Option<u64>,
+    next_pair_id: u64,
+    next_request_id: u64,
+    oracle_used: u64,
+    oracle_budget: u64,
+    rounds: u64,
+    abandoned: u64,
+    pending: Option<(LabelRequest, bool)>,
+}
+
+impl Feedback {
+    pub fn new(cfg: &FeedbackConfig, oracle_budget: u64) -> Self {
+        Feedback {
+            cfg: cfg.clone(),
+            interact: 0,
+            last_round_at: None,
+            pending: None,
+            next_pair_id: 0,
+            next_request_id: 0,
+            oracle_used: 0,
+            oracle_budget,
+            rounds: 0,
+            abandoned: 0,
+        }
+    }
+
+    /// Whether a round starts at step `s`, given the step `warm` at which
+    /// the warm-up ends: `Some(true)` for the first round (at `warm`),
+    /// `Some(false)` for a later one (`feedback.every` steps after the last,
+    /// while budget is left), `None` otherwise or while a round is pending.
+    pub fn due(&self, s: u64, warm: u64) -> Option<bool> {
+        if self.pending.is_some() || s < warm || self.last_round_at == Some(s) {
+            return None;
+        }
+        let first = s == warm;
+        (first || (self.interact >= self.cfg.every && self.budget_left() > 0)).then_some(first)
+    }
+
+    /// Pairs to ask in a round: the configured number, within the budget.
+    pub fn wanted(&self, first: bool) -> usize {
+        let n = if first { self.cfg.initial_pairs } else { self.cfg.pairs_per_round };
+        (n as u64).min(self.budget_left()) as usize
+    }
+
+    /// Starts the round of step `s` with `chosen` pairs; `None` (and no
+    /// round until the next is due) when there are none.
+    pub fn open(&mut self, s: u64, first: bool, chosen: Vec<(Segment, Segment)>) -> Option<LabelRequest> {
+        self.last_round_at = Some(s);
+        self.interact = 0;
+        if chosen.is_empty() {
+            return None;
+        }
+        let mut pairs = Vec::with_capacity(chosen.len());
+        let mut segments = HashMap::with_capacity(chosen.len());
+        for (l, r) in chosen {
+            let pair_id = self.next_pair_id;
+            self.next_pair_id += 1;
+            pairs.push(SegmentPair { pair_id, left: l.at, right: r.at });
+            segments.insert(pair_id, (l, r));
+        }
+        let request = LabelRequest { request_id: self.next_request_id, pairs };
+        self.next_request_id += 1;
+        self.pending = Some(Pending { request: request.clone(), segments, first });
+        Some(request)
+    }
+
+    /// The request of the round in flight.
+    pub fn pending(&self) -> Option<&LabelRequest> {
+        self.pending.as_ref().map(|p| &p.request)
+    }
+
+    /// Ends the pending round with `batch`, if it answers it; the budget
+    /// becomes the one the batch reports.
+    pub fn close(&mut self, batch: &LabelBatch) -> Option<Pending> {
+        if self.pending.as_ref().is_none_or(|p| p.request.request_id != batch.request_id) {
+            return None;
+        }
+        self.oracle_used = batch.oracle_used;
+        self.oracle_budget = batch.oracle_budget;
+        self.rounds += 1;
+        self.pending.take()
+    }
+
+    /// Gives up on the pending round; the next is due `feedback.every`
+    /// steps after it started.
+    pub fn abandon(&mut self) -> bool {
+        let had = self.pending.take().is_some();
+        self.abandoned += u64::from(had);
+        had
+    }
+
+    /// One env step processed.
+    pub fn step(&mut self) {
+        self.interact += 1;
+    }
+
+    pub fn budget_left(&self) -> u64 {
+        self.oracle_budget.saturating_sub(self.oracle_used)
+    }
+
+    pub fn oracle_used(&self) -> u64 {
+        self.oracle_used
+    }
+
+    pub fn figures(&self) -> Vec<(String, f64)> {
+        vec![
+            ("oracle_used".into(), self.oracle_used as f64),
+            ("oracle_budget".into(), self.oracle_budget as f64),
+            ("label_rounds".into(), self.rounds as f64),
+            ("label_rounds_abandoned".into(), self.abandoned as f64),
+            ("labels_pending".into(), self.pending.as_ref().map_or(0, |p| p.request.pairs.len()) as f64),
+        ]
+    }
+
+    pub fn state(&self) -> FeedbackState {
+        FeedbackState {
+            interact: self.interact,
+            last_round_at: self.last_round_at,
+            next_pair_id: self.next_pair_id,
+            next_request_id: self.next_request_id,
+            oracle_used: self.oracle_used,
+            oracle_budget: self.oracle_budget,
+            rounds: self.rounds,
+            abandoned: self.abandoned,
+            pending: self.pending.as_ref().map(|p| (p.request.clone(), p.first)),
+        }
+    }
+
+    /// Restores a [`FeedbackState`]; a pending round's segments are taken
+    /// from `replay` (a pair whose steps are gone is dropped from it).
+    pub fn restore(&mut self, s: FeedbackState, replay: &ReplayBuffer) {
+        self.interact = s.interact;
+        self.last_round_at = s.last_round_at;
+        self.next_pair_id = s.next_pair_id;
+        self.next_request_id = s.next_request_id;
+        self.oracle_used = s.oracle_used;
+        self.oracle_budget = s.oracle_budget;
+        self.rounds = s.rounds;
+        self.abandoned = s.abandoned;
+        self.pending = s.pending.map(|(mut request, first)| {
+            let mut segments = HashMap::new();
+            request.pairs.retain(|p| match (replay.segment(&p.left), replay.segment(&p.right)) {
+                (Some(l), Some(r)) => {
+                    segments.insert(p.pair_id, (l, r));
+                    true
+                }
+                _ => false,
+            });
+            Pending { request, segments, first }
+        });
+    }
+}
