@@ -168,3 +168,12 @@ fn a_hostile_length_prefix_reserves_nothing() {
     decodes_safely(&bytes).unwrap();
     assert!(decode::<StateBatch>(&bytes).is_err());
 }
+
+#[test]
+fn the_allocation_counter_sees_a_reservation() {
+    // The bound above would let a hostile reservation through if the
+    // counter missed allocations; check it sees one.
+    let (v, peak) = peak_during(|| Vec::<u8>::with_capacity(10 << 20));
+    assert!(peak >= 10 << 20, "{peak}");
+    drop(v);
+}
