@@ -2,9 +2,9 @@
 //! scraping `/metrics`.
 
 use std::io::{Read, Write};
-use std::process::{Command, Stdio};
 use std::net::{TcpListener, TcpStream};
 use std::path::PathBuf;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 pub fn workspace_root() -> PathBuf {
@@ -54,9 +54,7 @@ pub fn http_get(addr: &str, path: &str) -> Option<String> {
 
 /// The value of the first sample of `name` whose labels contain `labels`.
 pub fn metric(text: &str, name: &str, labels: &str) -> Option<f64> {
-    text.lines()
-        .filter(|l| !l.starts_with('#') && l.starts_with(name) && l.contains(labels))
-        .find_map(|l| l.rsplit(' ').next()?.parse().ok())
+    text.lines().filter(|l| !l.starts_with('#') && l.starts_with(name) && l.contains(labels)).find_map(|l| l.rsplit(' ').next()?.parse().ok())
 }
 
 /// Polls `f` until it returns true or `timeout` passes.
@@ -164,7 +162,6 @@ pub fn summary(run: &Run, name: &str) -> serde_json::Value {
 pub fn fig(summary: &serde_json::Value, svc: &str, f: &str) -> f64 {
     summary["services"][svc]["figures"][f].as_f64().unwrap_or_else(|| panic!("{svc}.{f} in {summary}"))
 }
-
 
 /// The pid of the running process started in `cwd` whose command line has
 /// every one of `parts` (e.g. a binary, `--instance`, its name).

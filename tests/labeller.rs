@@ -32,11 +32,7 @@ fn a_replica_killed_mid_run_loses_no_frame_and_embeds_none_twice() {
     let metrics = |i: u16| format!("127.0.0.1:{}", run.metrics_base + i);
     let frames = |i: u16| http_get(&metrics(i), "/metrics").and_then(|t| metric(&t, "roved_labeller_frames_total", "backbone=\"roved\"")).unwrap_or(0.0);
     // Both replicas have work done before one goes.
-    assert!(
-        wait_until(Duration::from_secs(120), || frames(0) >= 20.0 && frames(1) >= 20.0),
-        "both replicas should embed frames; see {}",
-        run.dir.0.display()
-    );
+    assert!(wait_until(Duration::from_secs(120), || frames(0) >= 20.0 && frames(1) >= 20.0), "both replicas should embed frames; see {}", run.dir.0.display());
     let rd = run.dir.0.join("runs").join(name);
     // The launcher runs it in the test's directory with `--instance labeller-0`.
     let pid = pid_of(&run.dir.0, &["roved-labeller", "labeller-0"]).expect("labeller-0's process");

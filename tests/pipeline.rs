@@ -9,10 +9,7 @@ use zenoh::Wait;
 /// Garbage on every input topic and queryable of every service.
 /// A Zenoh session connected to every service of the run.
 fn garbage_session(run: &Run) -> zenoh::Session {
-    let z = roved_runtime::config::ZenohSection {
-        connect: (0..4).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(),
-        ..Default::default()
-    };
+    let z = roved_runtime::config::ZenohSection { connect: (0..4).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(), ..Default::default() };
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
     std::thread::sleep(Duration::from_millis(300));
     session
@@ -52,14 +49,7 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
     // Each service counts what it drops, per topic. Services subscribe a
     // moment after /healthz is up (the actor first starts Meta-World), so
     // the garbage is repeated until every counter moved.
-    let expect = [
-        (0, "transitions"),
-        (0, "oracle/query"),
-        (1, "router/label"),
-        (2, "transitions"),
-        (3, "control"),
-        (3, "weights/policy"),
-    ];
+    let expect = [(0, "transitions"), (0, "oracle/query"), (1, "router/label"), (2, "transitions"), (3, "control"), (3, "weights/policy")];
     let counted = |i: u16, topic: &str| {
         let label = format!("topic=\"roved/{name}/{topic}\"");
         http_get(&metrics(i), "/metrics").and_then(|t| metric(&t, "roved_malformed_messages_total", &label)).is_some_and(|v| v >= 1.0)

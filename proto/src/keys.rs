@@ -14,9 +14,7 @@ pub struct Keys {
 
 impl Keys {
     pub fn new(run: &str) -> Result<Self, BadRunId> {
-        let ok = !run.is_empty()
-            && run.len() <= 64
-            && run.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+        let ok = !run.is_empty() && run.len() <= 64 && run.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
         if ok {
             Ok(Keys { prefix: format!("roved/{run}") })
         } else {

@@ -86,11 +86,7 @@ fn from_slice_exact<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, DecodeError>
 fn classify(e: rmp_serde::decode::Error) -> DecodeError {
     use rmp_serde::decode::Error as E;
     match &e {
-        E::InvalidMarkerRead(io) | E::InvalidDataRead(io)
-            if io.kind() == std::io::ErrorKind::UnexpectedEof =>
-        {
-            DecodeError::Truncated
-        }
+        E::InvalidMarkerRead(io) | E::InvalidDataRead(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => DecodeError::Truncated,
         E::LengthMismatch(_) => DecodeError::Truncated,
         _ => {
             // rmp reports a short string/bin body as a generic error too.

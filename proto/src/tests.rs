@@ -35,10 +35,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError
         f(bytes, &check);
     }
     let pair = SegmentPair { pair_id: 9, left: seg(0), right: seg(100) };
-    case(
-        TransitionBatch { actor: 1, transitions: vec![transition(0), Transition { gt_reward: -0.5, ..transition(1) }] },
-        &mut f,
-    );
+    case(TransitionBatch { actor: 1, transitions: vec![transition(0), Transition { gt_reward: -0.5, ..transition(1) }] }, &mut f);
     case(
         StateBatch {
             actor: 1,
@@ -59,7 +56,15 @@ fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError
         &mut f,
     );
     case(
-        FrameEmbeddings { job_id: 7, actor: 0, seqs: vec![10, 11], dim: 2, data: Floats(vec![0.6, 0.8, 1.0, 0.0]), replica: "labeller-1".into(), backbone: "roved-cnn".into() },
+        FrameEmbeddings {
+            job_id: 7,
+            actor: 0,
+            seqs: vec![10, 11],
+            dim: 2,
+            data: Floats(vec![0.6, 0.8, 1.0, 0.0]),
+            replica: "labeller-1".into(),
+            backbone: "roved-cnn".into(),
+        },
         &mut f,
     );
     case(EpisodeResult { actor: 0, episode: 2, env_steps: 1500, length: 500, gt_return: 812.5, success: true }, &mut f);
@@ -78,7 +83,12 @@ fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError
         LabelBatch {
             request_id: 5,
             labels: vec![
-                Label { pair_id: 9, preference: Some(Preference::Right), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Right) },
+                Label {
+                    pair_id: 9,
+                    preference: Some(Preference::Right),
+                    source: LabelSource::Oracle(OracleBackend::Scripted),
+                    outcome: OracleOutcome::Answered(Preference::Right),
+                },
                 Label { pair_id: 10, preference: None, source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::RefusedOverBudget },
                 Label { pair_id: 11, preference: Some(Preference::Left), source: LabelSource::VleFlipped, outcome: OracleOutcome::Skipped },
             ],
@@ -103,10 +113,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError
     );
     case(ErrorReply { message: "bad".into() }, &mut f);
     case(RunControl { allowed_env_steps: 1500, start_seq: 0, start_episode: 0, stop: false }, &mut f);
-    case(
-        Heartbeat { service: "learner".into(), instance: "a".into(), uptime_s: 1.5, figures: vec![("updates".into(), 3.0)], finished: false },
-        &mut f,
-    );
+    case(Heartbeat { service: "learner".into(), instance: "a".into(), uptime_s: 1.5, figures: vec![("updates".into(), 3.0)], finished: false }, &mut f);
 }
 
 #[test]
@@ -124,10 +131,7 @@ fn every_truncation_is_an_error_not_a_panic() {
     check_all(|bytes, check| {
         for cut in 0..bytes.len() {
             let err = check(&bytes[..cut]).expect_err("a truncated message must not decode");
-            assert!(
-                matches!(err, DecodeError::Truncated | DecodeError::Malformed(_)),
-                "cut at {cut}: {err:?}"
-            );
+            assert!(matches!(err, DecodeError::Truncated | DecodeError::Malformed(_)), "cut at {cut}: {err:?}");
         }
     });
 }
@@ -144,19 +148,13 @@ fn wrong_version_is_refused() {
     #[derive(serde::Serialize)]
     struct Old(u16, RunControl);
     let bytes = rmp_serde::to_vec(&Old(SCHEMA_VERSION + 1, RunControl { allowed_env_steps: 1, start_seq: 0, start_episode: 0, stop: false })).unwrap();
-    assert_eq!(
-        decode::<RunControl>(&bytes),
-        Err(DecodeError::UnknownVersion { found: SCHEMA_VERSION + 1, expected: SCHEMA_VERSION })
-    );
+    assert_eq!(decode::<RunControl>(&bytes), Err(DecodeError::UnknownVersion { found: SCHEMA_VERSION + 1, expected: SCHEMA_VERSION }));
 }
 
 #[test]
 fn oversized_input_is_refused_before_decoding() {
     let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect() });
-    assert_eq!(
-        decode_with_limit::<TransitionBatch>(&bytes, 100),
-        Err(DecodeError::TooLarge { size: bytes.len(), limit: 100 })
-    );
+    assert_eq!(decode_with_limit::<TransitionBatch>(&bytes, 100), Err(DecodeError::TooLarge { size: bytes.len(), limit: 100 }));
     assert!(decode_with_limit::<TransitionBatch>(&bytes, bytes.len()).is_ok());
 }
 

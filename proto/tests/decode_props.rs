@@ -87,24 +87,57 @@ fn pair(i: u64) -> SegmentPair {
 
 /// One valid encoding of each message type.
 fn valid_messages() -> Vec<Vec<u8>> {
-    let t = Transition { seq: 3, episode: 1, t: 2, obs: Floats(vec![0.5; 39]), action: Floats(vec![0.1; 4]), next_obs: Floats(vec![0.25; 39]), gt_reward: 1.5, ..Default::default() };
+    let t = Transition {
+        seq: 3,
+        episode: 1,
+        t: 2,
+        obs: Floats(vec![0.5; 39]),
+        action: Floats(vec![0.1; 4]),
+        next_obs: Floats(vec![0.25; 39]),
+        gt_reward: 1.5,
+        ..Default::default()
+    };
     vec![
         encode(&TransitionBatch { actor: 0, transitions: vec![t.clone(), Transition { seq: 4, ..t }] }),
         encode(&StateBatch { actor: 0, episode: 1, scene: Doubles(vec![0.5; 7]), frames: vec![FrameState { seq: 3, state: Doubles(vec![1.0; 5]) }] }),
         encode(&FrameJob { job_id: 1, actor: 0, episode: 1, scene: Doubles(vec![0.5; 7]), frames: vec![FrameState { seq: 3, state: Doubles(vec![1.0; 5]) }] }),
-        encode(&FrameEmbeddings { job_id: 1, actor: 0, seqs: vec![3, 4], dim: 2, data: Floats(vec![0.6, 0.8, 1.0, 0.0]), replica: "r".into(), backbone: "roved".into() }),
+        encode(&FrameEmbeddings {
+            job_id: 1,
+            actor: 0,
+            seqs: vec![3, 4],
+            dim: 2,
+            data: Floats(vec![0.6, 0.8, 1.0, 0.0]),
+            replica: "r".into(),
+            backbone: "roved".into(),
+        }),
         encode(&EpisodeResult { actor: 0, episode: 1, env_steps: 500, length: 500, gt_return: 10.0, success: true }),
         encode(&EvalResult { actor: 0, env_steps: 500, policy_version: 3, episodes: 10, success_rate: 0.5, mean_return: 100.0 }),
-        encode(&WeightSnapshot { kind: ModelKind::Policy, version: 2, env_steps: 9, tensors: vec![NamedTensor { name: "l0.weight".into(), shape: vec![2, 2], data: Floats(vec![1.0; 4]) }] }),
+        encode(&WeightSnapshot {
+            kind: ModelKind::Policy,
+            version: 2,
+            env_steps: 9,
+            tensors: vec![NamedTensor { name: "l0.weight".into(), shape: vec![2, 2], data: Floats(vec![1.0; 4]) }],
+        }),
         encode(&LabelRequest { request_id: 1, pairs: vec![pair(1), pair(2)] }),
         encode(&LabelBatch {
             request_id: 1,
-            labels: vec![Label { pair_id: 1, preference: Some(Preference::Left), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Left) }],
+            labels: vec![Label {
+                pair_id: 1,
+                preference: Some(Preference::Left),
+                source: LabelSource::Oracle(OracleBackend::Scripted),
+                outcome: OracleOutcome::Answered(Preference::Left),
+            }],
             oracle_used: 1,
             oracle_budget: 10,
         }),
         encode(&OracleRequest { request_id: 1, pairs: vec![pair(3)] }),
-        encode(&OracleReply { request_id: 1, backend: OracleBackend::Scripted, answers: vec![OracleAnswer { pair_id: 3, outcome: OracleOutcome::Skipped }], used: 1, budget: 2 }),
+        encode(&OracleReply {
+            request_id: 1,
+            backend: OracleBackend::Scripted,
+            answers: vec![OracleAnswer { pair_id: 3, outcome: OracleOutcome::Skipped }],
+            used: 1,
+            budget: 2,
+        }),
         encode(&ErrorReply { message: "no".into() }),
         encode(&RunControl { allowed_env_steps: 10, start_seq: 0, start_episode: 0, stop: false }),
         encode(&Heartbeat { service: "learner".into(), instance: "a".into(), uptime_s: 1.0, figures: vec![("x".into(), 1.0)], finished: false }),

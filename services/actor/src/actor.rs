@@ -2,7 +2,6 @@
 //! for the seed steps, then with the latest policy; honours the learner's
 //! step allowance; evaluates every `eval_every` steps.
 
-use roved_sim::{Env, EnvError};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
@@ -10,6 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use roved_nn::{snapshot, GaussianPolicy};
 use roved_proto::{Doubles, EpisodeResult, EvalResult, Floats, FrameState, StateBatch, Transition, TransitionBatch, WeightSnapshot};
 use roved_runtime::config::RunConfig;
+use roved_sim::{Env, EnvError};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::Duration;
@@ -60,7 +60,8 @@ impl PolicyHolder {
     pub fn new(cfg: &RunConfig, obs_dim: usize, act_dim: usize) -> Result<Self, ActorError> {
         let vars = VarMap::new();
         let s = &cfg.sac;
-        let policy = GaussianPolicy::new(VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu), obs_dim, act_dim, s.hidden, s.layers, s.log_std_min, s.log_std_max)?;
+        let policy =
+            GaussianPolicy::new(VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu), obs_dim, act_dim, s.hidden, s.layers, s.log_std_min, s.log_std_max)?;
         Ok(PolicyHolder { vars, policy, version: None })
     }
 
@@ -102,8 +103,22 @@ pub struct Actor<'a> {
 }
 
 impl<'a> Actor<'a> {
-    pub fn new(cfg: &'a RunConfig, actor_id: u32, obs_dim: usize, act_dim: usize, controls: &'a Controls, shutdown: &'a dyn Fn() -> bool) -> Result<Self, ActorError> {
-        Ok(Actor { cfg, actor_id, controls, shutdown, policy: PolicyHolder::new(cfg, obs_dim, act_dim)?, rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ 0xac70_0000) })
+    pub fn new(
+        cfg: &'a RunConfig,
+        actor_id: u32,
+        obs_dim: usize,
+        act_dim: usize,
+        controls: &'a Controls,
+        shutdown: &'a dyn Fn() -> bool,
+    ) -> Result<Self, ActorError> {
+        Ok(Actor {
+            cfg,
+            actor_id,
+            controls,
+            shutdown,
+            policy: PolicyHolder::new(cfg, obs_dim, act_dim)?,
+            rng: ChaCha8Rng::seed_from_u64(cfg.run.seed ^ 0xac70_0000),
+        })
     }
 
     fn swap_weights(&mut self) -> Result<(), ActorError> {

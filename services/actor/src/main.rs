@@ -7,9 +7,9 @@
 use anyhow::Context;
 use clap::Parser;
 use roved_actor::actor::{Actor, Controls, Outgoing};
-use roved_sim::{init_python, Env, MetaWorld};
 use roved_proto::{encode, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
 use roved_runtime::{Service, ServiceArgs};
+use roved_sim::{init_python, Env, MetaWorld};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;

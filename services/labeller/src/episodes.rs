@@ -40,7 +40,8 @@ pub fn save(dir: &Path, task: &str, episodes: &[Episode]) -> anyhow::Result<()> 
     // leaves no half task behind.
     let tmp = frames.with_extension("tmp");
     candle_core::safetensors::save(&[("frames", t)].into_iter().collect::<std::collections::HashMap<_, _>>(), &tmp)?;
-    let m: Vec<Meta> = episodes.iter().map(|e| Meta { behaviour: e.behaviour.name(), t: e.t.clone(), gt_rewards: e.gt_rewards.clone(), success_at: e.success_at }).collect();
+    let m: Vec<Meta> =
+        episodes.iter().map(|e| Meta { behaviour: e.behaviour.name(), t: e.t.clone(), gt_rewards: e.gt_rewards.clone(), success_at: e.success_at }).collect();
     std::fs::write(meta.with_extension("jtmp"), serde_json::to_string(&m)?)?;
     std::fs::rename(tmp, &frames)?;
     std::fs::rename(meta.with_extension("jtmp"), &meta)?;
@@ -65,7 +66,14 @@ pub fn load(dir: &Path, task: &str) -> anyhow::Result<Vec<Episode>> {
     for e in m {
         let frames_of: Vec<Rgb8> = (0..e.t.len()).map(|i| Rgb8 { width: side, height: side, data: bytes[(k + i) * per..(k + i + 1) * per].to_vec() }).collect();
         k += e.t.len();
-        out.push(Episode { task: task.to_string(), behaviour: behaviour(&e.behaviour)?, t: e.t, frames: frames_of, gt_rewards: e.gt_rewards, success_at: e.success_at });
+        out.push(Episode {
+            task: task.to_string(),
+            behaviour: behaviour(&e.behaviour)?,
+            t: e.t,
+            frames: frames_of,
+            gt_rewards: e.gt_rewards,
+            success_at: e.success_at,
+        });
     }
     anyhow::ensure!(k == n, "{}: {n} frames, the episodes list {k}", frames.display());
     Ok(out)

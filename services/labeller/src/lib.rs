@@ -7,9 +7,9 @@ pub mod episodes;
 pub mod report;
 pub mod rollouts;
 
-use roved_sim::{Camera, EnvError, MetaWorld, SimSnapshot};
-use roved_proto::{FrameEmbeddings, FrameJob, Floats};
+use roved_proto::{Floats, FrameEmbeddings, FrameJob};
 use roved_runtime::config::{BackboneKind, RunConfig};
+use roved_sim::{Camera, EnvError, MetaWorld, SimSnapshot};
 use roved_vle::preprocess::Rgb8;
 use roved_vle::{Backbone, BackboneSpec};
 use std::path::PathBuf;

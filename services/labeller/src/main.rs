@@ -6,10 +6,10 @@
 
 use anyhow::Context;
 use clap::Parser;
-use roved_sim::init_python;
 use roved_labeller::{backbone_spec, camera, Worker};
 use roved_proto::FrameJob;
 use roved_runtime::{Service, ServiceArgs};
+use roved_sim::init_python;
 use std::sync::{mpsc, Arc, Mutex};
 
 #[global_allocator]
@@ -37,7 +37,8 @@ async fn main() -> anyhow::Result<()> {
     let (t, instance) = (time.clone(), svc.instance.clone());
     std::thread::spawn(move || {
         let made = (|| -> anyhow::Result<Worker> {
-            let backbone = roved_vle::load(&backbone_spec(&cfg)).with_context(|| format!("vle.backbone = {:?}, vle.weights = {:?}", cfg.vle.backbone.as_str(), cfg.vle.weights))?;
+            let backbone = roved_vle::load(&backbone_spec(&cfg))
+                .with_context(|| format!("vle.backbone = {:?}, vle.weights = {:?}", cfg.vle.backbone.as_str(), cfg.vle.weights))?;
             init_python(std::path::Path::new(&cfg.python.venv), &cfg.python.mujoco_gl)?;
             Worker::new(&cfg.env.task, camera(&cfg), backbone, &instance).with_context(|| format!("env.task = {:?}", cfg.env.task))
         })();
@@ -62,12 +63,8 @@ async fn main() -> anyhow::Result<()> {
     let queryable = svc.queryable(&key).await?;
     // Only now may the router send work: the model is loaded and the
     // queryable is up.
-    let _ready = svc
-        .session
-        .liveliness()
-        .declare_token(svc.keys.labeller_ready(&svc.instance))
-        .await
-        .map_err(|e| anyhow::anyhow!("declare readiness token: {e}"))?;
+    let _ready =
+        svc.session.liveliness().declare_token(svc.keys.labeller_ready(&svc.instance)).await.map_err(|e| anyhow::anyhow!("declare readiness token: {e}"))?;
     tracing::info!(backbone, dim, frame_size = svc.config.vle.frame_size(), "serving frame jobs");
     let t = time.clone();
     svc.spawn_heartbeat(move || {

@@ -3,9 +3,9 @@
 //! the acting env rendered at the time. (Its own test binary: one
 //! rendering env per process.)
 
-use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_labeller::Worker;
 use roved_proto::{Doubles, FrameJob, FrameState};
+use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_vle::preprocess::Rgb8;
 use roved_vle::Backbone;
 use std::path::{Path, PathBuf};

@@ -81,7 +81,13 @@ async fn main() -> anyhow::Result<()> {
                 let saved = cfg.run_dir().join("config.toml");
                 cfg = RunConfig::load(Some(&saved), &overrides).context("--resume reads the run's own config.toml")?;
             }
-            let mode = if resume { Mode::Resume } else if fresh { Mode::Fresh } else { Mode::New };
+            let mode = if resume {
+                Mode::Resume
+            } else if fresh {
+                Mode::Fresh
+            } else {
+                Mode::New
+            };
             let bin_dir = match bin_dir {
                 Some(d) => d,
                 None => std::env::current_exe()?.parent().context("binary directory")?.to_path_buf(),
@@ -90,14 +96,15 @@ async fn main() -> anyhow::Result<()> {
         }
         Cmd::Vle { args } => {
             let bin = std::env::current_exe()?.parent().context("binary directory")?.join("roved-vle");
-            let status = std::process::Command::new(&bin).args(&args).status().with_context(|| format!("running {} (build it: cargo build --release)", bin.display()))?;
+            let status = std::process::Command::new(&bin)
+                .args(&args)
+                .status()
+                .with_context(|| format!("running {} (build it: cargo build --release)", bin.display()))?;
             std::process::exit(status.code().unwrap_or(1));
         }
         Cmd::Report { runs, out, venv, threshold } => {
-            let labelled: Vec<(String, PathBuf)> = runs
-                .iter()
-                .map(|r| (r.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), r.join("metrics.csv")))
-                .collect();
+            let labelled: Vec<(String, PathBuf)> =
+                runs.iter().map(|r| (r.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), r.join("metrics.csv"))).collect();
             println!("{}", roved_launcher::rundir::REPORT_HEADER);
             for (name, csv) in &labelled {
                 let rows = read_metrics(csv).map_err(anyhow::Error::msg)?;

@@ -77,6 +77,16 @@ mod tests {
         cfg.vle.replicas = 2;
         let p = loopback(&cfg);
         let names: Vec<_> = p.iter().map(|p| (p.service.as_str(), p.name.as_str())).collect();
-        assert_eq!(names, [("labeller", "labeller-0"), ("labeller", "labeller-1"), ("router", "router"), ("learner", "learner"), ("actor", "actor"), ("launcher", "launcher")]);
+        assert_eq!(
+            names,
+            [
+                ("labeller", "labeller-0"),
+                ("labeller", "labeller-1"),
+                ("router", "router"),
+                ("learner", "learner"),
+                ("actor", "actor"),
+                ("launcher", "launcher")
+            ]
+        );
     }
 }

@@ -73,10 +73,7 @@ pub fn report_line(name: &str, rows: &[Row], threshold: f64) -> String {
     let fmt_reached = reached.map(|r| format!("{} steps / {:.0} s / {} labels", r.env_steps, r.wall_s, r.oracle_used)).unwrap_or_else(|| "not reached".into());
     match last {
         None => format!("| {name} | no evaluations | | | |"),
-        Some(l) => format!(
-            "| {name} | {} | {:.2} | {:.2} | {fmt_reached} | {} | {:.0} |",
-            l.env_steps, l.success, best, l.oracle_used, l.wall_s
-        ),
+        Some(l) => format!("| {name} | {} | {:.2} | {:.2} | {fmt_reached} | {} | {:.0} |", l.env_steps, l.success, best, l.oracle_used, l.wall_s),
     }
 }
 
@@ -107,11 +104,8 @@ impl Summary {
     pub fn to_json(&self, wall_s: f64, exit: &BTreeMap<String, Option<i32>>) -> serde_json::Value {
         let mut services = serde_json::Map::new();
         for (name, hb) in &self.latest {
-            let figures: serde_json::Map<String, serde_json::Value> = hb
-                .figures
-                .iter()
-                .map(|(k, v)| (k.clone(), if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null }))
-                .collect();
+            let figures: serde_json::Map<String, serde_json::Value> =
+                hb.figures.iter().map(|(k, v)| (k.clone(), if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null })).collect();
             services.insert(name.clone(), serde_json::json!({ "finished": hb.finished, "figures": figures }));
         }
         serde_json::json!({ "wall_s": wall_s, "services": services, "exit_codes": exit })

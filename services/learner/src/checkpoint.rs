@@ -104,17 +104,15 @@ impl Learner {
         let text = std::fs::read_to_string(dir.join("state.json"))
             .map_err(|e| bad(format!("no state.json ({e}); resume needs a checkpoint written by a learner of this run")))?;
         let s: State = serde_json::from_str(&text).map_err(|e| bad(format!("state.json: {e}")))?;
-        let nets = candle_core::safetensors::load(dir.join("networks.safetensors"), &Device::Cpu)
-            .map_err(|e| bad(format!("networks.safetensors: {e}")))?;
+        let nets = candle_core::safetensors::load(dir.join("networks.safetensors"), &Device::Cpu).map_err(|e| bad(format!("networks.safetensors: {e}")))?;
         let sized = |e: candle_core::Error| bad(format!("networks.safetensors: {e} (was it written with the same network sizes?)"));
         self.sac.set_tensors(&nets).map_err(sized)?;
         self.reward.set_tensors(&nets).map_err(sized)?;
         let t = candle_core::safetensors::load(dir.join("buffers.safetensors"), &Device::Cpu).map_err(|e| bad(format!("buffers.safetensors: {e}")))?;
         let get = |k: &str| t.get(k).ok_or_else(|| bad(format!("buffers.safetensors lacks {k}")));
         let f32s = |k: &str| -> Result<Vec<f32>, CheckpointError> { Ok(get(k)?.flatten_all()?.to_vec1::<f32>()?) };
-        let i64s = |k: &str| -> Result<Vec<u64>, CheckpointError> {
-            Ok(get(k)?.to_dtype(DType::I64)?.to_vec1::<i64>()?.into_iter().map(|x| x as u64).collect())
-        };
+        let i64s =
+            |k: &str| -> Result<Vec<u64>, CheckpointError> { Ok(get(k)?.to_dtype(DType::I64)?.to_vec1::<i64>()?.into_iter().map(|x| x as u64).collect()) };
         let columns = Columns {
             obs: f32s("obs")?,
             next_obs: f32s("next_obs")?,

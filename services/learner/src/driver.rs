@@ -164,7 +164,11 @@ impl<'a> Driver<'a> {
         }
         if !self.finished {
             self.learner.save_checkpoint(&self.latest())?;
-            tracing::info!(steps = self.learner.processed(), labels_outstanding = self.learner.awaiting_labels(), "checkpoint on shutdown; continue with `roved train --resume`");
+            tracing::info!(
+                steps = self.learner.processed(),
+                labels_outstanding = self.learner.awaiting_labels(),
+                "checkpoint on shutdown; continue with `roved train --resume`"
+            );
         }
         out.figures(self.figures(), self.finished);
         Ok(())
@@ -408,7 +412,12 @@ mod tests {
         let labels = r
             .pairs
             .iter()
-            .map(|p| Label { pair_id: p.pair_id, preference: Some(Preference::Right), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Right) })
+            .map(|p| Label {
+                pair_id: p.pair_id,
+                preference: Some(Preference::Right),
+                source: LabelSource::Oracle(OracleBackend::Scripted),
+                outcome: OracleOutcome::Answered(Preference::Right),
+            })
             .collect();
         LabelBatch { request_id: r.request_id, labels, oracle_used: r.pairs.len() as u64, oracle_budget: 30 }
     }
@@ -502,7 +511,8 @@ mod tests {
         let dir = temp_dir("failed");
         let mut c = cfg();
         c.feedback.label_attempts = 2;
-        let r = start(Learner::new(&c, 3, 2).unwrap(), dir.clone(), |req| Some(LabelAnswer::Failed { request_id: req.request_id, error: "router down".into() }));
+        let r =
+            start(Learner::new(&c, 3, 2).unwrap(), dir.clone(), |req| Some(LabelAnswer::Failed { request_id: req.request_id, error: "router down".into() }));
         r.transitions.send(transitions(0, 1000)).unwrap();
         wait_until("the run finishes", || r.sent.lock().unwrap().finished);
         // A late answer to a given-up round is ignored.

@@ -470,7 +470,12 @@ mod tests {
                     let labels = req
                         .pairs
                         .iter()
-                        .map(|p| Label { pair_id: p.pair_id, preference: Some(Preference::Right), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Right) })
+                        .map(|p| Label {
+                            pair_id: p.pair_id,
+                            preference: Some(Preference::Right),
+                            source: LabelSource::Oracle(OracleBackend::Scripted),
+                            outcome: OracleOutcome::Answered(Preference::Right),
+                        })
                         .collect();
                     let batch = LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 };
                     assert!(l.apply_labels(&batch).unwrap().is_some());
@@ -554,7 +559,16 @@ mod tests {
                 }
                 Work::Query(req) => {
                     used += req.pairs.len() as u64;
-                    let labels = req.pairs.iter().map(|p| Label { pair_id: p.pair_id, preference: Some(Preference::Left), source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::Answered(Preference::Left) }).collect();
+                    let labels = req
+                        .pairs
+                        .iter()
+                        .map(|p| Label {
+                            pair_id: p.pair_id,
+                            preference: Some(Preference::Left),
+                            source: LabelSource::Oracle(OracleBackend::Scripted),
+                            outcome: OracleOutcome::Answered(Preference::Left),
+                        })
+                        .collect();
                     l.apply_labels(&LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 }).unwrap();
                 }
                 _ => {}

@@ -11,9 +11,7 @@ use rand::Rng;
 
 /// Up to `n` uniformly drawn pairs (fewer if the buffer has no segments).
 pub fn uniform(replay: &ReplayBuffer, n: usize, len: usize, window: u64, rng: &mut impl Rng) -> Vec<(Segment, Segment)> {
-    (0..n)
-        .map_while(|_| Some((replay.sample_segment(rng, len, window)?, replay.sample_segment(rng, len, window)?)))
-        .collect()
+    (0..n).map_while(|_| Some((replay.sample_segment(rng, len, window)?, replay.sample_segment(rng, len, window)?))).collect()
 }
 
 /// Sample standard deviation across members, per pair.

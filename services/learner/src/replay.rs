@@ -246,9 +246,8 @@ impl ReplayBuffer {
         for _ in 0..1000 {
             let k = rng.gen_range(lo..=self.len - len);
             let (first, last) = (self.pos(k), self.pos(k + len - 1));
-            let contiguous = self.actor[first] == self.actor[last]
-                && self.episode[first] == self.episode[last]
-                && self.seq[last] == self.seq[first] + len as u64 - 1;
+            let contiguous =
+                self.actor[first] == self.actor[last] && self.episode[first] == self.episode[last] && self.seq[last] == self.seq[first] + len as u64 - 1;
             if contiguous {
                 return Some(self.segment_at(k, len));
             }
@@ -372,7 +371,11 @@ impl ReplayBuffer {
 
     /// The episode id after the newest stored one (0 if empty).
     pub fn next_episode(&self) -> u64 {
-        if self.len == 0 { 0 } else { self.episode[self.pos(self.len - 1)] + 1 }
+        if self.len == 0 {
+            0
+        } else {
+            self.episode[self.pos(self.len - 1)] + 1
+        }
     }
 
     pub fn rewards(&self) -> &[f32] {
@@ -414,7 +417,20 @@ mod tests {
             let s = b.sample_segment(&mut rng, 3, 0).unwrap();
             let first = s.at.start_seq;
             assert!(first >= 15 && first / 4 == (first + 2) / 4, "segment {first} crosses an episode");
-            assert_eq!(s.rows, vec![first as f32, first as f32, -(first as f32), (first + 1) as f32, (first + 1) as f32, -((first + 1) as f32), (first + 2) as f32, (first + 2) as f32, -((first + 2) as f32)]);
+            assert_eq!(
+                s.rows,
+                vec![
+                    first as f32,
+                    first as f32,
+                    -(first as f32),
+                    (first + 1) as f32,
+                    (first + 1) as f32,
+                    -((first + 1) as f32),
+                    (first + 2) as f32,
+                    (first + 2) as f32,
+                    -((first + 2) as f32)
+                ]
+            );
         }
         assert!(b.sample_segment(&mut rng, 5, 0).is_none(), "episodes are 4 long");
         assert!(!b.push(0, &Transition { action: Floats(vec![]), ..tr(1, 1) }, 0.0));

@@ -94,7 +94,12 @@ enum Members {
         /// Inference scratch per pool thread (predict takes `&self`).
         infer: Vec<Mutex<Tape>>,
     },
-    Candle { device: Device, vars: Vec<VarMap>, nets: Vec<Mlp>, opts: Vec<AdamW> },
+    Candle {
+        device: Device,
+        vars: Vec<VarMap>,
+        nets: Vec<Mlp>,
+        opts: Vec<AdamW>,
+    },
 }
 
 pub struct RewardEnsemble {
@@ -147,10 +152,7 @@ impl RewardEnsemble {
         }
         let members = match compute.engine {
             Engine::Fused => {
-                let nets = vars
-                    .iter()
-                    .map(|vm| FusedMlp::from_varmap(vm, "", &dims, Activation::LeakyRelu, Activation::Tanh))
-                    .collect::<Result<Vec<_>>>()?;
+                let nets = vars.iter().map(|vm| FusedMlp::from_varmap(vm, "", &dims, Activation::LeakyRelu, Activation::Tanh)).collect::<Result<Vec<_>>>()?;
                 let opts = nets.iter().map(|n| Adam::new(n.params.len(), cfg.lr)).collect();
                 let threads = rayon::current_num_threads().max(1);
                 let scratch = (0..threads).map(|_| Default::default()).collect();
@@ -338,10 +340,7 @@ impl RewardEnsemble {
             rows.extend_from_slice(r);
         }
         let per = self.member_rewards(&rows, pairs.len() * 2 * seg_len)?;
-        Ok(per
-            .iter()
-            .map(|r| segment_returns(r, seg_len).chunks_exact(2).map(|p| bt::prob_right(p[0], p[1])).collect())
-            .collect())
+        Ok(per.iter().map(|r| segment_returns(r, seg_len).chunks_exact(2).map(|p| bt::prob_right(p[0], p[1])).collect()).collect())
     }
 
     /// Every member's parameters, `reward.{i}.l{j}.weight/bias`, and for the

@@ -113,16 +113,7 @@ impl<'a> View<'a> {
 /// `a` `m x k`, `b` `k x n`. Rows of `c` are split over the rayon pool;
 /// `epilogue(first_row, rows)` then runs on each finished block of rows
 /// while it is still in cache.
-pub fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    c: &mut [f32],
-    a: View,
-    b: View,
-    accumulate: bool,
-    epilogue: impl Fn(usize, &mut [f32]) + Sync,
-) {
+pub fn matmul(m: usize, n: usize, k: usize, c: &mut [f32], a: View, b: View, accumulate: bool, epilogue: impl Fn(usize, &mut [f32]) + Sync) {
     assert!(c.len() >= m * n, "matmul: output of {} values for {m}x{n}", c.len());
     a.check(m, k, "matmul lhs");
     b.check(k, n, "matmul rhs");
@@ -329,9 +320,7 @@ impl FusedMlp {
             out.resize(rows * o, 0.0);
             let bias = self.bias(l);
             // out = input . W^T, then out = act(out + b) row by row.
-            matmul(rows, o, i, out, View::rows(input, i), View::transposed(self.weight(l), i), false, |_, block| {
-                bias_activate(act, block, bias)
-            });
+            matmul(rows, o, i, out, View::rows(input, i), View::transposed(self.weight(l), i), false, |_, block| bias_activate(act, block, bias));
         }
         tape.output()
     }
@@ -455,18 +444,15 @@ impl Adam {
         let c2 = 1.0 / (1.0 - self.beta2.powi(self.t as i32)) as f32;
         let (lr, eps) = (self.lr as f32, self.eps as f32);
         const CHUNK: usize = 1 << 15;
-        params
-            .par_chunks_mut(CHUNK)
-            .zip(grads.par_chunks(CHUNK))
-            .zip(self.m.par_chunks_mut(CHUNK))
-            .zip(self.v.par_chunks_mut(CHUNK))
-            .for_each(|(((p, g), m), v)| {
+        params.par_chunks_mut(CHUNK).zip(grads.par_chunks(CHUNK)).zip(self.m.par_chunks_mut(CHUNK)).zip(self.v.par_chunks_mut(CHUNK)).for_each(
+            |(((p, g), m), v)| {
                 for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
                     *m = b1 * *m + (1.0 - b1) * g;
                     *v = b2 * *v + (1.0 - b2) * g * g;
                     *p -= lr * (*m * c1) / ((*v * c2).sqrt() + eps);
                 }
-            });
+            },
+        );
     }
 
     /// Moments and step count as tensors `{prefix}m`, `{prefix}v`, `{prefix}t`
@@ -562,11 +548,7 @@ mod tests {
     #[test]
     fn forward_and_gradients_match_candle_autograd() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-        for (hidden, out) in [
-            (Activation::Relu, Activation::Identity),
-            (Activation::LeakyRelu, Activation::Tanh),
-            (Activation::Tanh, Activation::Identity),
-        ] {
+        for (hidden, out) in [(Activation::Relu, Activation::Identity), (Activation::LeakyRelu, Activation::Tanh), (Activation::Tanh, Activation::Identity)] {
             let dims = [7, 33, 33, 3];
             let (vm, mlp, fused) = pair(&dims, hidden, out);
             let rows = 600; // enough to split the products over threads

@@ -34,23 +34,11 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(
-        vb: VarBuilder,
-        input: usize,
-        hidden: usize,
-        layers: usize,
-        output: usize,
-        hidden_act: Activation,
-        output_act: Activation,
-    ) -> Result<Self> {
+    pub fn new(vb: VarBuilder, input: usize, hidden: usize, layers: usize, output: usize, hidden_act: Activation, output_act: Activation) -> Result<Self> {
         let mut dims = vec![input];
         dims.extend(std::iter::repeat_n(hidden, layers));
         dims.push(output);
-        let layers = dims
-            .windows(2)
-            .enumerate()
-            .map(|(i, w)| linear(w[0], w[1], vb.pp(format!("l{i}"))))
-            .collect::<Result<Vec<_>>>()?;
+        let layers = dims.windows(2).enumerate().map(|(i, w)| linear(w[0], w[1], vb.pp(format!("l{i}")))).collect::<Result<Vec<_>>>()?;
         Ok(Mlp { layers, hidden_act, output_act })
     }
 

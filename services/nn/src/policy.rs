@@ -22,15 +22,7 @@ pub struct Sample {
 }
 
 impl GaussianPolicy {
-    pub fn new(
-        vb: VarBuilder,
-        obs_dim: usize,
-        action_dim: usize,
-        hidden: usize,
-        layers: usize,
-        log_std_min: f64,
-        log_std_max: f64,
-    ) -> Result<Self> {
+    pub fn new(vb: VarBuilder, obs_dim: usize, action_dim: usize, hidden: usize, layers: usize, log_std_min: f64, log_std_max: f64) -> Result<Self> {
         let trunk = Mlp::new(vb, obs_dim, hidden, layers, 2 * action_dim, Activation::Relu, Activation::Identity)?;
         Ok(GaussianPolicy { trunk, action_dim, log_std_min, log_std_max })
     }

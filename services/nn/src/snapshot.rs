@@ -26,11 +26,7 @@ pub fn export(vars: &VarMap) -> candle_core::Result<Vec<NamedTensor>> {
         .into_iter()
         .map(|name| {
             let t = data[name].as_tensor();
-            Ok(NamedTensor {
-                name: name.clone(),
-                shape: t.dims().iter().map(|&d| d as u32).collect(),
-                data: Floats(t.flatten_all()?.to_vec1::<f32>()?),
-            })
+            Ok(NamedTensor { name: name.clone(), shape: t.dims().iter().map(|&d| d as u32).collect(), data: Floats(t.flatten_all()?.to_vec1::<f32>()?) })
         })
         .collect()
 }

@@ -63,11 +63,8 @@ impl Ledger {
                 if line.trim().is_empty() {
                     continue;
                 }
-                let rec: Record = serde_json::from_str(&line).map_err(|e| LedgerError::Corrupt {
-                    path: path.to_path_buf(),
-                    line: i + 1,
-                    message: e.to_string(),
-                })?;
+                let rec: Record =
+                    serde_json::from_str(&line).map_err(|e| LedgerError::Corrupt { path: path.to_path_buf(), line: i + 1, message: e.to_string() })?;
                 answers.insert(rec.key, rec.outcome);
                 used += 1;
             }

@@ -2,9 +2,15 @@
 //! on its queryable with the scripted teacher, within the budget recorded
 //! in its ledger; reads ground-truth rewards from the transition stream.
 
-use clap::Parser;
 use anyhow::Context;
-use roved_oracle::{ledger::Ledger, store::GtStore, outcome_label, teacher::{ScriptedTeacher, TeacherParams}, Gateway};
+use clap::Parser;
+use roved_oracle::{
+    ledger::Ledger,
+    outcome_label,
+    store::GtStore,
+    teacher::{ScriptedTeacher, TeacherParams},
+    Gateway,
+};
 use roved_proto::{OracleRequest, TransitionBatch};
 use roved_runtime::{Service, ServiceArgs};
 use std::sync::{Arc, Mutex};

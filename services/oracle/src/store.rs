@@ -54,9 +54,7 @@ impl GtStore {
     fn log(&mut self, actor: u32) -> &mut ActorLog {
         let dir = self.dir.clone();
         self.actors.entry(actor).or_insert_with(|| ActorLog {
-            file: dir.and_then(|d| {
-                std::fs::OpenOptions::new().create(true).write(true).truncate(false).open(d.join(format!("gt-rewards-{actor}.f32"))).ok()
-            }),
+            file: dir.and_then(|d| std::fs::OpenOptions::new().create(true).write(true).truncate(false).open(d.join(format!("gt-rewards-{actor}.f32"))).ok()),
             ..Default::default()
         })
     }

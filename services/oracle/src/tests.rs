@@ -88,14 +88,7 @@ fn stream(n: u64) -> TransitionBatch {
     TransitionBatch {
         actor: 0,
         transitions: (0..n)
-            .map(|seq| Transition {
-                seq,
-                episode: seq / 10,
-                t: (seq % 10) as u32,
-                truncated: seq % 10 == 9,
-                gt_reward: seq as f32,
-                ..Default::default()
-            })
+            .map(|seq| Transition { seq, episode: seq / 10, t: (seq % 10) as u32, truncated: seq % 10 == 9, gt_reward: seq as f32, ..Default::default() })
             .collect(),
     }
 }

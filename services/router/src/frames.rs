@@ -33,7 +33,11 @@ pub fn jobs_of(batch: &StateBatch, per_job: usize, next_id: &mut u64) -> Vec<Fra
 
 /// Whether a replica's answer is the embedding of exactly this job.
 pub fn answers(job: &FrameJob, e: &FrameEmbeddings) -> bool {
-    e.is_consistent() && e.job_id == job.job_id && e.actor == job.actor && e.seqs.len() == job.frames.len() && e.seqs.iter().zip(&job.frames).all(|(s, f)| *s == f.seq)
+    e.is_consistent()
+        && e.job_id == job.job_id
+        && e.actor == job.actor
+        && e.seqs.len() == job.frames.len()
+        && e.seqs.iter().zip(&job.frames).all(|(s, f)| *s == f.seq)
 }
 
 /// Counts for the heartbeat.
@@ -210,7 +214,15 @@ mod tests {
     #[test]
     fn only_an_exact_answer_is_accepted() {
         let job = jobs_of(&states(0, 1, 4..6), 25, &mut 3).remove(0);
-        let ok = FrameEmbeddings { job_id: 3, actor: 0, seqs: vec![4, 5], dim: 2, data: Floats(vec![1.0, 0.0, 0.0, 1.0]), replica: "r".into(), backbone: "roved".into() };
+        let ok = FrameEmbeddings {
+            job_id: 3,
+            actor: 0,
+            seqs: vec![4, 5],
+            dim: 2,
+            data: Floats(vec![1.0, 0.0, 0.0, 1.0]),
+            replica: "r".into(),
+            backbone: "roved".into(),
+        };
         assert!(answers(&job, &ok));
         assert!(!answers(&job, &FrameEmbeddings { seqs: vec![5, 4], ..ok.clone() }));
         assert!(!answers(&job, &FrameEmbeddings { job_id: 4, ..ok.clone() }));

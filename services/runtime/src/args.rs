@@ -78,10 +78,9 @@ impl ServiceArgs {
 pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
     let zerr = |e: Box<dyn std::error::Error + Send + Sync>| StartError::Zenoh(e.to_string());
     let mut config = match &z.config_file {
-        Some(path) => zenoh::Config::from_file(path).map_err(|e| StartError::Config {
-            path: path.clone(),
-            message: format!("not a valid zenoh config: {e}"),
-        })?,
+        Some(path) => {
+            zenoh::Config::from_file(path).map_err(|e| StartError::Config { path: path.clone(), message: format!("not a valid zenoh config: {e}") })?
+        }
         None => zenoh::Config::default(),
     };
     config.insert_json5("mode", &serde_json::to_string(&z.mode).unwrap()).map_err(zerr)?;
@@ -101,11 +100,7 @@ mod tests {
 
     #[test]
     fn zenoh_config_has_endpoints_and_no_multicast() {
-        let z = ZenohSection {
-            listen: vec!["tcp/127.0.0.1:7601".into()],
-            connect: vec!["tcp/127.0.0.1:7600".into()],
-            ..Default::default()
-        };
+        let z = ZenohSection { listen: vec!["tcp/127.0.0.1:7601".into()], connect: vec!["tcp/127.0.0.1:7600".into()], ..Default::default() };
         let c = zenoh_config(&z).unwrap();
         let text = format!("{c}");
         assert!(text.contains("tcp/127.0.0.1:7601") && text.contains("tcp/127.0.0.1:7600"), "{text}");

@@ -60,14 +60,7 @@ pub struct RunSection {
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection {
-            name: "roved".into(),
-            method: Method::Pebble,
-            seed: 1,
-            total_env_steps: 1_000_000,
-            runs_dir: "runs".into(),
-            checkpoint_every: 50_000,
-        }
+        RunSection { name: "roved".into(), method: Method::Pebble, seed: 1, total_env_steps: 1_000_000, runs_dir: "runs".into(), checkpoint_every: 50_000 }
     }
 }
 
@@ -454,14 +447,7 @@ pub struct ZenohSection {
 
 impl Default for ZenohSection {
     fn default() -> Self {
-        ZenohSection {
-            mode: "peer".into(),
-            connect: vec![],
-            listen: vec![],
-            config_file: None,
-            base_port: 7600,
-            metrics_base_port: 9600,
-        }
+        ZenohSection { mode: "peer".into(), connect: vec![], listen: vec![], config_file: None, base_port: 7600, metrics_base_port: 9600 }
     }
 }
 
@@ -474,8 +460,7 @@ impl RunConfig {
         let err = |message: String| StartError::Config { path: label.clone(), message };
         let mut value: toml::Value = match path {
             Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .map_err(|e| err(format!("cannot read it ({e}); pass an existing file with --config")))?;
+                let text = std::fs::read_to_string(p).map_err(|e| err(format!("cannot read it ({e}); pass an existing file with --config")))?;
                 toml::from_str(&text).map_err(|e| err(format!("not valid TOML: {e}")))?
             }
             None => toml::Value::Table(Default::default()),
@@ -543,7 +528,10 @@ impl RunConfig {
             return Err(ConfigError::invalid("sac.replay_capacity", "must hold at least one batch"));
         }
         if self.compute.cuda_ordinal()?.is_some() && self.compute.engine == Engine::Fused {
-            return Err(ConfigError::invalid("compute.device", "cannot be a GPU with the fused engine (it runs on the CPU only); set compute.engine = \"candle\" for a GPU"));
+            return Err(ConfigError::invalid(
+                "compute.device",
+                "cannot be a GPU with the fused engine (it runs on the CPU only); set compute.engine = \"candle\" for a GPU",
+            ));
         }
         if !(self.vle.job_timeout_s > 0.0) {
             return Err(ConfigError::invalid("vle.job_timeout_s", "must be positive"));
@@ -588,10 +576,8 @@ fn apply_override(root: &mut toml::Value, spec: &str) -> Result<(), OverrideErro
         return Err(OverrideError::EmptyKey);
     }
     let raw = raw.trim();
-    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let value =
+        toml::from_str::<toml::Table>(&format!("v = {raw}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(raw.to_string()));
     let mut node = root;
     for p in &parts[..parts.len() - 1] {
         let table = node.as_table_mut().ok_or_else(|| OverrideError::NotATable(p.to_string()))?;
@@ -626,10 +612,7 @@ mod tests {
         let defaults: toml::Table = toml::from_str(&RunConfig::default().to_toml()).unwrap();
         for (section, fields) in defaults {
             for key in fields.as_table().unwrap().keys() {
-                assert!(
-                    file.get(&section).and_then(|s| s.get(key)).is_some(),
-                    "deploy/roved.toml does not document {section}.{key}"
-                );
+                assert!(file.get(&section).and_then(|s| s.get(key)).is_some(), "deploy/roved.toml does not document {section}.{key}");
             }
         }
     }

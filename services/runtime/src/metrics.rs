@@ -18,13 +18,8 @@ pub struct Metrics {
 
 impl Metrics {
     pub fn new(service: &str) -> Self {
-        let registry = Registry::new_custom(Some("roved".into()), Some([("service".to_string(), service.to_string())].into()))
-            .expect("valid registry labels");
-        let malformed = IntCounterVec::new(
-            Opts::new("malformed_messages_total", "Messages that failed to decode and were dropped"),
-            &["topic"],
-        )
-        .unwrap();
+        let registry = Registry::new_custom(Some("roved".into()), Some([("service".to_string(), service.to_string())].into())).expect("valid registry labels");
+        let malformed = IntCounterVec::new(Opts::new("malformed_messages_total", "Messages that failed to decode and were dropped"), &["topic"]).unwrap();
         registry.register(Box::new(malformed.clone())).unwrap();
         let received_bytes = IntCounterVec::new(Opts::new("received_bytes_total", "Payload bytes received on subscriptions"), &["topic"]).unwrap();
         registry.register(Box::new(received_bytes.clone())).unwrap();
@@ -55,9 +50,7 @@ impl Metrics {
     /// Serves `/metrics` and `/healthz` on `addr` until the task is dropped.
     /// Returns the bound address (useful with port 0).
     pub async fn serve(&self, addr: &str) -> Result<SocketAddr, StartError> {
-        let listener = TcpListener::bind(addr)
-            .await
-            .map_err(|source| StartError::Bind { addr: addr.to_string(), source })?;
+        let listener = TcpListener::bind(addr).await.map_err(|source| StartError::Bind { addr: addr.to_string(), source })?;
         let bound = listener.local_addr().map_err(|source| StartError::Bind { addr: addr.to_string(), source })?;
         let metrics = self.clone();
         tokio::spawn(async move {
@@ -77,10 +70,7 @@ impl Metrics {
                         "/healthz" => ("200 OK", "text/plain", "ok\n".to_string()),
                         _ => ("404 Not Found", "text/plain", "not found\n".to_string()),
                     };
-                    let head = format!(
-                        "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-                        body.len()
-                    );
+                    let head = format!("HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", body.len());
                     let _ = stream.write_all(head.as_bytes()).await;
                     let _ = stream.write_all(body.as_bytes()).await;
                     let _ = stream.shutdown().await;

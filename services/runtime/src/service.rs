@@ -109,9 +109,8 @@ impl Client {
                 AskError::Malformed { key: key.to_string(), source }
             }),
             Err(err) => {
-                let message = roved_proto::decode::<ErrorReply>(&err.payload().to_bytes())
-                    .map(|e| e.message)
-                    .unwrap_or_else(|_| "unreadable error reply".into());
+                let message =
+                    roved_proto::decode::<ErrorReply>(&err.payload().to_bytes()).map(|e| e.message).unwrap_or_else(|_| "unreadable error reply".into());
                 Err(AskError::Refused { key: key.to_string(), message })
             }
         }
@@ -127,18 +126,13 @@ impl Service {
         let config = args.load_config()?;
         let keys = Keys::new(&config.run.name).map_err(|e| StartError::Invalid(e.to_string()))?;
         let run_dir = args.run_dir(&config);
-        let instance = args.instance.clone().unwrap_or_else(|| {
-            default_instance(name, std::env::var("HOSTNAME").ok().as_deref(), &host_name(), std::process::id())
-        });
+        let instance =
+            args.instance.clone().unwrap_or_else(|| default_instance(name, std::env::var("HOSTNAME").ok().as_deref(), &host_name(), std::process::id()));
         let metrics = Metrics::new(name);
         let metrics_addr = metrics.serve(&args.metrics_addr).await?;
         let zconf = zenoh_config(&config.zenoh)?;
         let session = zenoh::open(zconf).await.map_err(|e| StartError::Zenoh(e.to_string()))?;
-        let token = session
-            .liveliness()
-            .declare_token(keys.alive(name, &instance))
-            .await
-            .map_err(|e| StartError::Zenoh(e.to_string()))?;
+        let token = session.liveliness().declare_token(keys.alive(name, &instance)).await.map_err(|e| StartError::Zenoh(e.to_string()))?;
         let shutdown = Shutdown::new();
         shutdown.on_signals();
         tracing::info!(service = name, %instance, run = %config.run.name, metrics = %metrics_addr, "started");
@@ -246,8 +240,7 @@ impl Service {
     {
         let session = self.session.clone();
         let key = self.keys.status(self.name);
-        let (service, instance, started, shutdown) =
-            (self.name.to_string(), self.instance.clone(), self.started, self.shutdown.clone());
+        let (service, instance, started, shutdown) = (self.name.to_string(), self.instance.clone(), self.started, self.shutdown.clone());
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs(1));
             while !shutdown.is_triggered() {

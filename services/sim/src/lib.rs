@@ -9,8 +9,8 @@
 //! multisampling are off, so a frame depends only on the state and camera.
 
 use pyo3::prelude::*;
-use roved_proto::le;
 use pyo3::types::PyBytes;
+use roved_proto::le;
 use std::ffi::CString;
 use std::path::{Path, PathBuf};
 
@@ -87,7 +87,6 @@ pub struct MetaWorld {
 
 const HELPER: &str = include_str!("../python/roved_env.py");
 
-
 /// Where frames are rendered from: a MuJoCo camera of the task's model and
 /// the frame size.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -105,7 +104,6 @@ pub struct SimSnapshot {
     pub scene: Vec<f64>,
     pub state: Vec<f64>,
 }
-
 
 impl MetaWorld {
     /// A Meta-World MT1 env of `task`, seeded at creation (Meta-World

@@ -111,7 +111,10 @@ pub fn random_clip(rn50: bool) -> Result<Box<dyn Backbone>> {
         use crate::rn50::{ClipResNet, ModifiedResNet, ResNetConfig, TextConfig, TextTransformer};
         let vm = candle_nn::VarMap::new();
         let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev);
-        ClipTowers::Rn50(ClipResNet { visual: ModifiedResNet::new(vb.pp("visual"), &ResNetConfig::rn50())?, text: TextTransformer::new(vb, &TextConfig::rn50())? })
+        ClipTowers::Rn50(ClipResNet {
+            visual: ModifiedResNet::new(vb.pp("visual"), &ResNetConfig::rn50())?,
+            text: TextTransformer::new(vb, &TextConfig::rn50())?,
+        })
     } else {
         ClipTowers::Vit(HfClip::random(candle_transformers::models::clip::ClipConfig::vit_base_patch32(), &dev)?)
     };
@@ -123,9 +126,16 @@ pub fn random_clip(rn50: bool) -> Result<Box<dyn Backbone>> {
 pub enum BackboneSpec {
     /// The project's own VLE: its weights file and the venv that has
     /// all-MiniLM-L6-v2.
-    Roved { weights: PathBuf, venv: PathBuf },
-    ClipVitB32 { dir: PathBuf },
-    ClipRn50 { file: PathBuf },
+    Roved {
+        weights: PathBuf,
+        venv: PathBuf,
+    },
+    ClipVitB32 {
+        dir: PathBuf,
+    },
+    ClipRn50 {
+        file: PathBuf,
+    },
 }
 
 /// Loads a backbone on the CPU; missing or mismatched weights are a

@@ -10,8 +10,8 @@ pub mod backbone;
 pub mod clip;
 pub mod minilm;
 pub mod own;
-pub mod pretrain;
 pub mod preprocess;
+pub mod pretrain;
 pub mod rn50;
 pub mod tokenizer;
 

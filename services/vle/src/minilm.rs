@@ -71,7 +71,7 @@ impl SentenceEncoder {
         let ids = Tensor::from_vec(flat(&|e| e.get_ids().to_vec()), (n, len), &self.device)?;
         let mask = Tensor::from_vec(flat(&|e| e.get_attention_mask().to_vec()), (n, len), &self.device)?;
         let hidden = self.model.forward(&ids, &ids.zeros_like()?, Some(&mask))?; // n, len, 384
-        // Mean over the real tokens (sentence-transformers' pooling).
+                                                                                 // Mean over the real tokens (sentence-transformers' pooling).
         let m = mask.to_dtype(DType::F32)?.unsqueeze(2)?;
         let summed = hidden.broadcast_mul(&m)?.sum(1)?;
         let mean = summed.broadcast_div(&m.sum(1)?.clamp(1e-9, f64::MAX)?)?;

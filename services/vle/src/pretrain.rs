@@ -59,7 +59,17 @@ pub struct PretrainConfig {
 
 impl Default for PretrainConfig {
     fn default() -> Self {
-        PretrainConfig { steps: 1500, tasks_per_batch: 32, lr: 3e-4, weight_decay: 1e-4, temperature: 0.1, rank_temperature: 0.05, min_gap: 10, shift: 4, seed: 1 }
+        PretrainConfig {
+            steps: 1500,
+            tasks_per_batch: 32,
+            lr: 3e-4,
+            weight_decay: 1e-4,
+            temperature: 0.1,
+            rank_temperature: 0.05,
+            min_gap: 10,
+            shift: 4,
+            seed: 1,
+        }
     }
 }
 
@@ -161,7 +171,7 @@ pub fn pretrain(data: &[TrainEpisode], text_features: &Tensor, cfg: &PretrainCon
         let img = model.embed_pixels(&x)?.reshape((n, 4, ()))?; // n, 4, d
         let idx = Tensor::from_vec(tasks.iter().map(|&k| k as u32).collect::<Vec<_>>(), n, &dev)?;
         let txt = model.embed_text_features(&text_features.index_select(&idx, 0)?)?; // n, d
-        // s(o, own sentence) for the four frames: n x 4.
+                                                                                     // s(o, own sentence) for the four frames: n x 4.
         let own = img.broadcast_mul(&txt.unsqueeze(1)?)?.sum(D::Minus1)?;
         let goal = img.narrow(1, 2, 1)?.squeeze(1)?; // n, d
         let logits = (goal.matmul(&txt.t()?)? / cfg.temperature)?;

@@ -308,14 +308,20 @@ impl ClipResNet {
     /// Loads `file` (made by `services/vle/convert_checkpoint.py` from a
     /// LIV, DecisionNCE or OpenAI RN50 checkpoint); a missing tensor or a
     /// wrong shape stops with the file, the tensor and the fix.
-    pub fn load(file: &std::path::Path, vision: &ResNetConfig, text: &TextConfig, device: &candle_core::Device) -> std::result::Result<Self, crate::BackboneError> {
+    pub fn load(
+        file: &std::path::Path,
+        vision: &ResNetConfig,
+        text: &TextConfig,
+        device: &candle_core::Device,
+    ) -> std::result::Result<Self, crate::BackboneError> {
         const FIX: &str = "expected OpenAI CLIP RN50's state dict (visual.*, token_embedding.weight, transformer.resblocks.*, ln_final.*, text_projection): convert LIV / DecisionNCE / RN50.pt checkpoints with `python3 services/vle/convert_checkpoint.py --format liv|decisionnce|openai IN OUT.safetensors`";
         let bad = |message: String| crate::BackboneError::layout(file, message, FIX);
         if !file.exists() {
             return Err(bad("missing".into()));
         }
         // SAFETY: the file is only read, and not expected to change while loaded.
-        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[file], candle_core::DType::F32, device) }.map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[file], candle_core::DType::F32, device) }
+            .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
         let visual = ModifiedResNet::new(vb.pp("visual"), vision).map_err(|e| bad(e.to_string()))?;
         let text = TextTransformer::new(vb, text).map_err(|e| bad(e.to_string()))?;
         Ok(ClipResNet { visual, text })

@@ -3,16 +3,8 @@
 //! the paper's evaluation tasks (Sec. V-A), kept out of VLE pretraining.
 
 /// The paper's eight evaluation tasks.
-pub const EVAL_TASKS: [&str; 8] = [
-    "door-open-v3",
-    "door-close-v3",
-    "drawer-open-v3",
-    "drawer-close-v3",
-    "window-open-v3",
-    "window-close-v3",
-    "button-press-v3",
-    "sweep-into-v3",
-];
+pub const EVAL_TASKS: [&str; 8] =
+    ["door-open-v3", "door-close-v3", "drawer-open-v3", "drawer-close-v3", "window-open-v3", "window-close-v3", "button-press-v3", "sweep-into-v3"];
 
 /// Every Meta-World v3 task and its sentence.
 pub const SENTENCES: [(&str, &str); 50] = [

@@ -125,10 +125,8 @@ impl ClipTokenizer {
         }
         loop {
             // The adjacent pair of lowest rank, if any pair is a merge.
-            let best = word
-                .windows(2)
-                .filter_map(|w| self.ranks.get(&(w[0].clone(), w[1].clone())).map(|&r| (r, w[0].clone(), w[1].clone())))
-                .min_by_key(|x| x.0);
+            let best =
+                word.windows(2).filter_map(|w| self.ranks.get(&(w[0].clone(), w[1].clone())).map(|&r| (r, w[0].clone(), w[1].clone()))).min_by_key(|x| x.0);
             let Some((_, first, second)) = best else { break };
             let mut merged = Vec::with_capacity(word.len());
             let mut i = 0;
@@ -186,8 +184,17 @@ fn clean(text: &str) -> String {
 /// The HTML entities a task sentence can hold: the named ones of XML and
 /// a few common others, and numeric `&#N;` / `&#xH;`.
 fn unescape_html(s: &str) -> String {
-    const NAMED: [(&str, &str); 9] =
-        [("amp", "&"), ("lt", "<"), ("gt", ">"), ("quot", "\""), ("apos", "'"), ("nbsp", "\u{a0}"), ("ndash", "\u{2013}"), ("mdash", "\u{2014}"), ("hellip", "\u{2026}")];
+    const NAMED: [(&str, &str); 9] = [
+        ("amp", "&"),
+        ("lt", "<"),
+        ("gt", ">"),
+        ("quot", "\""),
+        ("apos", "'"),
+        ("nbsp", "\u{a0}"),
+        ("ndash", "\u{2013}"),
+        ("mdash", "\u{2014}"),
+        ("hellip", "\u{2026}"),
+    ];
     let mut out = String::with_capacity(s.len());
     let mut rest = s;
     while let Some(at) = rest.find('&') {

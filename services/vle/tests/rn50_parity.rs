@@ -80,9 +80,8 @@ fn both_backbones_serve_the_backbone_interface() {
     let vit_dir = fixtures().join("clip-tiny");
     let vit_direct = HfClip::load(&vit_dir, &dev).unwrap();
     // Two upright frames of another size (CLIP resizes and crops them).
-    let frames: Vec<Rgb8> = (0..2u32)
-        .map(|k| Rgb8 { width: 96, height: 80, data: (0..96 * 80 * 3).map(|i| ((i as u32 * (7 + k)) % 251) as u8).collect() })
-        .collect();
+    let frames: Vec<Rgb8> =
+        (0..2u32).map(|k| Rgb8 { width: 96, height: 80, data: (0..96 * 80 * 3).map(|i| ((i as u32 * (7 + k)) % 251) as u8).collect() }).collect();
     let px: Vec<f32> = frames.iter().flat_map(|f| clip_pixels(f, 64)).collect();
     let pixels = Tensor::from_vec(px, (2, 3, 64, 64), &dev).unwrap();
     let direct = [rn_direct.visual.embed_images(&pixels).unwrap(), vit_direct.embed_images(&pixels).unwrap()];

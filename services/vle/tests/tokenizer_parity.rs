@@ -6,8 +6,7 @@ use roved_vle::{ClipTokenizer, CONTEXT_LENGTH};
 
 #[test]
 fn token_ids_match_the_reference_tokenizer() {
-    let fixture: serde_json::Value =
-        serde_json::from_str(include_str!("../fixtures/tokenizer.json")).expect("fixture is JSON");
+    let fixture: serde_json::Value = serde_json::from_str(include_str!("../fixtures/tokenizer.json")).expect("fixture is JSON");
     let tok = ClipTokenizer::bundled().unwrap();
     assert_eq!(tok.vocab_size() as u64, fixture["vocab_size"].as_u64().unwrap());
     assert_eq!(tok.start as u64, fixture["sot"].as_u64().unwrap());

@@ -16,11 +16,11 @@ use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
 use rand::SeedableRng;
-use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_labeller::report::{label_agreement, segment_pairs, spearman};
 use roved_labeller::rollouts::{rollouts, Behaviour, Episode};
 use roved_labeller::{episodes, Worker};
 use roved_proto::{Doubles, FrameJob, FrameState};
+use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_vle::minilm::SentenceEncoder;
 use roved_vle::pretrain::{pretrain, Kind, PretrainConfig, TrainEpisode};
 use roved_vle::tasks::{pretraining_tasks, sentence, validation_tasks, EVAL_TASKS, SENTENCES};
@@ -243,7 +243,12 @@ fn run_pretrain(venv: &Path, data: &Path, out: &Path, cfg: &PretrainConfig, jobs
             let m = |f: fn(&roved_vle::pretrain::StepLog) -> f32| recent.iter().map(f).sum::<f32>() / recent.len() as f32;
             println!(
                 "step {:>5}  contrastive {:.3}  ranking {:.3}  rank acc {:.3}  match acc {:.3}  ({:.0} s)",
-                l.step, m(|l| l.contrastive), m(|l| l.ranking), m(|l| l.rank_accuracy), m(|l| l.match_accuracy), started.elapsed().as_secs_f64()
+                l.step,
+                m(|l| l.contrastive),
+                m(|l| l.ranking),
+                m(|l| l.rank_accuracy),
+                m(|l| l.match_accuracy),
+                started.elapsed().as_secs_f64()
             );
         }
     })?;
@@ -275,7 +280,12 @@ fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, tasks: &[&st
     for &task in tasks {
         let eps: Vec<Episode> = episodes::load(data, task)?;
         let text = vle.embed_sentences(&[sentence(task).expect("a task sentence")])?;
-        let rewards: Vec<Vec<f32>> = eps.iter().map(|e| -> anyhow::Result<Vec<f32>> { roved_pref::vle::rewards(&vle.embed_frames(&e.frames)?, &text).context("frame and text embeddings of different sizes") }).collect::<Result<_, _>>()?;
+        let rewards: Vec<Vec<f32>> = eps
+            .iter()
+            .map(|e| -> anyhow::Result<Vec<f32>> {
+                roved_pref::vle::rewards(&vle.embed_frames(&e.frames)?, &text).context("frame and text embeddings of different sizes")
+            })
+            .collect::<Result<_, _>>()?;
         // Spearman along expert trajectories, up to the first success.
         let mut rhos = Vec::new();
         let mut task_curves = Vec::new();
@@ -293,7 +303,11 @@ fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, tasks: &[&st
         let gt: Vec<Vec<f32>> = eps.iter().map(|e| e.gt_rewards.clone()).collect();
         let (agree, counted) = label_agreement(&p, &gt, &rewards);
         let succ = eps.iter().filter(|e| e.behaviour == Behaviour::Expert && e.success_at.is_some()).count();
-        println!("{task:<18} spearman {:?}  label accuracy {:.3} on {counted} pairs  (experts reaching success: {succ}/2)", rhos.iter().map(|r| (r * 1000.0).round() / 1000.0).collect::<Vec<_>>(), agree);
+        println!(
+            "{task:<18} spearman {:?}  label accuracy {:.3} on {counted} pairs  (experts reaching success: {succ}/2)",
+            rhos.iter().map(|r| (r * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
+            agree
+        );
         rows.push(serde_json::json!({"task": task, "spearman": rhos, "label_accuracy": agree, "pairs": counted, "expert_successes": succ}));
     }
     let accs: Vec<f64> = rows.iter().filter_map(|r| r["label_accuracy"].as_f64()).collect();
@@ -336,7 +350,10 @@ fn throughput(venv: &Path, backbone: &str, weights: &Path, frames: usize, replic
         lines.push(v);
     }
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    println!("{}", serde_json::json!({"backbone": backbone, "replicas": replicas, "cores": cores, "frames_per_s": total, "per_core": total / replicas.min(cores) as f64, "workers": lines}));
+    println!(
+        "{}",
+        serde_json::json!({"backbone": backbone, "replicas": replicas, "cores": cores, "frames_per_s": total, "per_core": total / replicas.min(cores) as f64, "workers": lines})
+    );
     Ok(())
 }
 

@@ -272,7 +272,12 @@ fn main() -> anyhow::Result<()> {
         .collect();
 
     // Text report.
-    println!("learner benchmark, {threads} thread(s); peak: FMA loop {:.0} GFLOP/s on 1 thread ({isa}), {:.0} on {threads}; 2048^3 gemm {:.0} GFLOP/s", fma1 / 1e9, fma_n / 1e9, gemm / 1e9);
+    println!(
+        "learner benchmark, {threads} thread(s); peak: FMA loop {:.0} GFLOP/s on 1 thread ({isa}), {:.0} on {threads}; 2048^3 gemm {:.0} GFLOP/s",
+        fma1 / 1e9,
+        fma_n / 1e9,
+        gemm / 1e9
+    );
     println!("{:<14} {:>14} {:>10} {:>9} {:>9}", "workload", "implementation", "ms/op", "GFLOP/s", "% peak");
     for (w, (wname, f)) in flops.iter().enumerate() {
         for (impl_name, ms) in &results {

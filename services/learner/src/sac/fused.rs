@@ -262,10 +262,7 @@ impl FusedSac {
             s.d_x1.resize(n * w, 0.0);
             s.d_x2.resize(n * w, 0.0);
             let (x, q1n, q2n) = (&s.x, &self.q1, &self.q2);
-            join(
-                || q1n.backward(x, &mut s.q1_tape, &s.d_q1, None, Some(&mut s.d_x1)),
-                || q2n.backward(x, &mut s.q2_tape, &s.d_q2, None, Some(&mut s.d_x2)),
-            );
+            join(|| q1n.backward(x, &mut s.q1_tape, &s.d_q1, None, Some(&mut s.d_x1)), || q2n.backward(x, &mut s.q2_tape, &s.d_q2, None, Some(&mut s.d_x2)));
             s.d_action.clear();
             for r in 0..n {
                 for j in 0..a_dim {

@@ -206,7 +206,8 @@ mod tests {
                 // Sample actions from the current policy as the actor would.
                 let policy = actor_of(&sac);
                 let noise = roved_nn::randn(&mut policy_rng, n, 1).unwrap();
-                let action: Vec<f32> = policy.sample(&roved_nn::matrix(obs.clone(), n, 2).unwrap(), &noise).unwrap().action.flatten_all().unwrap().to_vec1().unwrap();
+                let action: Vec<f32> =
+                    policy.sample(&roved_nn::matrix(obs.clone(), n, 2).unwrap(), &noise).unwrap().action.flatten_all().unwrap().to_vec1().unwrap();
                 let reward: Vec<f32> = action.iter().map(|a| -(a - 0.5) * (a - 0.5)).collect();
                 let batch = Batch { n, obs: obs.clone(), action, reward: reward.clone(), next_obs: obs.clone(), not_done: vec![0.0; n] };
                 let s = sac.update(&batch, &reward, &mut rng).unwrap();
