@@ -37,7 +37,7 @@ pub fn decode<T: LeNumber>(bytes: &[u8]) -> Vec<T> {
 
 /// Whether `bytes` holds a whole number of `T`.
 pub fn is_whole<T: LeNumber>(bytes: &[u8]) -> bool {
-    bytes.len() % T::SIZE == 0
+    bytes.len().is_multiple_of(T::SIZE)
 }
 
 /// `values` as little-endian bytes.

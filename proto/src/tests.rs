@@ -20,12 +20,12 @@ fn transition(seq: u64) -> Transition {
     }
 }
 
+/// Decodes bytes and compares them with the value they were made from.
+type Check<'a> = &'a dyn Fn(&[u8]) -> Result<(), DecodeError>;
+
 /// Every message type, one value each.
-fn check_all(mut f: impl FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError>)) {
-    fn case<T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + Debug + 'static>(
-        v: T,
-        f: &mut dyn FnMut(Vec<u8>, &dyn Fn(&[u8]) -> Result<(), DecodeError>),
-    ) {
+fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
+    fn case<T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + Debug + 'static>(v: T, f: &mut dyn FnMut(Vec<u8>, Check)) {
         let bytes = encode(&v);
         let check = move |b: &[u8]| -> Result<(), DecodeError> {
             let back: T = decode(b)?;

@@ -197,13 +197,13 @@ impl<'a> Actor<'a> {
                 }
                 (episode, t, ep_return, ep_success) = (episode + 1, 0, 0.0, false);
             }
-            if seq % cfg.actor.eval_every == 0 {
+            if seq.is_multiple_of(cfg.actor.eval_every) {
                 batch.flush(out);
                 out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
             }
         }
         batch.flush(out);
-        if seq == total && seq % cfg.actor.eval_every != 0 && !(self.shutdown)() {
+        if seq == total && !seq.is_multiple_of(cfg.actor.eval_every) && !(self.shutdown)() {
             out(Outgoing::Eval(self.evaluate(eval_env, seq)?));
         }
         Ok(seq)

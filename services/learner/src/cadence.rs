@@ -19,7 +19,7 @@ pub struct Cadence {
 impl Cadence {
     /// The cadence of a learner that has processed `processed` steps.
     pub fn new(publish_every: u64, resend_after: Duration, checkpoint_every: u64, processed: u64) -> Self {
-        let next_checkpoint = if checkpoint_every > 0 { (processed / checkpoint_every + 1) * checkpoint_every } else { u64::MAX };
+        let next_checkpoint = processed.checked_div(checkpoint_every).map_or(u64::MAX, |q| (q + 1) * checkpoint_every);
         Cadence { publish_every: publish_every.max(1), resend_after, last_published: None, checkpoint_every, next_checkpoint }
     }
 

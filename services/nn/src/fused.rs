@@ -113,6 +113,7 @@ impl<'a> View<'a> {
 /// `a` `m x k`, `b` `k x n`. Rows of `c` are split over the rayon pool;
 /// `epilogue(first_row, rows)` then runs on each finished block of rows
 /// while it is still in cache.
+#[allow(clippy::too_many_arguments)] // a BLAS-style signature: sizes, output, inputs, mode, epilogue
 pub fn matmul(m: usize, n: usize, k: usize, c: &mut [f32], a: View, b: View, accumulate: bool, epilogue: impl Fn(usize, &mut [f32]) + Sync) {
     assert!(c.len() >= m * n, "matmul: output of {} values for {m}x{n}", c.len());
     a.check(m, k, "matmul lhs");
@@ -624,13 +625,13 @@ mod tests {
         let mut grads = vec![0.0; net.params.len()];
         net.backward(&x, &mut tape, &dy, Some(&mut grads), None);
         let h = 1e-2f32;
-        for p in 0..net.params.len() {
+        for (p, &g) in grads.iter().enumerate() {
             let mut plus = net.clone();
             plus.params[p] += h;
             let mut minus = net.clone();
             minus.params[p] -= h;
             let fd = (loss(&plus) - loss(&minus)) / (2.0 * h as f64);
-            assert!((fd - grads[p] as f64).abs() < 2e-3, "param {p}: finite difference {fd} vs {}", grads[p]);
+            assert!((fd - g as f64).abs() < 2e-3, "param {p}: finite difference {fd} vs {g}");
         }
     }
 

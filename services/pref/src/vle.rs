@@ -7,7 +7,7 @@
 /// `text.len()`; a zero vector counts as norm 1e-12 (reward 0).
 pub fn rewards(frames: &[f32], text: &[f32]) -> Option<Vec<f32>> {
     let d = text.len();
-    if d == 0 || frames.len() % d != 0 {
+    if d == 0 || !frames.len().is_multiple_of(d) {
         return None;
     }
     let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);

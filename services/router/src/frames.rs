@@ -172,7 +172,7 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
                 }
             }
         }
-        while let Some((replica, id, job)) = pool.next() {
+        while let Some((replica, id, job)) = pool.next_dispatch() {
             first_sent.get_or_insert_with(std::time::Instant::now);
             let (client, key, t) = (client.clone(), keys.labeller_embed(&replica), tx.clone());
             tokio::spawn(async move {

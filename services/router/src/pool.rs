@@ -56,7 +56,7 @@ impl<J: Clone> Pool<J> {
     /// with the fewest outstanding jobs below `max_inflight` (ties: fewest
     /// handed out, then name). `None` if the queue is empty or every
     /// replica is full.
-    pub fn next(&mut self) -> Option<(String, u64, J)> {
+    pub fn next_dispatch(&mut self) -> Option<(String, u64, J)> {
         if self.queue.is_empty() {
             return None;
         }
@@ -126,7 +126,7 @@ mod tests {
     use super::*;
 
     fn drain(p: &mut Pool<u64>) -> Vec<(String, u64)> {
-        std::iter::from_fn(|| p.next().map(|(r, id, _)| (r, id))).collect()
+        std::iter::from_fn(|| p.next_dispatch().map(|(r, id, _)| (r, id))).collect()
     }
 
     #[test]
@@ -179,10 +179,10 @@ mod tests {
         p.submit(7, 70);
         drain(&mut p);
         p.leave("a"); // 7 back in the queue, no replica
-        assert_eq!(p.next(), None);
+        assert_eq!(p.next_dispatch(), None);
         assert_eq!(p.complete(7), Some(70), "a's answer arrived after all");
         p.join("b");
-        assert_eq!(p.next(), None, "nothing left to do");
+        assert_eq!(p.next_dispatch(), None, "nothing left to do");
     }
 
     #[test]
@@ -201,7 +201,7 @@ mod tests {
         p.leave("a");
         p.leave("b");
         p.submit(3, 3);
-        assert_eq!(p.next(), None);
+        assert_eq!(p.next_dispatch(), None);
         assert_eq!(p.queued(), 3);
     }
 }

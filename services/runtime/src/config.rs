@@ -533,7 +533,7 @@ impl RunConfig {
                 "cannot be a GPU with the fused engine (it runs on the CPU only); set compute.engine = \"candle\" for a GPU",
             ));
         }
-        if !(self.vle.job_timeout_s > 0.0) {
+        if self.vle.job_timeout_s.is_nan() || self.vle.job_timeout_s <= 0.0 {
             return Err(ConfigError::invalid("vle.job_timeout_s", "must be positive"));
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {

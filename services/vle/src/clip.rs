@@ -153,6 +153,7 @@ impl HfClip {
     }
 
     /// Embedding size (the projection's).
+    #[allow(clippy::misnamed_getters)] // CLIP's embedding is the projection's output
     pub fn embed_dim(&self) -> usize {
         self.config.vision_config.projection_dim
     }

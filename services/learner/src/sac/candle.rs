@@ -162,7 +162,7 @@ impl CandleSac {
         self.critic_opt.backward_step(&closs)?;
         let mut stats = UpdateStats { critic_loss: closs.to_scalar()?, alpha: alpha as f32, ..Default::default() };
         // Actor and temperature.
-        if self.updates % self.cfg.actor_update_every == 0 {
+        if self.updates.is_multiple_of(self.cfg.actor_update_every) {
             let s = self.actor.sample(&obs, &self.noise(rng, n)?)?;
             let (q1, q2) = self.critic.forward(&obs, &s.action)?;
             let aloss = actor_loss(&s.log_prob, &q1, &q2, alpha)?;
@@ -173,7 +173,7 @@ impl CandleSac {
             self.alpha_opt.backward_step(&tloss)?;
             stats.actor_loss = aloss.to_scalar()?;
         }
-        if self.updates % self.cfg.critic_target_update_every == 0 {
+        if self.updates.is_multiple_of(self.cfg.critic_target_update_every) {
             polyak(&self.target_vars, &self.critic_vars, self.cfg.critic_tau)?;
         }
         self.updates += 1;

@@ -234,7 +234,7 @@ impl FusedSac {
         let critic_loss = l1 + l2;
         let mut stats = UpdateStats { critic_loss: critic_loss as f32, alpha, ..Default::default() };
 
-        if self.updates % self.cfg.actor_update_every == 0 {
+        if self.updates.is_multiple_of(self.cfg.actor_update_every) {
             // Actor: mean(alpha log pi(a|s) - min(Q1, Q2)(s, a)), a ~ pi(s),
             // through the freshly updated critics (their gradients unused).
             let eps = roved_nn::randn_vec(rng, n * a_dim);
@@ -284,7 +284,7 @@ impl FusedSac {
             self.alpha_opt.step(&mut la, &grad);
             self.log_alpha = la[0];
         }
-        if self.updates % self.cfg.critic_target_update_every == 0 {
+        if self.updates.is_multiple_of(self.cfg.critic_target_update_every) {
             let tau = self.cfg.critic_tau as f32;
             polyak(&mut self.q1_target.params, &self.q1.params, tau);
             polyak(&mut self.q2_target.params, &self.q2.params, tau);

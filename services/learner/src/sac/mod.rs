@@ -24,6 +24,7 @@ pub struct UpdateStats {
     pub alpha: f32,
 }
 
+#[allow(clippy::large_enum_variant)] // one per learner: boxing would buy nothing
 pub enum Sac {
     Fused(fused::FusedSac),
     Candle(candle::CandleSac),
