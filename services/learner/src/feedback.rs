@@ -190,3 +190,109 @@ impl Feedback {
         });
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use roved_proto::{Floats, Transition, TransitionBatch};
+
+    fn cfg() -> FeedbackConfig {
+        FeedbackConfig { initial_pairs: 4, every: 10, pairs_per_round: 3, ..FeedbackConfig::default() }
+    }
+
+    fn replay(steps: u64) -> ReplayBuffer {
+        let mut r = ReplayBuffer::new(1, 1, 64);
+        let b = TransitionBatch {
+            actor: 0,
+            transitions: (0..steps)
+                .map(|seq| Transition {
+                    seq,
+                    episode: seq / 20,
+                    obs: Floats(vec![seq as f32]),
+                    action: Floats(vec![0.0]),
+                    next_obs: Floats(vec![0.0]),
+                    ..Default::default()
+                })
+                .collect(),
+        };
+        for t in &b.transitions {
+            r.push(0, t, 0.0);
+        }
+        r
+    }
+
+    fn pairs(r: &ReplayBuffer, n: usize) -> Vec<(Segment, Segment)> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        crate::pairs::uniform(r, n, 2, 0, &mut rng)
+    }
+
+    fn batch(req: &LabelRequest, used: u64) -> LabelBatch {
+        LabelBatch { request_id: req.request_id, labels: vec![], oracle_used: used, oracle_budget: 8 }
+    }
+
+    #[test]
+    fn the_first_round_comes_at_the_end_of_the_warm_up_then_every_n_steps_while_budget_lasts() {
+        let r = replay(40);
+        let mut f = Feedback::new(&cfg(), 8);
+        assert_eq!(f.due(5, 6), None, "still warming up");
+        assert_eq!(f.due(6, 6), Some(true));
+        let req = f.open(6, true, pairs(&r, f.wanted(true))).unwrap();
+        assert_eq!((req.request_id, req.pairs.len()), (0, 4));
+        assert_eq!(f.due(7, 6), None, "one round at a time");
+        assert!(f.close(&batch(&req, 4)).is_some_and(|p| p.first));
+        for _ in 0..9 {
+            f.step();
+        }
+        assert_eq!(f.due(15, 6), None, "9 steps since the last round");
+        f.step();
+        assert_eq!(f.due(16, 6), Some(false));
+        assert_eq!(f.wanted(false), 3);
+        let req = f.open(16, false, pairs(&r, 3)).unwrap();
+        assert_eq!(req.pairs.iter().map(|p| p.pair_id).collect::<Vec<_>>(), vec![4, 5, 6], "pair ids never repeat");
+        f.close(&batch(&req, 7));
+        assert_eq!(f.wanted(false), 1, "the last label of the budget");
+        (0..10).for_each(|_| f.step());
+        let last = f.open(26, false, pairs(&r, 1)).unwrap();
+        assert!(f.abandon());
+        assert_eq!(f.budget_left(), 1, "an abandoned round spends nothing");
+        assert!(f.close(&batch(&last, 8)).is_none(), "a late answer to it is not taken");
+        (0..10).for_each(|_| f.step());
+        let last = f.open(36, false, pairs(&r, 1)).unwrap();
+        f.close(&batch(&last, 8));
+        (0..10).for_each(|_| f.step());
+        assert_eq!(f.due(46, 6), None, "the budget is spent");
+    }
+
+    #[test]
+    fn only_the_pending_request_closes_the_round() {
+        let r = replay(40);
+        let mut f = Feedback::new(&cfg(), 8);
+        let req = f.open(6, true, pairs(&r, 4)).unwrap();
+        assert!(f.close(&LabelBatch { request_id: 9, ..batch(&req, 4) }).is_none());
+        assert_eq!(f.oracle_used(), 0, "a stray batch changes nothing");
+        assert!(f.close(&batch(&req, 4)).is_some());
+        assert!(f.close(&batch(&req, 4)).is_none(), "a batch closes its round once");
+        assert!(f.open(7, false, vec![]).is_none(), "no pairs: no request");
+        assert!(f.pending().is_none());
+    }
+
+    #[test]
+    fn a_pending_round_survives_a_checkpoint_minus_the_pairs_whose_steps_are_gone() {
+        let r = replay(40);
+        let mut f = Feedback::new(&cfg(), 8);
+        let req = f.open(6, true, pairs(&r, 4)).unwrap();
+        let state = f.state();
+        let mut back = Feedback::new(&cfg(), 8);
+        back.restore(state.clone(), &r);
+        assert_eq!(back.pending(), Some(&req));
+        assert_eq!(back.state(), state);
+        // A buffer that no longer holds the first pair's steps.
+        let mut gone = req.clone();
+        gone.pairs[0].left.start_seq = 1000;
+        let mut s = state;
+        s.pending = Some((gone.clone(), true));
+        back.restore(s, &r);
+        assert_eq!(back.pending().unwrap().pairs, gone.pairs[1..].to_vec());
+    }
+}
