@@ -30,6 +30,14 @@ pub enum CheckpointError {
     Io { path: String, source: std::io::Error },
 }
 
+/// A learner error met while writing the checkpoint in `path`.
+fn from_learner(path: &Path) -> impl Fn(crate::LearnerError) -> CheckpointError + '_ {
+    move |e| match e {
+        crate::LearnerError::Compute(c) => CheckpointError::Candle(c),
+        other => CheckpointError::Bad { path: path.display().to_string(), message: other.to_string() },
+    }
+}
+
 fn io(path: &Path) -> impl Fn(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.display().to_string(), source }
 }
@@ -55,11 +63,8 @@ impl Learner {
         let tmp = dir.with_extension("tmp");
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-        self.save_weights(&tmp).map_err(|e| match e {
-            crate::LearnerError::Compute(c) => CheckpointError::Candle(c),
-            other => CheckpointError::Bad { path: tmp.display().to_string(), message: other.to_string() },
-        })?;
-        let nets = self.sac.tensors()?.into_iter().chain(self.reward.tensors()?).collect::<HashMap<_, _>>();
+        self.save_weights(&tmp).map_err(from_learner(&tmp))?;
+        let nets = self.network_tensors().map_err(from_learner(&tmp))?;
         candle_core::safetensors::save(&nets, tmp.join("networks.safetensors"))?;
         let c = self.replay.columns();
         let (o, r) = (self.replay.obs_dim(), self.replay.row_dim());

@@ -319,49 +319,17 @@ impl<'a> Driver<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use roved_proto::{Floats, Label, LabelSource, OracleBackend, OracleOutcome, Preference, Transition};
+    use crate::testing::{steps, tiny_config};
+    use roved_proto::{Label, LabelSource, OracleBackend, OracleOutcome, Preference};
     use roved_runtime::config::{Method, RunConfig};
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::mpsc::{channel, Sender};
     use std::sync::{Arc, Mutex};
 
     fn cfg() -> RunConfig {
-        let mut c = RunConfig::default();
-        c.run.method = Method::Pebble;
-        c.run.total_env_steps = 1000;
-        c.actor.num_seed_steps = 100;
-        c.unsup.steps = 100;
-        c.sac.hidden = 16;
-        c.sac.layers = 1;
-        c.sac.batch_size = 8;
+        let mut c = tiny_config(Method::Pebble);
         c.sac.publish_every = 50;
-        c.reward.hidden = 16;
-        c.reward.layers = 1;
-        c.reward.segment_len = 5;
-        c.reward.batch_size = 4;
-        c.reward.steps_per_update = 3;
-        c.feedback.initial_pairs = 10;
-        c.feedback.every = 300;
-        c.feedback.pairs_per_round = 8;
-        c.sac.reset_updates = 2;
-        c.oracle.budget = 30;
         c
-    }
-
-    fn transitions(from: u64, to: u64) -> TransitionBatch {
-        let transitions = (from..to)
-            .map(|seq| Transition {
-                seq,
-                episode: seq / 50,
-                t: (seq % 50) as u32,
-                obs: Floats(vec![seq as f32 / 1000.0; 3]),
-                action: Floats(vec![0.5; 2]),
-                next_obs: Floats(vec![(seq + 1) as f32 / 1000.0; 3]),
-                truncated: seq % 50 == 49,
-                ..Default::default()
-            })
-            .collect();
-        TransitionBatch { actor: 0, transitions }
     }
 
     /// What the learner sent, as the test sees it.
@@ -467,7 +435,7 @@ mod tests {
     fn an_unanswered_round_stalls_training_but_not_control_figures_or_the_shutdown_checkpoint() {
         let dir = temp_dir("unanswered");
         let r = start(Learner::new(&cfg(), 3, 2).unwrap(), dir.clone(), |_| None);
-        r.transitions.send(transitions(0, 1000)).unwrap();
+        r.transitions.send(steps(0, 1000)).unwrap();
         wait_until("the first round is asked", || !r.sent.lock().unwrap().asks.is_empty());
         let (controls, weights) = {
             let s = r.sent.lock().unwrap();
@@ -513,7 +481,7 @@ mod tests {
         c.feedback.label_attempts = 2;
         let r =
             start(Learner::new(&c, 3, 2).unwrap(), dir.clone(), |req| Some(LabelAnswer::Failed { request_id: req.request_id, error: "router down".into() }));
-        r.transitions.send(transitions(0, 1000)).unwrap();
+        r.transitions.send(steps(0, 1000)).unwrap();
         wait_until("the run finishes", || r.sent.lock().unwrap().finished);
         // A late answer to a given-up round is ignored.
         r.labels.send(LabelAnswer::Labels(all_right(&r.sent.lock().unwrap().asks[0]))).unwrap();
@@ -536,7 +504,7 @@ mod tests {
         let mut c = cfg();
         c.feedback.train_while_waiting = true;
         let r = start(Learner::new(&c, 3, 2).unwrap(), dir.clone(), |_| None);
-        r.transitions.send(transitions(0, 1000)).unwrap();
+        r.transitions.send(steps(0, 1000)).unwrap();
         wait_until("every step is processed", || r.sent.lock().unwrap().figure("env_steps") == 1000.0);
         r.stop.store(true, Ordering::Relaxed);
         let done = r.handle.join().unwrap();

@@ -20,11 +20,18 @@ pub struct Pending {
 
 pub struct Feedback {
     cfg: FeedbackConfig,
+    counts: Counts,
+    pending: Option<Pending>,
+}
+
+/// The round schedule's counters: what a checkpoint keeps besides the
+/// pending round.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+struct Counts {
     /// Env steps processed since the last round started.
     interact: u64,
     /// The step at which the last round started (a step holds one round).
     last_round_at: Option<u64>,
-    pending: Option<Pending>,
     next_pair_id: u64,
     next_request_id: u64,
     oracle_used: u64,
@@ -37,31 +44,14 @@ pub struct Feedback {
 /// request and found again in the replay buffer on resume.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeedbackState {
-    interact: u64,
-    last_round_at: Option<u64>,
-    next_pair_id: u64,
-    next_request_id: u64,
-    oracle_used: u64,
-    oracle_budget: u64,
-    rounds: u64,
-    abandoned: u64,
+    #[serde(flatten)]
+    counts: Counts,
     pending: Option<(LabelRequest, bool)>,
 }
 
 impl Feedback {
     pub fn new(cfg: &FeedbackConfig, oracle_budget: u64) -> Self {
-        Feedback {
-            cfg: cfg.clone(),
-            interact: 0,
-            last_round_at: None,
-            pending: None,
-            next_pair_id: 0,
-            next_request_id: 0,
-            oracle_used: 0,
-            oracle_budget,
-            rounds: 0,
-            abandoned: 0,
-        }
+        Feedback { cfg: cfg.clone(), counts: Counts { oracle_budget, ..Counts::default() }, pending: None }
     }
 
     /// Whether a round starts at step `s`, given the step `warm` at which
@@ -69,11 +59,11 @@ impl Feedback {
     /// `Some(false)` for a later one (`feedback.every` steps after the last,
     /// while budget is left), `None` otherwise or while a round is pending.
     pub fn due(&self, s: u64, warm: u64) -> Option<bool> {
-        if self.pending.is_some() || s < warm || self.last_round_at == Some(s) {
+        if self.pending.is_some() || s < warm || self.counts.last_round_at == Some(s) {
             return None;
         }
         let first = s == warm;
-        (first || (self.interact >= self.cfg.every && self.budget_left() > 0)).then_some(first)
+        (first || (self.counts.interact >= self.cfg.every && self.budget_left() > 0)).then_some(first)
     }
 
     /// Pairs to ask in a round: the configured number, within the budget.
@@ -85,21 +75,21 @@ impl Feedback {
     /// Starts the round of step `s` with `chosen` pairs; `None` (and no
     /// round until the next is due) when there are none.
     pub fn open(&mut self, s: u64, first: bool, chosen: Vec<(Segment, Segment)>) -> Option<LabelRequest> {
-        self.last_round_at = Some(s);
-        self.interact = 0;
+        self.counts.last_round_at = Some(s);
+        self.counts.interact = 0;
         if chosen.is_empty() {
             return None;
         }
         let mut pairs = Vec::with_capacity(chosen.len());
         let mut segments = HashMap::with_capacity(chosen.len());
         for (l, r) in chosen {
-            let pair_id = self.next_pair_id;
-            self.next_pair_id += 1;
+            let pair_id = self.counts.next_pair_id;
+            self.counts.next_pair_id += 1;
             pairs.push(SegmentPair { pair_id, left: l.at, right: r.at });
             segments.insert(pair_id, (l, r));
         }
-        let request = LabelRequest { request_id: self.next_request_id, pairs };
-        self.next_request_id += 1;
+        let request = LabelRequest { request_id: self.counts.next_request_id, pairs };
+        self.counts.next_request_id += 1;
         self.pending = Some(Pending { request: request.clone(), segments, first });
         Some(request)
     }
@@ -115,9 +105,9 @@ impl Feedback {
         if self.pending.as_ref().is_none_or(|p| p.request.request_id != batch.request_id) {
             return None;
         }
-        self.oracle_used = batch.oracle_used;
-        self.oracle_budget = batch.oracle_budget;
-        self.rounds += 1;
+        self.counts.oracle_used = batch.oracle_used;
+        self.counts.oracle_budget = batch.oracle_budget;
+        self.counts.rounds += 1;
         self.pending.take()
     }
 
@@ -125,58 +115,41 @@ impl Feedback {
     /// steps after it started.
     pub fn abandon(&mut self) -> bool {
         let had = self.pending.take().is_some();
-        self.abandoned += u64::from(had);
+        self.counts.abandoned += u64::from(had);
         had
     }
 
     /// One env step processed.
     pub fn step(&mut self) {
-        self.interact += 1;
+        self.counts.interact += 1;
     }
 
     pub fn budget_left(&self) -> u64 {
-        self.oracle_budget.saturating_sub(self.oracle_used)
+        self.counts.oracle_budget.saturating_sub(self.counts.oracle_used)
     }
 
     pub fn oracle_used(&self) -> u64 {
-        self.oracle_used
+        self.counts.oracle_used
     }
 
     pub fn figures(&self) -> Vec<(String, f64)> {
         vec![
-            ("oracle_used".into(), self.oracle_used as f64),
-            ("oracle_budget".into(), self.oracle_budget as f64),
-            ("label_rounds".into(), self.rounds as f64),
-            ("label_rounds_abandoned".into(), self.abandoned as f64),
+            ("oracle_used".into(), self.counts.oracle_used as f64),
+            ("oracle_budget".into(), self.counts.oracle_budget as f64),
+            ("label_rounds".into(), self.counts.rounds as f64),
+            ("label_rounds_abandoned".into(), self.counts.abandoned as f64),
             ("labels_pending".into(), self.pending.as_ref().map_or(0, |p| p.request.pairs.len()) as f64),
         ]
     }
 
     pub fn state(&self) -> FeedbackState {
-        FeedbackState {
-            interact: self.interact,
-            last_round_at: self.last_round_at,
-            next_pair_id: self.next_pair_id,
-            next_request_id: self.next_request_id,
-            oracle_used: self.oracle_used,
-            oracle_budget: self.oracle_budget,
-            rounds: self.rounds,
-            abandoned: self.abandoned,
-            pending: self.pending.as_ref().map(|p| (p.request.clone(), p.first)),
-        }
+        FeedbackState { counts: self.counts.clone(), pending: self.pending.as_ref().map(|p| (p.request.clone(), p.first)) }
     }
 
     /// Restores a [`FeedbackState`]; a pending round's segments are taken
     /// from `replay` (a pair whose steps are gone is dropped from it).
     pub fn restore(&mut self, s: FeedbackState, replay: &ReplayBuffer) {
-        self.interact = s.interact;
-        self.last_round_at = s.last_round_at;
-        self.next_pair_id = s.next_pair_id;
-        self.next_request_id = s.next_request_id;
-        self.oracle_used = s.oracle_used;
-        self.oracle_budget = s.oracle_budget;
-        self.rounds = s.rounds;
-        self.abandoned = s.abandoned;
+        self.counts = s.counts;
         self.pending = s.pending.map(|(mut request, first)| {
             let mut segments = HashMap::new();
             request.pairs.retain(|p| match (replay.segment(&p.left), replay.segment(&p.right)) {

@@ -407,47 +407,15 @@ enum RewardSource {
 mod tests {
     use super::*;
     use crate::embeddings::EmbeddingCounts;
-    use roved_proto::{Floats, Label, LabelSource, OracleBackend, OracleOutcome, Preference, Transition};
+    use crate::testing::{steps, tiny_config};
+    use roved_proto::{Floats, Label, LabelSource, OracleBackend, OracleOutcome, Preference};
 
     fn cfg(method: Method) -> RunConfig {
-        let mut c = RunConfig::default();
-        c.run.method = method;
-        c.run.total_env_steps = 1000;
-        c.actor.num_seed_steps = 100;
-        c.actor.max_lead = 50;
-        c.unsup.steps = 100;
-        c.sac.hidden = 16;
-        c.sac.layers = 1;
-        c.sac.batch_size = 8;
-        c.reward.hidden = 16;
-        c.reward.layers = 1;
-        c.reward.segment_len = 5;
-        c.reward.batch_size = 4;
-        c.reward.steps_per_update = 3;
-        c.feedback.initial_pairs = 10;
-        c.feedback.every = 300;
-        c.feedback.pairs_per_round = 8;
-        c.sac.reset_updates = 2;
-        c.oracle.budget = 30;
-        c
+        tiny_config(method)
     }
 
     fn feed(l: &mut Learner, from: u64, to: u64) {
-        let transitions = (from..to)
-            .map(|seq| Transition {
-                seq,
-                episode: seq / 50,
-                t: (seq % 50) as u32,
-                obs: Floats(vec![seq as f32 / 1000.0; 3]),
-                action: Floats(vec![0.5; 2]),
-                next_obs: Floats(vec![(seq + 1) as f32 / 1000.0; 3]),
-                terminated: false,
-                truncated: seq % 50 == 49,
-                gt_reward: 7.0,
-                success: false,
-            })
-            .collect();
-        l.add_transitions(&TransitionBatch { actor: 0, transitions }).unwrap();
+        l.add_transitions(&steps(from, to)).unwrap();
     }
 
     /// Drives the learner to the end, answering every query "right wins".

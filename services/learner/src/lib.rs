@@ -25,6 +25,8 @@ pub mod replay;
 pub mod reward_model;
 pub mod sac;
 pub mod stats;
+#[cfg(test)]
+mod testing;
 
 pub use driver::{Driver, Inbox, LabelAnswer, Outbox};
 pub use error::LearnerError;

@@ -44,7 +44,7 @@ async fn main() -> anyhow::Result<()> {
 
     let figures: Figures = Arc::new(Mutex::new((vec![], false)));
     let f = figures.clone();
-    svc.spawn_heartbeat(move || f.lock().expect("figures").clone());
+    svc.spawn_heartbeat(move || f.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone());
 
     if svc.config.run.method.needs_oracle() && !svc.wait_for_services(&["router", "oracle"]).await {
         svc.close().await;
@@ -125,6 +125,6 @@ impl Outbox for ZenohOutbox {
 
     fn figures(&mut self, mut figures: Vec<(String, f64)>, finished: bool) {
         figures.push(("transition_bytes_received".into(), self.transition_bytes.get() as f64));
-        *self.figures.lock().expect("figures") = (figures, finished);
+        *self.figures.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = (figures, finished);
     }
 }

@@ -263,7 +263,7 @@ impl ReplayBuffer {
             return 0;
         }
         let newest = self.episode[self.pos(self.len - 1)];
-        let Some(first_kept) = (newest + 1).checked_sub(window) else { return 0 };
+        let Some(first_kept) = newest.saturating_add(1).checked_sub(window) else { return 0 };
         let (mut lo, mut hi) = (0, self.len);
         while lo < hi {
             let mid = (lo + hi) / 2;
@@ -281,7 +281,7 @@ impl ReplayBuffer {
     pub fn segment(&self, at: &SegmentRef) -> Option<Segment> {
         let len = at.len as usize;
         let first = self.slot_of(at.actor, at.start_seq)?;
-        let last = self.slot_of(at.actor, at.start_seq + at.len.checked_sub(1)? as u64)?;
+        let last = self.slot_of(at.actor, at.start_seq.checked_add(at.len.checked_sub(1)? as u64)?)?;
         if self.episode[first] != self.episode[last] {
             return None;
         }
