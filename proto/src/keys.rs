@@ -58,6 +58,16 @@ impl Keys {
     pub fn oracle_query(&self) -> String {
         self.key("oracle/query")
     }
+    /// Queryable of the oracle gateway: [`crate::TruthRequest`] ->
+    /// [`crate::TruthReply`] (diagnostics, never charged).
+    pub fn oracle_truth(&self) -> String {
+        self.key("oracle/truth")
+    }
+    /// Queryable of every labeller replica: [`crate::TextRequest`] ->
+    /// [`crate::TextEmbeddings`].
+    pub fn labeller_text(&self) -> String {
+        self.key("labeller/text")
+    }
     /// router -> learner: [`crate::FrameEmbeddings`].
     pub fn embeddings(&self) -> String {
         self.key("embeddings")

@@ -273,13 +273,60 @@ pub enum OracleOutcome {
     RefusedOverBudget,
     /// Not asked: the gateway has no record of a segment's steps.
     Unavailable,
+    /// Not sent to the oracle: the router labelled the pair from the VLE,
+    /// or left it uncertain (ROVED).
+    NotAsked,
 }
 
-/// Learner -> router: label these pairs.
+/// Learner -> router: label these pairs. With ROVED, `filter` carries the
+/// VLE's evidence on each pair, from which the router decides which pairs
+/// the oracle sees; without it (PEBBLE, and ROVED's first round) every
+/// pair goes to the oracle.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LabelRequest {
     pub request_id: u64,
     pub pairs: Vec<SegmentPair>,
+    pub filter: Option<FilterEvidence>,
+}
+
+/// One round's VLE evidence (paper Sec. IV-C): the thresholds of the
+/// round and, per pair, the VLE's returns and label, the reward model's
+/// P_theta and the cross-entropy between them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FilterEvidence {
+    /// Feedback round (0 is the first, oracle-only round).
+    pub round: u64,
+    pub thresholds: Thresholds,
+    pub pairs: Vec<PairEvidence>,
+}
+
+/// The filter's thresholds of one round (Eq. 7-9) and the statistics they
+/// came from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Thresholds {
+    pub tau_lower: f32,
+    pub tau_upper: f32,
+    /// Running max of the trusted pairs' losses.
+    pub rho: f32,
+    /// beta_t of the uncertainty term.
+    pub beta: f32,
+    /// Running variance of the trusted pairs' losses.
+    pub var: f32,
+}
+
+/// The VLE's evidence on one pair.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PairEvidence {
+    pub pair_id: u64,
+    /// R_0, R_1: the segments' VLE returns (Eq. 5, or Eq. 3 unadapted).
+    pub vle_returns: [f32; 2],
+    /// The VLE label y(1) (Eq. 4).
+    pub vle_label: f32,
+    /// The reward ensemble's mean P_theta[sigma_1 > sigma_0] (Eq. 1).
+    pub p_right: f32,
+    /// Cross-entropy of the VLE label against P_theta (the KL of Eq. 7
+    /// for a hard label).
+    pub loss: f32,
 }
 
 /// One labelled pair.
@@ -322,6 +369,36 @@ pub struct OracleReply {
     pub answers: Vec<OracleAnswer>,
     pub used: u64,
     pub budget: u64,
+}
+
+/// Router -> oracle gateway, free of charge and never shown to the
+/// learner: the ground truth's label of each pair (the larger true segment
+/// return), to score the VLE's labels. Only a scripted gateway answers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthRequest {
+    pub pairs: Vec<SegmentPair>,
+}
+
+/// Gateway -> router: per pair of a [`TruthRequest`], the true segment
+/// returns, `None` where a segment's steps are unknown.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthReply {
+    pub returns: Vec<Option<[f32; 2]>>,
+}
+
+/// Learner -> labeller (any replica): embed these sentences with the
+/// frozen text tower F_L.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TextRequest {
+    pub sentences: Vec<String>,
+}
+
+/// Labeller -> learner: F_L of each sentence, `sentences.len() x dim`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TextEmbeddings {
+    pub dim: u32,
+    pub data: Floats,
+    pub backbone: String,
 }
 
 /// An error reply to a query (the request could not be served at all).

@@ -78,7 +78,23 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
         },
         &mut f,
     );
-    case(LabelRequest { request_id: 5, pairs: vec![pair, pair] }, &mut f);
+    case(LabelRequest { request_id: 5, pairs: vec![pair, pair], filter: None }, &mut f);
+    case(
+        LabelRequest {
+            request_id: 6,
+            pairs: vec![pair],
+            filter: Some(FilterEvidence {
+                round: 2,
+                thresholds: Thresholds { tau_lower: 1.5, tau_upper: 6.9, rho: 0.4, beta: 2.0, var: 0.1 },
+                pairs: vec![PairEvidence { pair_id: 7, vle_returns: [1.0, 2.0], vle_label: 1.0, p_right: 0.25, loss: 1.386 }],
+            }),
+        },
+        &mut f,
+    );
+    case(TruthRequest { pairs: vec![pair] }, &mut f);
+    case(TruthReply { returns: vec![Some([1.0, 2.5]), None] }, &mut f);
+    case(TextRequest { sentences: vec!["close the drawer".into()] }, &mut f);
+    case(TextEmbeddings { dim: 2, data: Floats(vec![0.6, 0.8]), backbone: "roved".into() }, &mut f);
     case(
         LabelBatch {
             request_id: 5,
@@ -90,7 +106,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
                     outcome: OracleOutcome::Answered(Preference::Right),
                 },
                 Label { pair_id: 10, preference: None, source: LabelSource::Oracle(OracleBackend::Scripted), outcome: OracleOutcome::RefusedOverBudget },
-                Label { pair_id: 11, preference: Some(Preference::Left), source: LabelSource::VleFlipped, outcome: OracleOutcome::Skipped },
+                Label { pair_id: 11, preference: Some(Preference::Left), source: LabelSource::VleFlipped, outcome: OracleOutcome::NotAsked },
             ],
             oracle_used: 250,
             oracle_budget: 2000,

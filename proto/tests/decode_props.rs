@@ -75,6 +75,10 @@ fn decodes_safely(bytes: &[u8]) -> Result<(), TestCaseError> {
     one::<LabelBatch>(bytes)?;
     one::<OracleRequest>(bytes)?;
     one::<OracleReply>(bytes)?;
+    one::<TruthRequest>(bytes)?;
+    one::<TruthReply>(bytes)?;
+    one::<TextRequest>(bytes)?;
+    one::<TextEmbeddings>(bytes)?;
     one::<ErrorReply>(bytes)?;
     one::<RunControl>(bytes)?;
     one::<Heartbeat>(bytes)?;
@@ -118,7 +122,20 @@ fn valid_messages() -> Vec<Vec<u8>> {
             env_steps: 9,
             tensors: vec![NamedTensor { name: "l0.weight".into(), shape: vec![2, 2], data: Floats(vec![1.0; 4]) }],
         }),
-        encode(&LabelRequest { request_id: 1, pairs: vec![pair(1), pair(2)] }),
+        encode(&LabelRequest { request_id: 1, pairs: vec![pair(1), pair(2)], filter: None }),
+        encode(&LabelRequest {
+            request_id: 2,
+            pairs: vec![pair(1)],
+            filter: Some(FilterEvidence {
+                round: 1,
+                thresholds: Thresholds { tau_lower: 2.0, tau_upper: 6.9, rho: 0.5, beta: 3.0, var: 1.0 },
+                pairs: vec![PairEvidence { pair_id: 1, vle_returns: [0.5, 0.25], vle_label: 0.0, p_right: 0.5, loss: 0.69 }],
+            }),
+        }),
+        encode(&TruthRequest { pairs: vec![pair(4)] }),
+        encode(&TruthReply { returns: vec![Some([1.0, 2.0]), None] }),
+        encode(&TextRequest { sentences: vec!["close the drawer".into()] }),
+        encode(&TextEmbeddings { dim: 2, data: Floats(vec![0.6, 0.8]), backbone: "roved".into() }),
         encode(&LabelBatch {
             request_id: 1,
             labels: vec![Label {
@@ -161,7 +178,7 @@ proptest! {
     }
 
     #[test]
-    fn valid_messages_with_bytes_flipped(which in 0usize..14, flips in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..6)) {
+    fn valid_messages_with_bytes_flipped(which in 0usize..19, flips in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..6)) {
         let mut bytes = valid_messages().swap_remove(which);
         for (at, v) in flips {
             let i = at.index(bytes.len());
@@ -171,14 +188,14 @@ proptest! {
     }
 
     #[test]
-    fn valid_messages_cut_short(which in 0usize..14, cut in any::<prop::sample::Index>()) {
+    fn valid_messages_cut_short(which in 0usize..19, cut in any::<prop::sample::Index>()) {
         let bytes = valid_messages().swap_remove(which);
         let cut = cut.index(bytes.len());
         decodes_safely(&bytes[..cut])?;
     }
 
     #[test]
-    fn valid_messages_extended_are_refused(which in 0usize..14, extra in proptest::collection::vec(any::<u8>(), 1..64)) {
+    fn valid_messages_extended_are_refused(which in 0usize..19, extra in proptest::collection::vec(any::<u8>(), 1..64)) {
         let mut bytes = valid_messages().swap_remove(which);
         bytes.extend(extra);
         decodes_safely(&bytes)?;

@@ -1,13 +1,15 @@
 //! roved-labeller: one VLE replica. Run any number of them; the router
 //! follows their liveliness tokens and spreads frame jobs over them.
 //!
-//! In: frame jobs on its own queryable `roved/<run>/labeller/<instance>/embed`.
-//! Out: the frames' embeddings (the reply), heartbeats.
+//! In: frame jobs on its own queryable `roved/<run>/labeller/<instance>/embed`;
+//! sentences to embed with the text tower on `roved/<run>/labeller/text`
+//! (every replica serves it).
+//! Out: the embeddings (the replies), heartbeats.
 
 use anyhow::Context;
 use clap::Parser;
 use roved_labeller::{backbone_spec, camera, Worker};
-use roved_proto::FrameJob;
+use roved_proto::{Floats, FrameJob, TextEmbeddings, TextRequest};
 use roved_runtime::{Service, ServiceArgs};
 use roved_sim::init_python;
 use std::sync::{mpsc, Arc, Mutex};
@@ -22,7 +24,17 @@ struct Args {
     service: ServiceArgs,
 }
 
-type Reply = tokio::sync::oneshot::Sender<Result<roved_proto::FrameEmbeddings, String>>;
+type Reply<T> = tokio::sync::oneshot::Sender<Result<T, String>>;
+
+/// Work for the worker thread, which owns the model.
+enum Work {
+    Frames(FrameJob, Reply<roved_proto::FrameEmbeddings>),
+    Text(TextRequest, Reply<TextEmbeddings>),
+}
+
+/// The most sentences, and characters per sentence, one text request may hold.
+const MAX_SENTENCES: usize = 64;
+const MAX_SENTENCE_CHARS: usize = 2000;
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
@@ -31,7 +43,7 @@ async fn main() -> anyhow::Result<()> {
     let cfg = svc.config.clone();
     // The worker thread owns Meta-World (its GL context) and the model;
     // a bad weights file or task stops the replica here, before it serves.
-    let (jobs, inbox) = mpsc::channel::<(FrameJob, Reply)>();
+    let (jobs, inbox) = mpsc::channel::<Work>();
     let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<anyhow::Result<(usize, &'static str)>>();
     let time = Arc::new(Mutex::new(roved_labeller::WorkTime::default()));
     let (t, instance) = (time.clone(), svc.instance.clone());
@@ -52,15 +64,30 @@ async fn main() -> anyhow::Result<()> {
                 return;
             }
         };
-        for (job, reply) in inbox {
-            let r = worker.embed(&job).map_err(|e| e.to_string());
-            *t.lock().unwrap() = worker.time;
-            let _ = reply.send(r);
+        for work in inbox {
+            match work {
+                Work::Frames(job, reply) => {
+                    let r = worker.embed(&job).map_err(|e| e.to_string());
+                    *t.lock().unwrap() = worker.time;
+                    let _ = reply.send(r);
+                }
+                Work::Text(req, reply) => {
+                    let sentences: Vec<&str> = req.sentences.iter().map(String::as_str).collect();
+                    let b = worker.backbone();
+                    let r = b
+                        .embed_sentences(&sentences)
+                        .map(|data| TextEmbeddings { dim: b.embed_dim() as u32, data: Floats(data), backbone: b.name().to_string() })
+                        .map_err(|e| e.to_string());
+                    let _ = reply.send(r);
+                }
+            }
         }
     });
     let (dim, backbone) = ready_rx.await.context("labeller worker thread")??;
     let key = svc.keys.labeller_embed(&svc.instance);
     let queryable = svc.queryable(&key).await?;
+    let text_key = svc.keys.labeller_text();
+    let text_queryable = svc.queryable(&text_key).await?;
     // Only now may the router send work: the model is loaded and the
     // queryable is up.
     let _ready =
@@ -87,12 +114,20 @@ async fn main() -> anyhow::Result<()> {
         shutdown.trigger();
         "the worker thread stopped".to_string()
     };
-    svc.serve_on(queryable, &key, |job: FrameJob| {
+    let texts = svc.serve_on(text_queryable, &text_key, |req: TextRequest| async move {
+        if req.sentences.is_empty() || req.sentences.len() > MAX_SENTENCES || req.sentences.iter().any(|s| s.chars().count() > MAX_SENTENCE_CHARS) {
+            return Err(format!("a text request holds 1 to {MAX_SENTENCES} sentences of at most {MAX_SENTENCE_CHARS} characters"));
+        }
+        let (reply_tx, reply_rx) = tokio::sync::oneshot::channel();
+        jobs.send(Work::Text(req, reply_tx)).map_err(|_| worker_gone())?;
+        reply_rx.await.map_err(|_| worker_gone())?
+    });
+    let framed = svc.serve_on(queryable, &key, |job: FrameJob| {
         let n = job.frames.len() as u64;
         let frames = &frames;
         async move {
             let (reply_tx, reply_rx) = tokio::sync::oneshot::channel();
-            jobs.send((job, reply_tx)).map_err(|_| worker_gone())?;
+            jobs.send(Work::Frames(job, reply_tx)).map_err(|_| worker_gone())?;
             match reply_rx.await {
                 Ok(Ok(e)) => {
                     frames.with_label_values(&[backbone]).inc_by(n);
@@ -105,8 +140,8 @@ async fn main() -> anyhow::Result<()> {
                 Err(_) => Err(worker_gone()),
             }
         }
-    })
-    .await;
+    });
+    tokio::join!(framed, texts);
     svc.close().await;
     Ok(())
 }

@@ -1,6 +1,6 @@
 //! Which processes a run starts and how they find each other on loopback.
 
-use roved_runtime::config::{Method, RunConfig};
+use roved_runtime::config::RunConfig;
 
 /// Processes in start order as (service, instance): labeller replicas,
 /// the oracle and router first, so that the learner finds them; the actor
@@ -8,10 +8,10 @@ use roved_runtime::config::{Method, RunConfig};
 pub fn services(cfg: &RunConfig) -> Vec<(&'static str, String)> {
     let mut out: Vec<(&'static str, String)> = (0..cfg.vle.replicas).map(|i| ("labeller", format!("labeller-{i}"))).collect();
     let mut named = |s: &'static str| out.push((s, s.to_string()));
-    if cfg.run.method == Method::Pebble {
+    if cfg.run.method.needs_oracle() {
         named("oracle");
     }
-    if cfg.run.method == Method::Pebble || cfg.renders_frames() {
+    if cfg.run.method.needs_oracle() || cfg.renders_frames() {
         named("router");
     }
     named("learner");
@@ -54,6 +54,7 @@ pub fn loopback(cfg: &RunConfig) -> Vec<Proc> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use roved_runtime::config::Method;
 
     #[test]
     fn full_mesh_without_self_and_distinct_ports() {

@@ -7,7 +7,9 @@
 //! the replay buffer (with its frame embeddings) and the preference buffer
 //! (safetensors of their columns) and `state.json` (step counters, the
 //! feedback rounds' state with a round still outstanding, the oracle budget
-//! seen, entropy statistics). candle's optimizer does not expose its moments, so a run of
+//! seen, entropy statistics, ROVED's VLE pairs and filter statistics;
+//! ROVED's adapters are in `networks.safetensors` too, and the final weights
+//! have `adapters.safetensors` with its shape for transfer). candle's optimizer does not expose its moments, so a run of
 //! engine `candle` restarts them on resume, as after a critic reset.
 
 use crate::entropy::RunningMeanStd;
@@ -50,6 +52,9 @@ struct State {
     feedback: FeedbackState,
     sac_updates: u64,
     entropy: (f64, f64, f64),
+    /// ROVED's records, filter statistics and counters.
+    #[serde(default)]
+    roved: crate::roved::RovedState,
 }
 
 fn u64s(v: &[u64]) -> candle_core::Result<Tensor> {
@@ -86,6 +91,7 @@ impl Learner {
         let p = self.prefs.len();
         t.insert("pref_data".into(), Tensor::from_vec(self.prefs.data.clone(), self.prefs.data.len(), &Device::Cpu)?);
         t.insert("pref_right_mass".into(), Tensor::from_vec(self.prefs.right_mass.clone(), p, &Device::Cpu)?);
+        t.insert("pref_active".into(), Tensor::from_vec(self.prefs.active.iter().map(|&a| u8::from(a)).collect::<Vec<u8>>(), p, &Device::Cpu)?);
         candle_core::safetensors::save(&t, tmp.join("buffers.safetensors"))?;
         let state = State {
             received: self.received,
@@ -94,6 +100,7 @@ impl Learner {
             feedback: self.feedback.state(),
             sac_updates: self.sac.updates(),
             entropy: (self.entropy_stats.mean, self.entropy_stats.var, self.entropy_stats.count),
+            roved: self.roved.state.clone(),
         };
         let state_file = tmp.join("state.json");
         std::fs::write(&state_file, serde_json::to_string_pretty(&state).expect("state serialises")).map_err(io(&state_file))?;
@@ -113,6 +120,9 @@ impl Learner {
         let sized = |e: candle_core::Error| bad(format!("networks.safetensors: {e} (was it written with the same network sizes?)"));
         self.sac.set_tensors(&nets).map_err(sized)?;
         self.reward.set_tensors(&nets).map_err(sized)?;
+        if let Some(a) = self.roved.adapters_mut() {
+            a.set_tensors(&nets).map_err(sized)?;
+        }
         let t = candle_core::safetensors::load(dir.join("buffers.safetensors"), &Device::Cpu).map_err(|e| bad(format!("buffers.safetensors: {e}")))?;
         let get = |k: &str| t.get(k).ok_or_else(|| bad(format!("buffers.safetensors lacks {k}")));
         let f32s = |k: &str| -> Result<Vec<f32>, CheckpointError> { Ok(get(k)?.flatten_all()?.to_vec1::<f32>()?) };
@@ -138,6 +148,14 @@ impl Learner {
         self.replay.extend(&columns);
         self.prefs.data = f32s("pref_data")?;
         self.prefs.right_mass = f32s("pref_right_mass")?;
+        self.prefs.active = match t.get("pref_active") {
+            Some(a) => a.to_vec1::<u8>()?.into_iter().map(|x| x == 1).collect(),
+            None => vec![true; self.prefs.right_mass.len()],
+        };
+        if self.prefs.active.len() != self.prefs.right_mass.len() || s.roved.vle_pairs.iter().any(|v| v.pref >= self.prefs.right_mass.len()) {
+            return Err(bad("buffers.safetensors: the preference buffer's columns disagree in length".into()));
+        }
+        self.roved.state = s.roved;
         self.received = s.received;
         self.processed = s.processed;
         self.reward_trained = s.reward_trained;

@@ -9,6 +9,9 @@ pub enum LearnerError {
     Compute(#[from] candle_core::Error),
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
+    /// The task sentence's embedding, or the adapters it starts, cannot be used.
+    #[error("VLE instruction: {0}")]
+    Instruction(String),
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
 }

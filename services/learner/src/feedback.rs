@@ -4,7 +4,7 @@
 //! pairs and trains on the answers.
 
 use crate::replay::{ReplayBuffer, Segment};
-use roved_proto::{LabelBatch, LabelRequest, SegmentPair};
+use roved_proto::{FilterEvidence, LabelBatch, LabelRequest, SegmentPair};
 use roved_runtime::config::FeedbackConfig;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -72,9 +72,20 @@ impl Feedback {
         (n as u64).min(self.budget_left()) as usize
     }
 
-    /// Starts the round of step `s` with `chosen` pairs; `None` (and no
-    /// round until the next is due) when there are none.
-    pub fn open(&mut self, s: u64, first: bool, chosen: Vec<(Segment, Segment)>) -> Option<LabelRequest> {
+    /// The id the next pair will get.
+    pub fn next_pair_id(&self) -> u64 {
+        self.counts.next_pair_id
+    }
+
+    /// Rounds answered so far (the next round's number).
+    pub fn rounds(&self) -> u64 {
+        self.counts.rounds
+    }
+
+    /// Starts the round of step `s` with `chosen` pairs (their ids counted
+    /// from [`Feedback::next_pair_id`], the ids `filter` names); `None` (and
+    /// no round until the next is due) when there are none.
+    pub fn open(&mut self, s: u64, first: bool, chosen: Vec<(Segment, Segment)>, filter: Option<FilterEvidence>) -> Option<LabelRequest> {
         self.counts.last_round_at = Some(s);
         self.counts.interact = 0;
         if chosen.is_empty() {
@@ -88,7 +99,7 @@ impl Feedback {
             pairs.push(SegmentPair { pair_id, left: l.at, right: r.at });
             segments.insert(pair_id, (l, r));
         }
-        let request = LabelRequest { request_id: self.counts.next_request_id, pairs };
+        let request = LabelRequest { request_id: self.counts.next_request_id, pairs, filter };
         self.counts.next_request_id += 1;
         self.pending = Some(Pending { request: request.clone(), segments, first });
         Some(request)
@@ -210,7 +221,7 @@ mod tests {
         let mut f = Feedback::new(&cfg(), 8);
         assert_eq!(f.due(5, 6), None, "still warming up");
         assert_eq!(f.due(6, 6), Some(true));
-        let req = f.open(6, true, pairs(&r, f.wanted(true))).unwrap();
+        let req = f.open(6, true, pairs(&r, f.wanted(true)), None).unwrap();
         assert_eq!((req.request_id, req.pairs.len()), (0, 4));
         assert_eq!(f.due(7, 6), None, "one round at a time");
         assert!(f.close(&batch(&req, 4)).is_some_and(|p| p.first));
@@ -221,17 +232,17 @@ mod tests {
         f.step();
         assert_eq!(f.due(16, 6), Some(false));
         assert_eq!(f.wanted(false), 3);
-        let req = f.open(16, false, pairs(&r, 3)).unwrap();
+        let req = f.open(16, false, pairs(&r, 3), None).unwrap();
         assert_eq!(req.pairs.iter().map(|p| p.pair_id).collect::<Vec<_>>(), vec![4, 5, 6], "pair ids never repeat");
         f.close(&batch(&req, 7));
         assert_eq!(f.wanted(false), 1, "the last label of the budget");
         (0..10).for_each(|_| f.step());
-        let last = f.open(26, false, pairs(&r, 1)).unwrap();
+        let last = f.open(26, false, pairs(&r, 1), None).unwrap();
         assert!(f.abandon());
         assert_eq!(f.budget_left(), 1, "an abandoned round spends nothing");
         assert!(f.close(&batch(&last, 8)).is_none(), "a late answer to it is not taken");
         (0..10).for_each(|_| f.step());
-        let last = f.open(36, false, pairs(&r, 1)).unwrap();
+        let last = f.open(36, false, pairs(&r, 1), None).unwrap();
         f.close(&batch(&last, 8));
         (0..10).for_each(|_| f.step());
         assert_eq!(f.due(46, 6), None, "the budget is spent");
@@ -241,12 +252,12 @@ mod tests {
     fn only_the_pending_request_closes_the_round() {
         let r = replay(40);
         let mut f = Feedback::new(&cfg(), 8);
-        let req = f.open(6, true, pairs(&r, 4)).unwrap();
+        let req = f.open(6, true, pairs(&r, 4), None).unwrap();
         assert!(f.close(&LabelBatch { request_id: 9, ..batch(&req, 4) }).is_none());
         assert_eq!(f.oracle_used(), 0, "a stray batch changes nothing");
         assert!(f.close(&batch(&req, 4)).is_some());
         assert!(f.close(&batch(&req, 4)).is_none(), "a batch closes its round once");
-        assert!(f.open(7, false, vec![]).is_none(), "no pairs: no request");
+        assert!(f.open(7, false, vec![], None).is_none(), "no pairs: no request");
         assert!(f.pending().is_none());
     }
 
@@ -254,7 +265,7 @@ mod tests {
     fn a_pending_round_survives_a_checkpoint_minus_the_pairs_whose_steps_are_gone() {
         let r = replay(40);
         let mut f = Feedback::new(&cfg(), 8);
-        let req = f.open(6, true, pairs(&r, 4)).unwrap();
+        let req = f.open(6, true, pairs(&r, 4), None).unwrap();
         let state = f.state();
         let mut back = Feedback::new(&cfg(), 8);
         back.restore(state.clone(), &r);

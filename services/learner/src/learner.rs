@@ -13,20 +13,27 @@
 //! 4. PEBBLE, later: every `feedback.every` steps while budget is left, a
 //!    round of `pairs_per_round` pairs; then one SAC update on the learned
 //!    reward;
-//! 5. `sac-gt`, `s >= seed`: one SAC update on the simulator's reward.
+//! 5. `sac-gt`, `s >= seed`: one SAC update on the simulator's reward;
+//!    `vle-reward`, likewise on the frozen VLE's reward (Eq. 3).
+//!
+//! ROVED and its ablations follow PEBBLE's schedule; from the second round
+//! on, a round's N pairs are labelled by the VLE and sent with the filter's
+//! evidence, and the router decides which of them the oracle sees
+//! ([`crate::roved`]).
 
 use crate::embeddings::EmbeddingJoin;
 use crate::entropy::{intrinsic_reward, RunningMeanStd};
 use crate::feedback::Feedback;
 use crate::pairs;
-use crate::replay::ReplayBuffer;
+use crate::replay::{ReplayBuffer, Segment};
+use crate::roved::{OraclePair, Roved, VlePair};
 use crate::reward_model::{PreferenceBuffer, RewardEnsemble, RewardTrainStats};
 use crate::sac::Sac;
 use crate::stats::Stats;
 use crate::LearnerError;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, ModelKind, TransitionBatch, WeightSnapshot};
+use roved_proto::{FilterEvidence, FrameEmbeddings, LabelBatch, LabelRequest, LabelSource, ModelKind, SegmentPair, TransitionBatch, WeightSnapshot};
 use roved_runtime::config::{Method, PairSampling, RunConfig};
 use std::collections::HashMap;
 use std::time::Instant;
@@ -66,6 +73,7 @@ pub struct Learner {
     pub(crate) processed: u64,
     pub(crate) reward_trained: bool,
     pub(crate) feedback: Feedback,
+    pub(crate) roved: Roved,
     embeddings: EmbeddingJoin,
     stats: Stats,
 }
@@ -84,6 +92,7 @@ impl Learner {
             processed: 0,
             reward_trained: false,
             feedback: Feedback::new(&cfg.feedback, cfg.oracle.budget),
+            roved: Roved::new(cfg.run.method, &cfg.filter, &cfg.adapt),
             embeddings: EmbeddingJoin::default(),
             stats: Stats::default(),
             cfg: cfg.clone(),
@@ -134,6 +143,24 @@ impl Learner {
         &self.stats
     }
 
+    /// ROVED's state (VLE labels, filter, adapters).
+    pub fn roved(&self) -> &Roved {
+        &self.roved
+    }
+
+    /// Whether the method needs the task sentence's embedding F_L(l) (see
+    /// [`Learner::set_instruction`]) before it runs.
+    pub fn needs_instruction(&self) -> bool {
+        self.cfg.run.method.needs_frames()
+    }
+
+    /// Takes F_L(l), the task sentence's embedding from a labeller, and
+    /// makes the adapters (from `adapt.init_from` when set).
+    pub fn set_instruction(&mut self, text: Vec<f32>, backbone: &str) -> Result<()> {
+        let act_dim = self.replay.row_dim() - self.replay.obs_dim();
+        self.roved.set_instruction(text, backbone, act_dim)
+    }
+
     /// Whether a round's labels are outstanding.
     pub fn awaiting_labels(&self) -> bool {
         self.feedback.pending().is_some()
@@ -165,7 +192,7 @@ impl Learner {
         }
         let rewards: Vec<f32> = match self.cfg.run.method {
             Method::SacGt => accepted.iter().map(|t| t.gt_reward).collect(),
-            Method::Pebble if self.reward_trained => {
+            m if m.learns_reward() && self.reward_trained => {
                 let mut rows = Vec::with_capacity(accepted.len() * self.replay.row_dim());
                 for t in &accepted {
                     rows.extend_from_slice(&t.obs.0);
@@ -177,7 +204,7 @@ impl Learner {
                     vec![0.0; accepted.len()]
                 }
             }
-            Method::Pebble => vec![0.0; accepted.len()],
+            _ => vec![0.0; accepted.len()],
         };
         for (t, r) in accepted.iter().zip(rewards) {
             if !self.replay.push(batch.actor, t, r) {
@@ -220,14 +247,16 @@ impl Learner {
         let seed = self.cfg.actor.num_seed_steps;
         let mut updates = 0;
         match self.cfg.run.method {
-            Method::SacGt => {
+            Method::SacGt | Method::VleReward => {
+                let source = if self.cfg.run.method == Method::SacGt { RewardSource::Stored } else { RewardSource::Vle };
                 if s >= seed {
-                    updates += self.sac_updates(RewardSource::Stored)?;
+                    updates += self.sac_updates(source)?;
                 }
             }
-            Method::Pebble => {
+            _ => {
                 let warm = self.warmup_end();
-                if let Some(first) = self.feedback.due(s, warm) {
+                let room = self.prefs.len() < self.cfg.filter.total_prefs;
+                if let Some(first) = self.feedback.due(s, warm).filter(|_| room) {
                     if let Some(req) = self.start_round(s, first)? {
                         // Waiting, step s is done once the labels are in;
                         // training on, it is done now.
@@ -272,10 +301,15 @@ impl Learner {
     }
 
     fn one_update(&mut self, source: RewardSource) -> Result<()> {
-        let batch = self.replay.sample(&mut self.rng, self.cfg.sac.batch_size);
-        let entropy_reward;
+        let idx: Vec<usize> = (0..self.cfg.sac.batch_size).map(|_| self.rng.gen_range(0..self.replay.len())).collect();
+        let batch = self.replay.batch(&idx);
+        let (entropy_reward, vle_reward);
         let reward = match source {
             RewardSource::Stored => &batch.reward,
+            RewardSource::Vle => {
+                vle_reward = self.vle_rewards(&idx)?;
+                &vle_reward
+            }
             RewardSource::Entropy => {
                 let start = Instant::now();
                 let d = self.replay.obs_dim();
@@ -291,20 +325,61 @@ impl Learner {
         Ok(())
     }
 
+    /// The frozen VLE's reward (Eq. 3) of replay slots `idx`; 0 for a step
+    /// whose frame is not embedded yet.
+    fn vle_rewards(&self, idx: &[usize]) -> Result<Vec<f32>> {
+        let mut out = vec![0.0; idx.len()];
+        let (mut rows, mut at) = (Vec::new(), Vec::new());
+        for (k, &i) in idx.iter().enumerate() {
+            if let Some(e) = self.replay.embedding(i) {
+                rows.extend_from_slice(e);
+                at.push(k);
+            }
+        }
+        if let Some(r) = self.roved.frame_rewards(&rows)? {
+            for (k, r) in at.into_iter().zip(r) {
+                out[k] = r;
+            }
+        }
+        Ok(out)
+    }
+
     /// Samples the pairs of the round of step `s` from the newest
     /// `feedback.query_window_episodes` episodes; `None` if there are none
-    /// to ask.
+    /// to ask. With ROVED, segments must have their frame embeddings; after
+    /// the first round a round has N pairs (within `filter.total_prefs`) and
+    /// carries the VLE's evidence on each.
     fn start_round(&mut self, s: u64, first: bool) -> Result<Option<LabelRequest>> {
         let start = Instant::now();
-        let n = self.feedback.wanted(first);
-        let (len, window) = (self.cfg.reward.segment_len as usize, self.cfg.feedback.query_window_episodes);
-        let chosen = if first || self.cfg.feedback.sampling == PairSampling::Uniform {
-            pairs::uniform(&self.replay, n, len, window, &mut self.rng)
+        let method = self.cfg.run.method;
+        let vle_round = method.vle_labels() && !first;
+        let n = if vle_round {
+            self.cfg.feedback.pairs_per_round.min(self.cfg.filter.total_prefs.saturating_sub(self.prefs.len()))
         } else {
-            pairs::by_disagreement(&self.replay, &self.reward, n, self.cfg.feedback.candidate_factor, len, window, &mut self.rng)?
+            self.feedback.wanted(first)
+        };
+        let (len, window) = (self.cfg.reward.segment_len as usize, self.cfg.feedback.query_window_episodes);
+        let replay = &self.replay;
+        let needs_frames = method.vle_labels();
+        let keep = |seg: &Segment| !needs_frames || replay.segment_embedded(&seg.at);
+        let uniform = first || self.cfg.feedback.sampling == PairSampling::Uniform || method == Method::RovedRandomOracle;
+        let chosen = if uniform {
+            pairs::uniform_where(replay, n, len, window, &mut self.rng, &keep)
+        } else {
+            pairs::by_disagreement(replay, &self.reward, n, self.cfg.feedback.candidate_factor, len, window, &mut self.rng, &keep)?
+        };
+        let evidence = if vle_round {
+            let pairs: Vec<(SegmentPair, &[f32], &[f32])> = chosen
+                .iter()
+                .enumerate()
+                .map(|(k, (l, r))| (SegmentPair { pair_id: self.feedback.next_pair_id() + k as u64, left: l.at, right: r.at }, &l.rows[..], &r.rows[..]))
+                .collect();
+            Some(self.roved.evidence(self.feedback.rounds(), &pairs, &self.replay, &self.reward)?)
+        } else {
+            None
         };
         self.stats.timing.pair_sampling += start.elapsed();
-        Ok(self.feedback.open(s, first, chosen))
+        Ok(self.feedback.open(s, first, chosen, evidence))
     }
 
     /// Takes the labels of the pending round: stores the labelled pairs,
@@ -313,19 +388,36 @@ impl Learner {
     /// `None` if the batch was not for the pending request.
     pub fn apply_labels(&mut self, batch: &LabelBatch) -> Result<Option<RewardTrainStats>> {
         let Some(pending) = self.feedback.close(batch) else { return Ok(None) };
+        let keep_oracle_pairs = self.cfg.run.method.trains_adapters();
         let mut seen = std::collections::HashSet::new();
-        for label in &batch.labels {
-            if let (Some(pref), Some((l, r))) = (label.preference, pending.segments.get(&label.pair_id)) {
-                if seen.insert(label.pair_id) {
-                    self.prefs.push(&l.rows, &r.rows, pref.right_mass());
+        match &pending.request.filter {
+            Some(evidence) => self.take_filtered(&pending, evidence, batch)?,
+            None => {
+                for label in &batch.labels {
+                    if let (Some(pref), Some((l, r))) = (label.preference, pending.segments.get(&label.pair_id)) {
+                        if seen.insert(label.pair_id) {
+                            self.prefs.push(&l.rows, &r.rows, pref.right_mass());
+                            if keep_oracle_pairs {
+                                self.roved.add_oracle_pair(OraclePair { left: l.at, right: r.at, right_mass: pref.right_mass() });
+                            }
+                        }
+                    }
                 }
             }
         }
         let start = Instant::now();
         let stats = self.reward.train(&self.prefs, self.cfg.reward.steps_per_update, &mut self.rng)?;
         self.stats.timing.reward_train += start.elapsed();
+        self.roved.reward_trained(self.cfg.reward.steps_per_update);
         self.reward_trained = !self.prefs.is_empty();
         self.stats.reward_history.push(stats);
+        if self.cfg.run.method.trains_adapters() {
+            let start = Instant::now();
+            if let Some(a) = self.roved.train_adapters(&self.replay, &mut self.rng)? {
+                tracing::info!(pref_loss = a.pref_loss, invdyn_loss = a.invdyn_loss, steps = a.steps, "adapters trained");
+            }
+            self.stats.timing.adapt += start.elapsed();
+        }
         self.relabel()?;
         if pending.first {
             self.sac.reset_critic()?;
@@ -334,6 +426,50 @@ impl Learner {
             }
         }
         Ok(Some(stats))
+    }
+
+    /// Stores a ROVED round's labels: each pair the router labelled from the
+    /// VLE (trusted, flipped, or left uncertain) enters the buffer as a VLE
+    /// pair with the VLE's own label, each oracle-labelled pair with the
+    /// oracle's; a label that contradicts the learner's evidence (a "vle"
+    /// label other than the VLE's, a flip that is not one) is counted and
+    /// dropped. Then every VLE pair of the buffer is filtered with the
+    /// round's thresholds.
+    fn take_filtered(&mut self, pending: &crate::feedback::Pending, evidence: &FilterEvidence, batch: &LabelBatch) -> Result<()> {
+        let by_id: HashMap<u64, &roved_proto::PairEvidence> = evidence.pairs.iter().map(|e| (e.pair_id, e)).collect();
+        let mut seen = std::collections::HashSet::new();
+        for label in &batch.labels {
+            let (Some((l, r)), Some(ev)) = (pending.segments.get(&label.pair_id), by_id.get(&label.pair_id)) else {
+                self.roved.counts_mut().rejected_labels += 1;
+                continue;
+            };
+            if !seen.insert(label.pair_id) {
+                self.roved.counts_mut().rejected_labels += 1;
+                continue;
+            }
+            let y = ev.vle_label;
+            let mass = label.preference.map(|p| p.right_mass());
+            let counts = self.roved.counts_mut();
+            match (label.source, mass) {
+                (LabelSource::Oracle(_), Some(m)) => {
+                    counts.oracle += 1;
+                    self.prefs.push(&l.rows, &r.rows, m);
+                    self.roved.add_oracle_pair(OraclePair { left: l.at, right: r.at, right_mass: m });
+                    continue;
+                }
+                (LabelSource::Vle, Some(m)) if m == y => counts.trusted += 1,
+                (LabelSource::VleFlipped, Some(m)) if m == 1.0 - y => counts.flipped += 1,
+                // Uncertain and not asked, or the oracle had no answer.
+                (LabelSource::Vle, None) | (LabelSource::Oracle(_), None) => counts.uncertain += 1,
+                _ => {
+                    counts.rejected_labels += 1;
+                    continue;
+                }
+            }
+            self.roved.add_vle_pair(VlePair { pref: self.prefs.len(), left: l.at, right: r.at, label: y });
+            self.prefs.push(&l.rows, &r.rows, y);
+        }
+        self.roved.refilter(&mut self.prefs, &self.reward, &evidence.thresholds)
     }
 
     /// Gives up on the pending round (no labels came): training goes on and
@@ -367,6 +503,9 @@ impl Learner {
             ("prefs".into(), self.prefs.len() as f64),
         ];
         v.extend(self.feedback.figures());
+        if self.cfg.run.method.vle_labels() {
+            v.extend(self.roved.figures());
+        }
         v.extend(self.stats.figures());
         v.extend(self.embeddings.figures(&self.replay));
         v
@@ -377,6 +516,9 @@ impl Learner {
     pub fn network_tensors(&self) -> Result<HashMap<String, candle_core::Tensor>> {
         let mut all = self.sac.tensors()?;
         all.extend(self.reward.tensors()?);
+        if let Some(a) = self.roved.adapters() {
+            all.extend(a.tensors()?);
+        }
         Ok(all)
     }
 
@@ -393,6 +535,9 @@ impl Learner {
                 all.iter().filter_map(|(k, t)| k.strip_prefix(prefix.as_str()).map(|name| (name.to_string(), t.clone()))).collect();
             candle_core::safetensors::save(&part, dir.join(file))?;
         }
+        if let Some(a) = self.roved.adapters() {
+            a.save(dir).map_err(|e| LearnerError::Instruction(e.to_string()))?;
+        }
         Ok(())
     }
 }
@@ -401,6 +546,8 @@ impl Learner {
 enum RewardSource {
     Stored,
     Entropy,
+    /// The frozen VLE's reward of each step (`vle-reward`).
+    Vle,
 }
 
 #[cfg(test)]

@@ -8,9 +8,13 @@
 //! - [`driver`]: the learner thread's loop ([`Driver`]): inbox, outbox,
 //!   label requests that never stall it, and [`cadence`] (weights and
 //!   checkpoints);
+//! - ROVED (paper Sec. IV): [`roved`] (VLE labels, the filter's evidence
+//!   and the buffer's re-filtering) and [`adapters`] (G_L, G_I and the
+//!   inverse-dynamics head);
 //! - the maths: [`replay`], [`sac`], [`entropy`], [`reward_model`],
 //!   [`pairs`]; persistence: [`checkpoint`].
 
+pub mod adapters;
 pub mod bench;
 pub mod cadence;
 pub mod checkpoint;
@@ -23,6 +27,7 @@ pub mod learner;
 pub mod pairs;
 pub mod replay;
 pub mod reward_model;
+pub mod roved;
 pub mod sac;
 pub mod stats;
 #[cfg(test)]

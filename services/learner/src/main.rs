@@ -7,7 +7,10 @@
 use anyhow::Context;
 use clap::Parser;
 use roved_learner::{Driver, Inbox, LabelAnswer, Learner, Outbox};
-use roved_proto::{encode, FrameEmbeddings, LabelBatch, LabelRequest, RunControl, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
+use roved_proto::{
+    encode, FrameEmbeddings, LabelBatch, LabelRequest, RunControl, TextEmbeddings, TextRequest, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
+    META_WORLD_OBS_DIM,
+};
 use roved_runtime::service::Client;
 use roved_runtime::{Service, ServiceArgs};
 use std::sync::{mpsc, Arc, Mutex};
@@ -53,6 +56,13 @@ async fn main() -> anyhow::Result<()> {
     let cfg = svc.config.clone();
     roved_nn::set_threads(cfg.compute.threads);
     let mut learner = Learner::new(&cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?;
+    if learner.needs_instruction() {
+        let Some(text) = instruction(&svc).await? else {
+            svc.close().await;
+            return Ok(());
+        };
+        learner.set_instruction(text.data.0, &text.backbone).context("the task sentence's embedding")?;
+    }
     let checkpoints = svc.run_dir.join("checkpoints");
     if args.resume {
         let latest = checkpoints.join("latest");
@@ -79,6 +89,41 @@ async fn main() -> anyhow::Result<()> {
     tokio::time::sleep(Duration::from_millis(300)).await;
     svc.close().await;
     Ok(result?)
+}
+
+/// Asks a labeller replica for F_L(l), the task sentence's embedding
+/// (`vle.instruction`, or the task's own sentence), every second until one
+/// answers; `None` if the service is shut down first.
+async fn instruction(svc: &Service) -> anyhow::Result<Option<TextEmbeddings>> {
+    let cfg = &svc.config;
+    let sentence = if cfg.vle.instruction.is_empty() {
+        roved_vle::tasks::sentence(&cfg.env.task)
+            .with_context(|| format!("env.task = {:?} has no task sentence; set vle.instruction", cfg.env.task))?
+            .to_string()
+    } else {
+        cfg.vle.instruction.clone()
+    };
+    let req = TextRequest { sentences: vec![sentence.clone()] };
+    let mut tries = 0u32;
+    loop {
+        if svc.shutdown.is_triggered() {
+            return Ok(None);
+        }
+        match svc.ask::<_, TextEmbeddings>(&svc.keys.labeller_text(), &req, Duration::from_secs(30)).await {
+            Ok(t) if t.dim > 0 && t.data.0.len() == t.dim as usize => {
+                tracing::info!(sentence, dim = t.dim, backbone = t.backbone, "task sentence embedded");
+                return Ok(Some(t));
+            }
+            Ok(t) => anyhow::bail!("a labeller answered the task sentence with {} values of dimension {}", t.data.0.len(), t.dim),
+            Err(e) => {
+                tries += 1;
+                if tries % 10 == 1 {
+                    tracing::info!(error = %e, "waiting for a labeller to embed the task sentence");
+                }
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
 }
 
 /// Publishes on the run's keys; label requests go to the router as tasks

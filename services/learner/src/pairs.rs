@@ -11,7 +11,28 @@ use rand::Rng;
 
 /// Up to `n` uniformly drawn pairs (fewer if the buffer has no segments).
 pub fn uniform(replay: &ReplayBuffer, n: usize, len: usize, window: u64, rng: &mut impl Rng) -> Vec<(Segment, Segment)> {
-    (0..n).map_while(|_| Some((replay.sample_segment(rng, len, window)?, replay.sample_segment(rng, len, window)?))).collect()
+    uniform_where(replay, n, len, window, rng, &|_| true)
+}
+
+/// Up to `n` uniformly drawn pairs of segments that `keep` accepts (a
+/// refused segment is drawn again, up to `20 n` draws in all).
+pub fn uniform_where(replay: &ReplayBuffer, n: usize, len: usize, window: u64, rng: &mut impl Rng, keep: &dyn Fn(&Segment) -> bool) -> Vec<(Segment, Segment)> {
+    let mut out = Vec::with_capacity(n);
+    let mut half: Option<Segment> = None;
+    for _ in 0..20 * n.max(1) {
+        if out.len() == n {
+            break;
+        }
+        let Some(s) = replay.sample_segment(rng, len, window) else { break };
+        if !keep(&s) {
+            continue;
+        }
+        match half.take() {
+            None => half = Some(s),
+            Some(l) => out.push((l, s)),
+        }
+    }
+    out
 }
 
 /// Sample standard deviation across members, per pair.
@@ -35,8 +56,9 @@ pub fn by_disagreement(
     len: usize,
     window: u64,
     rng: &mut impl Rng,
+    keep: &dyn Fn(&Segment) -> bool,
 ) -> Result<Vec<(Segment, Segment)>> {
-    let pool = uniform(replay, n * factor, len, window, rng);
+    let pool = uniform_where(replay, n * factor, len, window, rng, keep);
     if pool.len() <= n {
         return Ok(pool);
     }

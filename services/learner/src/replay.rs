@@ -301,6 +301,66 @@ impl ReplayBuffer {
         Segment { rows, at: SegmentRef { actor: self.actor[first], start_seq: self.seq[first], len: len as u32 } }
     }
 
+    /// The frame embeddings of the segment `at` refers to, `len x emb_dim`,
+    /// if its steps are all stored and embedded.
+    pub fn segment_embeddings(&self, at: &SegmentRef) -> Option<Vec<f32>> {
+        if self.emb_dim == 0 || at.len == 0 {
+            return None;
+        }
+        let first = self.slot_of(at.actor, at.start_seq)?;
+        let last = self.slot_of(at.actor, at.start_seq.checked_add(at.len as u64 - 1)?)?;
+        if self.episode[first] != self.episode[last] {
+            return None;
+        }
+        let mut out = Vec::with_capacity(at.len as usize * self.emb_dim);
+        for j in 0..at.len as usize {
+            out.extend_from_slice(self.embedding((first + j) % self.capacity)?);
+        }
+        Some(out)
+    }
+
+    /// Whether every step of `at` has its frame embedding.
+    pub fn segment_embedded(&self, at: &SegmentRef) -> bool {
+        self.slot_of(at.actor, at.start_seq).is_some_and(|first| {
+            (0..at.len as usize).all(|j| {
+                let i = (first + j) % self.capacity;
+                self.has_emb[i] && self.seq[i] == at.start_seq + j as u64 && self.actor[i] == at.actor
+            })
+        })
+    }
+
+    /// Sets the stored reward of slot `i`.
+    pub fn set_reward(&mut self, i: usize, r: f32) {
+        self.rewards[i] = r;
+    }
+
+    /// Up to `n` uniformly drawn steps whose frame and the next frame of the
+    /// same episode are both embedded: (`F_I(o_t)`, `F_I(o_t+1)`, `a_t`),
+    /// row-major (the inverse-dynamics data of Eq. 6).
+    pub fn sample_frame_steps(&self, rng: &mut impl Rng, n: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (d, a) = (self.emb_dim, self.act_dim);
+        let (mut now, mut next, mut actions) = (Vec::new(), Vec::new(), Vec::new());
+        if self.len < 2 || d == 0 {
+            return (now, next, actions);
+        }
+        let mut found = 0;
+        for _ in 0..20 * n {
+            if found == n {
+                break;
+            }
+            let k = rng.gen_range(0..self.len - 1);
+            let (i, j) = (self.pos(k), self.pos(k + 1));
+            let consecutive = self.actor[i] == self.actor[j] && self.episode[i] == self.episode[j] && self.seq[j] == self.seq[i] + 1;
+            if let (true, Some(e0), Some(e1)) = (consecutive, self.embedding(i), self.embedding(j)) {
+                now.extend_from_slice(e0);
+                next.extend_from_slice(e1);
+                actions.extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+                found += 1;
+            }
+        }
+        (now, next, actions)
+    }
+
     /// Rewrites every stored reward with `f` applied to chunks of `(s, a)`
     /// rows (PEBBLE relabels the whole buffer after each reward update).
     pub fn relabel(&mut self, chunk: usize, mut f: impl FnMut(&[f32], usize) -> Result<Vec<f32>>) -> Result<()> {

@@ -25,13 +25,17 @@ pub struct PreferenceBuffer {
     seg_len: usize,
     /// Per pair: left rows then right rows, `2 * seg_len * row_dim` floats.
     pub(crate) data: Vec<f32>,
-    /// y(1): the probability mass on the right segment (1, 0 or 0.5).
+    /// y(1): the probability mass on the right segment (1, 0 or 0.5), as
+    /// trained on.
     pub(crate) right_mass: Vec<f32>,
+    /// Whether a pair is trained on (ROVED leaves its uncertain VLE pairs
+    /// out, Sec. IV-C).
+    pub(crate) active: Vec<bool>,
 }
 
 impl PreferenceBuffer {
     pub fn new(row_dim: usize, seg_len: usize) -> Self {
-        PreferenceBuffer { row_dim, seg_len, data: Vec::new(), right_mass: Vec::new() }
+        PreferenceBuffer { row_dim, seg_len, data: Vec::new(), right_mass: Vec::new(), active: Vec::new() }
     }
 
     pub fn len(&self) -> usize {
@@ -48,6 +52,29 @@ impl PreferenceBuffer {
         self.data.extend_from_slice(left);
         self.data.extend_from_slice(right);
         self.right_mass.push(right_mass);
+        self.active.push(true);
+    }
+
+    /// Pairs trained on.
+    pub fn active(&self) -> usize {
+        self.active.iter().filter(|&&a| a).count()
+    }
+
+    /// The label pair `i` is trained with, and whether it is trained on.
+    pub fn set(&mut self, i: usize, right_mass: f32, active: bool) {
+        self.right_mass[i] = right_mass;
+        self.active[i] = active;
+    }
+
+    /// The left and right rows of pair `i`.
+    pub fn pair_rows(&self, i: usize) -> (&[f32], &[f32]) {
+        let n = self.seg_len * self.row_dim;
+        let start = i * 2 * n;
+        (&self.data[start..start + n], &self.data[start + n..start + 2 * n])
+    }
+
+    pub fn right_mass(&self, i: usize) -> f32 {
+        self.right_mass[i]
     }
 
     /// Rows `batch * 2 * seg_len x row_dim` (row-major) and targets y(1)
@@ -177,12 +204,13 @@ impl RewardEnsemble {
     /// over members; each member draws its own batches (B-Pref).
     pub fn train(&mut self, prefs: &PreferenceBuffer, steps: usize, rng: &mut impl Rng) -> Result<RewardTrainStats> {
         let mut stats = RewardTrainStats::default();
-        if prefs.is_empty() {
+        let pool: Vec<usize> = (0..prefs.len()).filter(|&i| prefs.active[i]).collect();
+        if pool.is_empty() {
             return Ok(stats);
         }
-        let b = self.cfg.batch_size.min(prefs.len());
+        let b = self.cfg.batch_size.min(pool.len());
         for step in 0..steps {
-            let idx: Vec<Vec<usize>> = (0..self.len()).map(|_| (0..b).map(|_| rng.gen_range(0..prefs.len())).collect()).collect();
+            let idx: Vec<Vec<usize>> = (0..self.len()).map(|_| (0..b).map(|_| pool[rng.gen_range(0..pool.len())]).collect()).collect();
             let (loss, probs) = self.step(prefs, &idx)?;
             if step == 0 {
                 stats.first_loss = loss;

@@ -13,7 +13,10 @@ pub struct Timing {
     pub entropy: Duration,
     pub reward_train: Duration,
     pub relabel: Duration,
+    /// Pair sampling, with ROVED's VLE labels and filter evidence.
     pub pair_sampling: Duration,
+    /// ROVED's adapter training.
+    pub adapt: Duration,
 }
 
 /// The learner's running statistics.
@@ -57,6 +60,7 @@ impl Stats {
             ("reward_train_s".into(), t.reward_train.as_secs_f64()),
             ("relabel_s".into(), t.relabel.as_secs_f64()),
             ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
+            ("adapt_s".into(), t.adapt.as_secs_f64()),
         ]
     }
 }

@@ -7,7 +7,7 @@ pub mod store;
 pub mod teacher;
 
 use ledger::{Ledger, LedgerKey};
-use roved_proto::{OracleAnswer, OracleBackend, OracleOutcome, OracleReply, OracleRequest, TransitionBatch};
+use roved_proto::{OracleAnswer, OracleBackend, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest};
 use store::GtStore;
 use teacher::{ScriptedTeacher, TeacherLabel};
 
@@ -74,6 +74,21 @@ impl Gateway {
     }
 }
 
+impl Gateway {
+    /// The true segment returns of each pair (diagnostics for the decision
+    /// log): never charged, never in the ledger; at most
+    /// [`MAX_TRUTH_PAIRS`] pairs are answered.
+    pub fn truth(&self, req: &TruthRequest) -> TruthReply {
+        let ret = |s| self.store.segment(s).map(|r| r.iter().sum::<f32>());
+        TruthReply {
+            returns: req.pairs.iter().take(MAX_TRUTH_PAIRS).map(|p| Some([ret(&p.left)?, ret(&p.right)?])).collect(),
+        }
+    }
+}
+
+/// The most pairs one truth request is answered for.
+pub const MAX_TRUTH_PAIRS: usize = 4096;
+
 /// The metric label of an outcome.
 pub fn outcome_label(o: OracleOutcome) -> &'static str {
     match o {
@@ -82,6 +97,7 @@ pub fn outcome_label(o: OracleOutcome) -> &'static str {
         OracleOutcome::Skipped => "skipped",
         OracleOutcome::RefusedOverBudget => "refused_over_budget",
         OracleOutcome::Unavailable => "unavailable",
+        OracleOutcome::NotAsked => "not_asked",
     }
 }
 

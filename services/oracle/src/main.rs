@@ -11,7 +11,7 @@ use roved_oracle::{
     teacher::{ScriptedTeacher, TeacherParams},
     Gateway,
 };
-use roved_proto::{OracleRequest, TransitionBatch};
+use roved_proto::{OracleRequest, TransitionBatch, TruthRequest};
 use roved_runtime::{Service, ServiceArgs};
 use std::sync::{Arc, Mutex};
 
@@ -53,7 +53,11 @@ async fn main() -> anyhow::Result<()> {
         (vec![("oracle_used".into(), g.used() as f64), ("oracle_budget".into(), g.budget() as f64)], false)
     });
 
-    svc.serve(&svc.keys.oracle_query(), |req: OracleRequest| {
+    let (truth_key, query_key) = (svc.keys.oracle_truth(), svc.keys.oracle_query());
+    // The ground truth's labels for the router's decision log: free, and
+    // never sent to the learner.
+    let truth = svc.serve(&truth_key, |req: TruthRequest| std::future::ready(Ok::<_, String>(gateway.lock().unwrap().truth(&req))));
+    let queries_served = svc.serve(&query_key, |req: OracleRequest| {
         let answered = gateway.lock().unwrap().answer(&req);
         let result = match answered {
             Ok((reply, fresh)) => {
@@ -69,8 +73,10 @@ async fn main() -> anyhow::Result<()> {
             }
         };
         std::future::ready(result)
-    })
-    .await?;
+    });
+    let (a, b) = tokio::join!(queries_served, truth);
+    a?;
+    b?;
     svc.close().await;
     Ok(())
 }

@@ -5,13 +5,13 @@
 //!   cross-entropy loss with its gradient (Eq. 2);
 //! - [`vle`]: the VLE reward of a frame (Eq. 3, and Eq. 5 once the
 //!   embeddings are adapted) and the VLE label of a pair from its segment
-//!   returns (Eq. 4).
-//!
-//! ROVED's selection rule (the KL bound and the two thresholds, Eq. 7-9)
-//! belongs here too: it is arithmetic on per-pair losses.
+//!   returns (Eq. 4);
+//! - [`filter`]: ROVED's selection of VLE labels (the KL bound and the two
+//!   thresholds, Eq. 7-9): trusted, flipped or uncertain.
 //!
 //! A label is carried as y(1), the probability mass on the right segment
 //! sigma_1: 1 (sigma_1 preferred), 0 (sigma_0 preferred) or 0.5 (a tie).
 
 pub mod bt;
+pub mod filter;
 pub mod vle;

@@ -17,11 +17,63 @@ pub enum Method {
     Pebble,
     /// SAC on the simulator's ground-truth reward (sanity baseline).
     SacGt,
+    /// ROVED (paper Sec. IV): VLE labels filtered against the reward model,
+    /// the uncertain ones sent to the oracle, adapters trained on the
+    /// oracle's labels and on inverse dynamics.
+    Roved,
+    /// SAC on the frozen VLE's reward (Eq. 3), no oracle (the paper's
+    /// LIV / DecisionNCE baseline).
+    VleReward,
+    /// Ablation: ROVED without the inverse-dynamics loss (Eq. 6).
+    RovedNoInvdyn,
+    /// Ablation: ROVED whose oracle pairs are drawn at random from the
+    /// round's (uniformly sampled) pairs instead of the uncertain set.
+    RovedRandomOracle,
+    /// Ablation: ROVED without adapter training (the frozen VLE's Eq. 3).
+    RovedFrozen,
 }
 
 impl Method {
     pub fn needs_oracle(self) -> bool {
-        matches!(self, Method::Pebble)
+        !matches!(self, Method::SacGt | Method::VleReward)
+    }
+
+    /// Whether the reward is learned from preferences (PEBBLE's schedule).
+    pub fn learns_reward(self) -> bool {
+        self.needs_oracle()
+    }
+
+    /// Whether the VLE labels pairs and the filter routes them (ROVED and
+    /// its ablations).
+    pub fn vle_labels(self) -> bool {
+        matches!(self, Method::Roved | Method::RovedNoInvdyn | Method::RovedRandomOracle | Method::RovedFrozen)
+    }
+
+    /// Whether the method needs frame embeddings (labeller replicas).
+    pub fn needs_frames(self) -> bool {
+        self.vle_labels() || self == Method::VleReward
+    }
+
+    /// Whether the adapters G_L, G_I are trained (Sec. IV-B).
+    pub fn trains_adapters(self) -> bool {
+        matches!(self, Method::Roved | Method::RovedNoInvdyn | Method::RovedRandomOracle)
+    }
+
+    /// Whether adapter training includes the inverse-dynamics loss (Eq. 6).
+    pub fn inverse_dynamics(self) -> bool {
+        matches!(self, Method::Roved | Method::RovedRandomOracle)
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Pebble => "pebble",
+            Method::SacGt => "sac-gt",
+            Method::Roved => "roved",
+            Method::VleReward => "vle-reward",
+            Method::RovedNoInvdyn => "roved-no-invdyn",
+            Method::RovedRandomOracle => "roved-random-oracle",
+            Method::RovedFrozen => "roved-frozen",
+        }
     }
 }
 
@@ -41,6 +93,109 @@ pub struct RunConfig {
     pub zenoh: ZenohSection,
     pub compute: ComputeSection,
     pub vle: VleSection,
+    pub filter: FilterConfig,
+    pub adapt: AdaptConfig,
+}
+
+/// ROVED's selection of labels (paper Sec. IV-C, Eq. 7-9, RIME's
+/// hyper-parameters of Sec. V-A) and what the oracle sees per round.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilterConfig {
+    /// alpha of tau_base = -ln rho + alpha rho.
+    pub alpha: f32,
+    pub beta_min: f32,
+    pub beta_max: f32,
+    /// k of beta_t = max(beta_min, beta_max - k t); t counts the reward
+    /// model's gradient steps.
+    pub beta_decay: f32,
+    /// tau_upper (3 ln 10): a loss above it flips the VLE label.
+    pub tau_upper: f32,
+    /// RIME: step of the running max and mean of the trusted losses.
+    pub momentum: f32,
+    /// RIME: cap on the uncertainty term beta_t * var.
+    pub uncertainty_cap: f32,
+    /// Oracle pairs per round, at most this fraction of N.
+    pub oracle_fraction: f64,
+    /// Which uncertain pairs the oracle sees: largest-loss | random.
+    pub selection: Selection,
+    /// Preferences of the run in all, VLE and oracle (paper: 30K).
+    pub total_prefs: usize,
+}
+
+/// The rule by which the router picks the oracle's pairs of a round.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// The uncertain pairs of largest loss first.
+    LargestLoss,
+    /// Uncertain pairs at random.
+    Random,
+}
+
+impl Default for FilterConfig {
+    fn default() -> Self {
+        FilterConfig {
+            alpha: 0.5,
+            beta_min: 1.0,
+            beta_max: 3.0,
+            beta_decay: 1.0 / 300.0,
+            tau_upper: 3.0 * std::f32::consts::LN_10,
+            momentum: 0.1,
+            uncertainty_cap: 3.0,
+            oracle_fraction: 0.25,
+            selection: Selection::LargestLoss,
+            total_prefs: 30_000,
+        }
+    }
+}
+
+/// The VLE's adapters G_L, G_I and the inverse-dynamics head f (paper
+/// Sec. IV-B, sizes of Sec. V-A), trained in the learner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptConfig {
+    /// Hidden width of G_L and G_I.
+    pub hidden: usize,
+    /// Output width of G_L and G_I (the adapted embedding).
+    pub out: usize,
+    /// Hidden width of f (input 2 x out, output the action).
+    pub invdyn_hidden: usize,
+    pub lr: f64,
+    /// Gradient steps per feedback round.
+    pub steps_per_round: usize,
+    /// Oracle-labelled pairs per step (Bradley-Terry loss on VLE returns).
+    pub pair_batch: usize,
+    /// Replay transitions per step (inverse-dynamics loss).
+    pub invdyn_batch: usize,
+    /// Weight of the inverse-dynamics loss against the preference loss.
+    pub invdyn_weight: f64,
+    /// The Bradley-Terry logits are the VLE returns divided by this.
+    pub temperature: f64,
+    /// Whether the VLE labels already in the preference buffer are
+    /// recomputed with the adapters after each update.
+    pub relabel_buffer: bool,
+    /// A run directory whose adapters start this run's (transfer); empty:
+    /// random initialisation.
+    pub init_from: String,
+}
+
+impl Default for AdaptConfig {
+    fn default() -> Self {
+        AdaptConfig {
+            hidden: 256,
+            out: 64,
+            invdyn_hidden: 64,
+            lr: 3e-4,
+            steps_per_round: 200,
+            pair_batch: 32,
+            invdyn_batch: 256,
+            invdyn_weight: 1.0,
+            temperature: 1.0,
+            relabel_buffer: true,
+            init_from: String::new(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -383,6 +538,8 @@ pub struct VleSection {
     /// How long the learner waits at the end of a run for the last
     /// embeddings before its final checkpoint.
     pub drain_timeout_s: f64,
+    /// The task sentence l; empty: the task's own sentence.
+    pub instruction: String,
 }
 
 impl Default for VleSection {
@@ -398,6 +555,7 @@ impl Default for VleSection {
             job_timeout_s: 60.0,
             threads: 1,
             drain_timeout_s: 60.0,
+            instruction: String::new(),
         }
     }
 }
@@ -535,6 +693,26 @@ impl RunConfig {
         }
         if self.vle.job_timeout_s.is_nan() || self.vle.job_timeout_s <= 0.0 {
             return Err(ConfigError::invalid("vle.job_timeout_s", "must be positive"));
+        }
+        if self.run.method.needs_frames() && self.vle.replicas == 0 {
+            return Err(ConfigError::invalid(
+                "vle.replicas",
+                format!("must be at least 1 for run.method = {:?}: it labels with frame embeddings", self.run.method.as_str()),
+            ));
+        }
+        for (name, v) in [("adapt.hidden", self.adapt.hidden), ("adapt.out", self.adapt.out), ("adapt.invdyn_hidden", self.adapt.invdyn_hidden)] {
+            if v == 0 {
+                return Err(ConfigError::invalid(name, "must be positive"));
+            }
+        }
+        if !(self.adapt.temperature > 0.0) {
+            return Err(ConfigError::invalid("adapt.temperature", "must be positive"));
+        }
+        if !(0.0..=1.0).contains(&self.filter.oracle_fraction) {
+            return Err(ConfigError::invalid("filter.oracle_fraction", "must be in [0, 1]"));
+        }
+        if !(self.filter.beta_min <= self.filter.beta_max) || !(self.filter.tau_upper > 0.0) {
+            return Err(ConfigError::invalid("filter.beta_min", "must be at most filter.beta_max, with filter.tau_upper positive"));
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
             return Err(ConfigError::invalid("zenoh.mode", format!("{:?} must be \"peer\" or \"client\"", self.zenoh.mode)));

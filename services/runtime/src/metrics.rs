@@ -40,6 +40,13 @@ impl Metrics {
         g
     }
 
+    /// Registers a gauge family and returns it.
+    pub fn gauge_vec(&self, name: &str, help: &str, labels: &[&str]) -> prometheus::GaugeVec {
+        let g = prometheus::GaugeVec::new(Opts::new(name, help), labels).expect("valid metric");
+        self.registry.register(Box::new(g.clone())).expect("metric registered once");
+        g
+    }
+
     /// The text exposition of every metric.
     pub fn render(&self) -> String {
         let mut buf = Vec::new();

@@ -1,0 +1,343 @@
+//! ROVED's part of the learner (paper Sec. IV): the VLE's labels of
+//! segment pairs (Eq. 3-5), the evidence the router's filter decides on
+//! (Eq. 7-9), the re-filtering of every VLE label in the preference buffer
+//! before each reward update, and the adapters' training (Sec. IV-B).
+//!
+//! Choices where the paper is silent, each a config field:
+//! - The filter (RIME) is evaluated once per round, before the reward
+//!   update, on every VLE-labelled pair in the buffer with the thresholds
+//!   of that round; a pair uncertain this round is left out of this
+//!   round's training and judged again in the next. Only the round's new
+//!   pairs are candidates for the oracle. Oracle-labelled pairs are never
+//!   filtered.
+//! - t of beta_t counts the reward model's gradient steps.
+//! - After each adapter update the VLE labels in the buffer are recomputed
+//!   with the new adapters (`adapt.relabel_buffer`), where the replay
+//!   buffer still holds their frames.
+
+use crate::adapters::{AdaptStats, AdapterShape, Adapters, PairBatch, TransitionBatch};
+use crate::replay::ReplayBuffer;
+use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
+use crate::LearnerError;
+use rand::Rng;
+use roved_pref::filter::{self, Bounds, FilterParams, LossStats, Verdict};
+use roved_proto::{FilterEvidence, PairEvidence, SegmentPair, SegmentRef, Thresholds};
+use roved_runtime::config::{AdaptConfig, FilterConfig, Method};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+type Result<T> = std::result::Result<T, LearnerError>;
+
+/// A VLE-labelled pair in the preference buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct VlePair {
+    /// Its index in the preference buffer.
+    pub pref: usize,
+    pub left: SegmentRef,
+    pub right: SegmentRef,
+    /// The VLE's label y(1) (Eq. 4), as last computed.
+    pub label: f32,
+}
+
+/// An oracle-labelled pair, kept for the adapters' preference loss.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OraclePair {
+    pub left: SegmentRef,
+    pub right: SegmentRef,
+    pub right_mass: f32,
+}
+
+/// Counters for the heartbeat and `metrics.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct RovedCounts {
+    /// New pairs by the router's decision, over the run.
+    pub trusted: u64,
+    pub flipped: u64,
+    pub oracle: u64,
+    pub uncertain: u64,
+    /// Labels whose source contradicts the learner's own evidence.
+    pub rejected_labels: u64,
+    /// The last re-filtering of the whole buffer.
+    pub buffer_trusted: u64,
+    pub buffer_flipped: u64,
+    pub buffer_uncertain: u64,
+    pub last_adapt: AdaptStats,
+}
+
+/// What a checkpoint keeps.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RovedState {
+    pub vle_pairs: Vec<VlePair>,
+    pub oracle_pairs: Vec<OraclePair>,
+    pub stats: LossStats,
+    pub reward_steps: u64,
+    pub counts: RovedCounts,
+}
+
+pub struct Roved {
+    method: Method,
+    params: FilterParams,
+    adapt: AdaptConfig,
+    /// F_L(l), once a labeller has embedded the task sentence.
+    text: Option<Vec<f32>>,
+    adapters: Option<Adapters>,
+    pub(crate) state: RovedState,
+}
+
+/// The filter's parameters from the config.
+pub fn filter_params(c: &FilterConfig) -> FilterParams {
+    FilterParams {
+        alpha: c.alpha,
+        beta_min: c.beta_min,
+        beta_max: c.beta_max,
+        beta_decay: c.beta_decay,
+        tau_upper: c.tau_upper,
+        momentum: c.momentum,
+        uncertainty_cap: c.uncertainty_cap,
+    }
+}
+
+fn thresholds(b: &Bounds) -> Thresholds {
+    Thresholds { tau_lower: b.tau_lower, tau_upper: b.tau_upper, rho: b.rho, beta: b.beta, var: b.var }
+}
+
+fn bounds(t: &Thresholds) -> Bounds {
+    Bounds { tau_lower: t.tau_lower, tau_upper: t.tau_upper, rho: t.rho, beta: t.beta, var: t.var }
+}
+
+impl Roved {
+    pub fn new(method: Method, filter: &FilterConfig, adapt: &AdaptConfig) -> Self {
+        Roved { method, params: filter_params(filter), adapt: adapt.clone(), text: None, adapters: None, state: RovedState::default() }
+    }
+
+    /// Takes F_L(l) (`dim` values, the backbone's embedding size): makes the
+    /// adapters when the method trains them, started from
+    /// `adapt.init_from`'s final checkpoint when set.
+    pub fn set_instruction(&mut self, text: Vec<f32>, backbone: &str, act_dim: usize) -> Result<()> {
+        if text.is_empty() || text.iter().any(|x| !x.is_finite()) {
+            return Err(LearnerError::Instruction(format!("the task sentence's embedding has {} values, some not finite or none", text.len())));
+        }
+        if self.method.trains_adapters() {
+            let shape = AdapterShape {
+                backbone: backbone.to_string(),
+                text_dim: text.len(),
+                image_dim: text.len(),
+                act_dim,
+                hidden: self.adapt.hidden,
+                out: self.adapt.out,
+                invdyn_hidden: self.adapt.invdyn_hidden,
+            };
+            let mut a = Adapters::new(&self.adapt, shape)?;
+            if !self.adapt.init_from.is_empty() {
+                let dir = Path::new(&self.adapt.init_from).join("checkpoints").join("final");
+                a.load(&dir).map_err(|e| LearnerError::Instruction(format!("adapt.init_from = {:?}: {e}", self.adapt.init_from)))?;
+                tracing::info!(from = %dir.display(), "adapters start from another run's");
+            }
+            self.adapters = Some(a);
+        }
+        self.text = Some(text);
+        Ok(())
+    }
+
+    pub fn text(&self) -> Option<&[f32]> {
+        self.text.as_deref()
+    }
+
+    pub fn adapters(&self) -> Option<&Adapters> {
+        self.adapters.as_ref()
+    }
+
+    pub(crate) fn adapters_mut(&mut self) -> Option<&mut Adapters> {
+        self.adapters.as_mut()
+    }
+
+    /// The VLE reward of each frame embedding (`n x dim`): Eq. 5 with the
+    /// adapters, Eq. 3 without; `None` before the sentence is embedded or
+    /// when the sizes disagree.
+    pub fn frame_rewards(&self, frames: &[f32]) -> Result<Option<Vec<f32>>> {
+        let Some(text) = &self.text else { return Ok(None) };
+        match &self.adapters {
+            Some(a) if frames.len().is_multiple_of(a.shape().image_dim) => Ok(Some(a.rewards(frames, text)?)),
+            Some(_) => Ok(None),
+            None => Ok(roved_pref::vle::rewards(frames, text)),
+        }
+    }
+
+    /// A pair's VLE returns (R_0, R_1) and label y(1) (Eq. 4), if both
+    /// segments' frames are embedded.
+    pub fn label(&self, replay: &ReplayBuffer, left: &SegmentRef, right: &SegmentRef) -> Result<Option<([f32; 2], f32)>> {
+        let (Some(l), Some(r)) = (replay.segment_embeddings(left), replay.segment_embeddings(right)) else { return Ok(None) };
+        let (Some(rl), Some(rr)) = (self.frame_rewards(&l)?, self.frame_rewards(&r)?) else { return Ok(None) };
+        Ok(Some(([rl.iter().sum(), rr.iter().sum()], roved_pref::vle::label(&rl, &rr))))
+    }
+
+    /// The thresholds now (Eq. 7-9 with t = reward gradient steps so far).
+    pub fn bounds(&self) -> Bounds {
+        self.state.stats.bounds(&self.params, self.state.reward_steps as f32)
+    }
+
+    /// The evidence on a round's new pairs: VLE returns and label, the
+    /// ensemble-mean P_theta and the loss; pairs whose frames are not all
+    /// embedded are left out (and so go unlabelled).
+    pub fn evidence(&self, round: u64, pairs: &[(SegmentPair, &[f32], &[f32])], replay: &ReplayBuffer, reward: &RewardEnsemble) -> Result<FilterEvidence> {
+        let mut kept = Vec::new();
+        for (p, l, r) in pairs {
+            if let Some(x) = self.label(replay, &p.left, &p.right)? {
+                kept.push((p.pair_id, x, (*l, *r)));
+            }
+        }
+        let rows: Vec<(&[f32], &[f32])> = kept.iter().map(|k| k.2).collect();
+        let p_right = mean_probs(reward, &rows)?;
+        let pairs = kept
+            .iter()
+            .zip(p_right)
+            .map(|((pair_id, (returns, label), _), p)| PairEvidence {
+                pair_id: *pair_id,
+                vle_returns: *returns,
+                vle_label: *label,
+                p_right: p,
+                loss: filter::loss(*label, p),
+            })
+            .collect();
+        Ok(FilterEvidence { round, thresholds: thresholds(&self.bounds()), pairs })
+    }
+
+    /// Re-filters every VLE pair of `prefs` with `t` (the round's
+    /// thresholds) against the reward model as it is: trusted pairs train
+    /// with the VLE label, flipped ones with 1 - y, uncertain ones not at
+    /// all. Then updates the running statistics with the losses below
+    /// tau_lower (RIME).
+    pub fn refilter(&mut self, prefs: &mut PreferenceBuffer, reward: &RewardEnsemble, t: &Thresholds) -> Result<()> {
+        let b = bounds(t);
+        let rows: Vec<(&[f32], &[f32])> = self.state.vle_pairs.iter().map(|v| prefs.pair_rows(v.pref)).collect();
+        let probs = mean_probs(reward, &rows)?;
+        let (mut trusted_losses, mut counts) = (Vec::new(), [0u64; 3]);
+        let mut updates = Vec::with_capacity(probs.len());
+        for (v, p) in self.state.vle_pairs.iter().zip(probs) {
+            let l = filter::loss(v.label, p);
+            if l < b.tau_lower {
+                trusted_losses.push(l);
+            }
+            let verdict = b.verdict(l);
+            counts[verdict as usize] += 1;
+            updates.push(match verdict {
+                Verdict::Trusted => (v.pref, v.label, true),
+                Verdict::Flipped => (v.pref, 1.0 - v.label, true),
+                Verdict::Uncertain => (v.pref, v.label, false),
+            });
+        }
+        for (i, y, active) in updates {
+            prefs.set(i, y, active);
+        }
+        self.state.stats.update(&self.params, &trusted_losses);
+        (self.state.counts.buffer_trusted, self.state.counts.buffer_flipped, self.state.counts.buffer_uncertain) = (counts[0], counts[1], counts[2]);
+        Ok(())
+    }
+
+    /// Records `steps` reward-model gradient steps (the t of beta_t).
+    pub fn reward_trained(&mut self, steps: usize) {
+        self.state.reward_steps += steps as u64;
+    }
+
+    pub fn add_vle_pair(&mut self, v: VlePair) {
+        self.state.vle_pairs.push(v);
+    }
+
+    pub fn add_oracle_pair(&mut self, o: OraclePair) {
+        self.state.oracle_pairs.push(o);
+    }
+
+    /// `adapt.steps_per_round` adapter steps: the Bradley-Terry loss on
+    /// oracle pairs whose frames are still stored, plus (with inverse
+    /// dynamics) Eq. 6 on replay steps. Then, with `adapt.relabel_buffer`,
+    /// the VLE labels in the buffer are recomputed. Nothing without
+    /// adapters.
+    pub fn train_adapters(&mut self, replay: &ReplayBuffer, rng: &mut impl Rng) -> Result<Option<AdaptStats>> {
+        let (Some(text), Some(a)) = (self.text.clone(), self.adapters.as_mut()) else { return Ok(None) };
+        let seg_len = self.state.oracle_pairs.first().map_or(0, |p| p.left.len as usize);
+        let (mut frames, mut masses) = (Vec::new(), Vec::new());
+        for o in &self.state.oracle_pairs {
+            if o.left.len as usize != seg_len || o.right.len as usize != seg_len {
+                continue;
+            }
+            if let (Some(l), Some(r)) = (replay.segment_embeddings(&o.left), replay.segment_embeddings(&o.right)) {
+                frames.push([l, r].concat());
+                masses.push(o.right_mass);
+            }
+        }
+        let mut stats = AdaptStats { steps: a.steps(), ..AdaptStats::default() };
+        for _ in 0..self.adapt.steps_per_round {
+            let (mut f, mut y) = (Vec::new(), Vec::new());
+            if !masses.is_empty() {
+                for _ in 0..self.adapt.pair_batch.min(masses.len()) {
+                    let i = rng.gen_range(0..masses.len());
+                    f.extend_from_slice(&frames[i]);
+                    y.push(masses[i]);
+                }
+            }
+            let pairs = PairBatch { frames: &f, right_mass: &y, seg_len };
+            let inv = self.method.inverse_dynamics().then(|| replay.sample_frame_steps(rng, self.adapt.invdyn_batch));
+            let trans = inv.as_ref().map(|(now, next, actions)| TransitionBatch { now, next, actions });
+            stats = a.step(&text, Some(&pairs), trans.as_ref())?;
+        }
+        self.state.counts.last_adapt = stats;
+        if self.adapt.relabel_buffer {
+            self.relabel_vle_pairs(replay)?;
+        }
+        Ok(Some(stats))
+    }
+
+    /// Recomputes the VLE label of every buffered VLE pair whose frames
+    /// are still stored.
+    fn relabel_vle_pairs(&mut self, replay: &ReplayBuffer) -> Result<()> {
+        let mut labels = Vec::with_capacity(self.state.vle_pairs.len());
+        for v in &self.state.vle_pairs {
+            labels.push(self.label(replay, &v.left, &v.right)?.map(|x| x.1));
+        }
+        for (v, l) in self.state.vle_pairs.iter_mut().zip(labels) {
+            if let Some(l) = l {
+                v.label = l;
+            }
+        }
+        Ok(())
+    }
+
+    pub fn counts(&self) -> &RovedCounts {
+        &self.state.counts
+    }
+
+    pub(crate) fn counts_mut(&mut self) -> &mut RovedCounts {
+        &mut self.state.counts
+    }
+
+    pub fn figures(&self) -> Vec<(String, f64)> {
+        let c = &self.state.counts;
+        let b = self.bounds();
+        vec![
+            ("vle_trusted".into(), c.trusted as f64),
+            ("vle_flipped".into(), c.flipped as f64),
+            ("vle_uncertain".into(), c.uncertain as f64),
+            ("vle_oracle".into(), c.oracle as f64),
+            ("vle_labels_rejected".into(), c.rejected_labels as f64),
+            ("buffer_trusted".into(), c.buffer_trusted as f64),
+            ("buffer_flipped".into(), c.buffer_flipped as f64),
+            ("buffer_uncertain".into(), c.buffer_uncertain as f64),
+            ("tau_lower".into(), b.tau_lower as f64),
+            ("filter_rho".into(), b.rho as f64),
+            ("adapt_pref_loss".into(), c.last_adapt.pref_loss as f64),
+            ("adapt_invdyn_loss".into(), c.last_adapt.invdyn_loss as f64),
+            ("adapt_steps".into(), c.last_adapt.steps as f64),
+        ]
+    }
+}
+
+/// The ensemble-mean P_theta[sigma_1 > sigma_0] of each pair, in chunks.
+fn mean_probs(reward: &RewardEnsemble, rows: &[(&[f32], &[f32])]) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(rows.len());
+    for chunk in rows.chunks(256) {
+        let per = reward.pair_probs(chunk)?;
+        let m = per.len() as f32;
+        out.extend((0..chunk.len()).map(|i| per.iter().map(|p| p[i]).sum::<f32>() / m));
+    }
+    Ok(out)
+}
