@@ -139,7 +139,7 @@ fn every_message_round_trips() {
         check(&bytes).unwrap();
         n += 1;
     });
-    assert_eq!(n, 14);
+    assert_eq!(n, 19);
 }
 
 #[test]

@@ -327,7 +327,7 @@ impl Learner {
 
     /// The frozen VLE's reward (Eq. 3) of replay slots `idx`; 0 for a step
     /// whose frame is not embedded yet.
-    fn vle_rewards(&self, idx: &[usize]) -> Result<Vec<f32>> {
+    pub(crate) fn vle_rewards(&self, idx: &[usize]) -> Result<Vec<f32>> {
         let mut out = vec![0.0; idx.len()];
         let (mut rows, mut at) = (Vec::new(), Vec::new());
         for (k, &i) in idx.iter().enumerate() {

@@ -28,6 +28,8 @@ pub mod pairs;
 pub mod replay;
 pub mod reward_model;
 pub mod roved;
+#[cfg(test)]
+mod roved_tests;
 pub mod sac;
 pub mod stats;
 #[cfg(test)]

@@ -1,0 +1,211 @@
+//! ROVED driven to its end in the learner, with the router's own plan
+//! standing in for the router and a scripted oracle that prefers the
+//! later segment.
+
+use crate::learner::{Learner, Work};
+use crate::testing::{steps, tiny_config};
+use rand::SeedableRng;
+use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, OracleAnswer, OracleBackend, OracleOutcome, OracleReply, Preference};
+use roved_router::{Plan, Rule};
+use roved_runtime::config::{Method, RunConfig, Selection};
+
+fn cfg(method: Method) -> RunConfig {
+    let mut c = tiny_config(method);
+    c.vle.replicas = 1;
+    c.adapt.hidden = 8;
+    c.adapt.out = 4;
+    c.adapt.invdyn_hidden = 4;
+    c.adapt.steps_per_round = 5;
+    c.adapt.pair_batch = 4;
+    c.adapt.invdyn_batch = 16;
+    c
+}
+
+/// Frame embeddings (dim 4) of steps `from..to`: the progress in an
+/// episode in the first coordinate.
+fn frames(from: u64, to: u64) -> FrameEmbeddings {
+    let seqs: Vec<u64> = (from..to).collect();
+    let data = seqs.iter().flat_map(|&s| [(s % 50) as f32 / 50.0, 1.0, 0.5, -0.5]).collect();
+    FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 4, data: roved_proto::Floats(data), replica: "r".into(), backbone: "test".into() }
+}
+
+/// The oracle: the later segment of the two wins.
+fn oracle(req: &roved_proto::OracleRequest, used: u64) -> OracleReply {
+    let answers = req
+        .pairs
+        .iter()
+        .map(|p| {
+            let pref = if p.right.start_seq % 50 > p.left.start_seq % 50 { Preference::Right } else { Preference::Left };
+            OracleAnswer { pair_id: p.pair_id, outcome: OracleOutcome::Answered(pref) }
+        })
+        .collect();
+    OracleReply { request_id: req.request_id, backend: OracleBackend::Scripted, answers, used: used + req.pairs.len() as u64, budget: 30 }
+}
+
+struct Run {
+    rounds: Vec<(LabelRequest, Plan, LabelBatch)>,
+}
+
+fn drive(l: &mut Learner, rule: &Rule) -> Run {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let (mut used, mut rounds) = (0, Vec::new());
+    loop {
+        match l.poll().unwrap() {
+            Work::Finished => return Run { rounds },
+            Work::Idle => {
+                let r = l.received();
+                let to = (r + 37).min(l.allowed_env_steps()).min(1000);
+                l.add_transitions(&steps(r, to)).unwrap();
+                l.add_embeddings(&frames(r, to));
+            }
+            Work::Query(req) => {
+                let plan = Plan::decide(&req, rule, Some(30 - used), &mut rng).unwrap();
+                let oreq = plan.oracle_request();
+                let reply = (!oreq.pairs.is_empty()).then(|| oracle(&oreq, used));
+                used = reply.as_ref().map_or(used, |r| r.used);
+                let batch = plan.labels(reply.as_ref(), (used, 30));
+                assert!(l.apply_labels(&batch).unwrap().is_some());
+                rounds.push((req, plan, batch));
+            }
+            Work::Stepped { .. } => {}
+        }
+    }
+}
+
+const RULE: Rule = Rule { oracle_fraction: 0.25, selection: Selection::LargestLoss, random_oracle: false };
+
+#[test]
+fn roved_labels_rounds_with_the_vle_sends_at_most_a_quarter_to_the_oracle_and_trains_the_adapters() {
+    let mut l = Learner::new(&cfg(Method::Roved), 3, 2).unwrap();
+    assert!(l.needs_instruction());
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    let run = drive(&mut l, &RULE);
+    // Rounds at 200 (oracle only, 10 pairs), 500 and 800 (8 VLE pairs each).
+    assert_eq!(run.rounds.len(), 3);
+    let (first, first_plan, _) = &run.rounds[0];
+    assert!(first.filter.is_none());
+    assert_eq!(first_plan.count(roved_router::Decision::Oracle), 10);
+    for (req, plan, batch) in &run.rounds[1..] {
+        let f = req.filter.as_ref().expect("later rounds carry evidence");
+        assert_eq!((req.pairs.len(), f.pairs.len()), (8, 8));
+        assert!(plan.count(roved_router::Decision::Oracle) <= 2, "at most 0.25 N");
+        assert_eq!(batch.labels.len(), 8);
+        for e in &f.pairs {
+            assert_eq!(e.loss, roved_pref::filter::loss(e.vle_label, e.p_right));
+        }
+    }
+    // Every pair of a round is in the buffer: 10 + 8 + 8.
+    assert_eq!(l.prefs().len(), 26);
+    let c = *l.roved().counts();
+    assert_eq!(c.trusted + c.flipped + c.uncertain + c.oracle, 16);
+    assert_eq!(c.rejected_labels, 0);
+    assert!(l.feedback().oracle_used() <= 10 + 4);
+    // Every VLE pair was judged with the last round's thresholds.
+    assert_eq!(c.buffer_trusted + c.buffer_flipped + c.buffer_uncertain, 16 - c.oracle);
+    assert_eq!(l.prefs().active(), 26 - c.buffer_uncertain as usize);
+    // Three rounds of 5 adapter steps.
+    assert_eq!(l.roved().adapters().unwrap().steps(), 15);
+    assert!(c.last_adapt.invdyn_loss > 0.0 && c.last_adapt.pref_loss > 0.0);
+}
+
+#[test]
+fn a_label_contradicting_the_evidence_is_rejected() {
+    let mut l = Learner::new(&cfg(Method::Roved), 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut used = 0;
+    loop {
+        match l.poll().unwrap() {
+            Work::Idle => {
+                let r = l.received();
+                let to = (r + 37).min(l.allowed_env_steps());
+                l.add_transitions(&steps(r, to)).unwrap();
+                l.add_embeddings(&frames(r, to));
+            }
+            Work::Query(req) => {
+                let plan = Plan::decide(&req, &RULE, None, &mut rng).unwrap();
+                let oreq = plan.oracle_request();
+                let reply = (!oreq.pairs.is_empty()).then(|| oracle(&oreq, used));
+                used = reply.as_ref().map_or(used, |r| r.used);
+                let mut batch = plan.labels(reply.as_ref(), (used, 30));
+                if req.filter.is_some() {
+                    // A hostile router: a "trusted" label that is not the VLE's, and a pair twice.
+                    let e = req.filter.as_ref().unwrap().pairs[0];
+                    batch.labels[0].source = roved_proto::LabelSource::Vle;
+                    batch.labels[0].preference = Some(if e.vle_label == 1.0 { Preference::Left } else { Preference::Right });
+                    batch.labels.push(batch.labels[1]);
+                    l.apply_labels(&batch).unwrap();
+                    assert_eq!(l.roved().counts().rejected_labels, 2);
+                    assert_eq!(l.prefs().len(), 10 + 7);
+                    return;
+                }
+                l.apply_labels(&batch).unwrap();
+            }
+            _ => {}
+        }
+    }
+}
+
+#[test]
+fn the_frozen_ablation_labels_with_eq_3_and_trains_no_adapters() {
+    let mut l = Learner::new(&cfg(Method::RovedFrozen), 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    assert!(l.roved().adapters().is_none());
+    let run = drive(&mut l, &RULE);
+    assert_eq!(run.rounds.len(), 3);
+    // Eq. 3 on these frames: the later segment has the larger return.
+    for (req, _, _) in &run.rounds[1..] {
+        for (p, e) in req.pairs.iter().zip(&req.filter.as_ref().unwrap().pairs) {
+            let (a, b) = (p.left.start_seq % 50, p.right.start_seq % 50);
+            let want = if b > a { 1.0 } else if b < a { 0.0 } else { 0.5 };
+            assert_eq!(e.vle_label, want, "{p:?} {e:?}");
+        }
+    }
+}
+
+#[test]
+fn vle_reward_trains_sac_on_the_cosine_reward_without_any_oracle() {
+    let mut l = Learner::new(&cfg(Method::VleReward), 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    let run = drive(&mut l, &RULE);
+    assert!(run.rounds.is_empty());
+    assert_eq!(l.sac().updates(), 900);
+    // A step's reward is the cosine of its frame with the sentence: (p, 1, .5, -.5) . (1, 0, 0, 0) / |.|.
+    let r = l.vle_rewards(&[l.replay().slot_of(0, 25).unwrap()]).unwrap()[0];
+    let want = 0.5 / (0.25f32 + 1.0 + 0.25 + 0.25).sqrt();
+    assert!((r - want).abs() < 1e-5, "{r} vs {want}");
+}
+
+#[test]
+fn the_roved_state_survives_a_checkpoint_and_adapters_transfer_to_another_run() {
+    let c = cfg(Method::Roved);
+    let mut l = Learner::new(&c, 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    drive(&mut l, &RULE);
+    let dir = std::env::temp_dir().join(format!("roved-transfer-{}", std::process::id()));
+    l.save_checkpoint(&dir.join("checkpoints").join("latest")).unwrap();
+    l.save_weights(&dir.join("checkpoints").join("final")).unwrap();
+    let mut back = Learner::new(&c, 3, 2).unwrap();
+    back.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    back.load_checkpoint(&dir.join("checkpoints").join("latest")).unwrap();
+    assert_eq!(back.roved().state, l.roved().state);
+    assert_eq!(back.prefs().active(), l.prefs().active());
+    let x = [0.3, 1.0, 0.5, -0.5];
+    let ours = l.roved().frame_rewards(&x).unwrap();
+    assert_eq!(back.roved().frame_rewards(&x).unwrap(), ours);
+
+    // Transfer: a new run starts its adapters from this one's final weights.
+    let mut t = cfg(Method::Roved);
+    t.adapt.init_from = dir.display().to_string();
+    let mut target = Learner::new(&t, 3, 2).unwrap();
+    target.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    assert_eq!(target.roved().frame_rewards(&x).unwrap(), ours, "the source's adapters");
+    let mut fresh = Learner::new(&cfg(Method::Roved), 3, 2).unwrap();
+    fresh.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    assert_ne!(fresh.roved().frame_rewards(&x).unwrap(), ours, "random adapters differ");
+    // A source of another backbone is refused, naming the file and the fix.
+    let mut other = Learner::new(&t, 3, 2).unwrap();
+    let e = other.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "clip-rn50").unwrap_err().to_string();
+    assert!(e.contains("adapt.init_from") && e.contains("adapters.json") && e.contains("\"clip-rn50\""), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
