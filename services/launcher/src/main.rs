@@ -284,8 +284,11 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
 /// labels used so far; an undecodable sample is skipped.
 fn record_eval(s: &zenoh::sample::Sample, csv: &mut MetricsCsv, summary: &Mutex<Summary>, started: Instant) -> anyhow::Result<Option<EvalResult>> {
     let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) else { return Ok(None) };
-    let used = summary.lock().unwrap().figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
-    csv.row(&e, used, started.elapsed().as_secs_f64())?;
+    let sm = summary.lock().unwrap();
+    let used = sm.figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
+    let vle: Vec<Option<f64>> = roved_launcher::rundir::VLE_FIGURES.iter().map(|(svc, f)| sm.figure(svc, f)).collect();
+    drop(sm);
+    csv.row(&e, used, started.elapsed().as_secs_f64(), &vle)?;
     Ok(Some(e))
 }
 

@@ -5,7 +5,24 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
 
-pub const METRICS_HEADER: &str = "env_steps,eval_success_rate,mean_episode_return,oracle_labels_used,wall_s,policy_version";
+pub const METRICS_HEADER: &str = "env_steps,eval_success_rate,mean_episode_return,oracle_labels_used,wall_s,policy_version,vle_trusted,vle_flipped,vle_uncertain,vle_oracle,trusted_precision,flipped_precision,vle_label_accuracy";
+
+/// The header before ROVED's columns (older runs' files read the same).
+const METRICS_HEADER_V1: &str = "env_steps,eval_success_rate,mean_episode_return,oracle_labels_used,wall_s,policy_version";
+
+/// ROVED's columns of a row: the learner's counts of the router's
+/// decisions so far and, with the scripted oracle, the agreement of the
+/// trusted, flipped and VLE labels with the ground truth (diagnostics that
+/// never reach the learner). Empty where a run has none.
+pub const VLE_FIGURES: [(&str, &str); 7] = [
+    ("learner", "vle_trusted"),
+    ("learner", "vle_flipped"),
+    ("learner", "vle_uncertain"),
+    ("learner", "vle_oracle"),
+    ("router", "trusted_precision"),
+    ("router", "flipped_precision"),
+    ("router", "vle_label_accuracy"),
+];
 
 /// `metrics.csv`: one row per evaluation.
 pub struct MetricsCsv {
@@ -24,8 +41,10 @@ impl MetricsCsv {
         Ok(MetricsCsv { file: std::fs::OpenOptions::new().append(true).open(path)? })
     }
 
-    pub fn row(&mut self, e: &EvalResult, oracle_used: u64, wall_s: f64) -> std::io::Result<()> {
-        writeln!(self.file, "{},{:.4},{:.3},{},{:.1},{}", e.env_steps, e.success_rate, e.mean_return, oracle_used, wall_s, e.policy_version)?;
+    /// One evaluation's row; `vle` holds the [`VLE_FIGURES`] (none: empty).
+    pub fn row(&mut self, e: &EvalResult, oracle_used: u64, wall_s: f64, vle: &[Option<f64>]) -> std::io::Result<()> {
+        let extra: Vec<String> = (0..VLE_FIGURES.len()).map(|i| vle.get(i).copied().flatten().filter(|v| v.is_finite()).map(|v| format!("{v}")).unwrap_or_default()).collect();
+        writeln!(self.file, "{},{:.4},{:.3},{},{:.1},{},{}", e.env_steps, e.success_rate, e.mean_return, oracle_used, wall_s, e.policy_version, extra.join(","))?;
         self.file.flush()
     }
 }
@@ -43,7 +62,7 @@ pub struct Row {
 pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut lines = text.lines();
-    if lines.next() != Some(METRICS_HEADER) {
+    if !matches!(lines.next(), Some(METRICS_HEADER | METRICS_HEADER_V1)) {
         return Err(format!("{}: not a roved metrics.csv (header differs)", path.display()));
     }
     lines
@@ -123,7 +142,9 @@ mod tests {
         let p = dir.join("metrics.csv");
         let mut m = MetricsCsv::create(&p).unwrap();
         let e = EvalResult { actor: 0, env_steps: 10_000, policy_version: 9, episodes: 10, success_rate: 0.8, mean_return: 1234.5 };
-        m.row(&e, 250, 61.0).unwrap();
+        m.row(&e, 250, 61.0, &[Some(10.0), Some(2.0), None, Some(3.0), Some(0.9), Some(f64::NAN), Some(0.5)]).unwrap();
+        let text = std::fs::read_to_string(&p).unwrap();
+        assert!(text.ends_with(",9,10,2,,3,0.9,,0.5\n"), "{text}");
         let rows = read_metrics(&p).unwrap();
         assert_eq!(rows, vec![Row { env_steps: 10_000, success: 0.8, mean_return: 1234.5, oracle_used: 250, wall_s: 61.0 }]);
         let line = report_line("a", &rows, 0.8);

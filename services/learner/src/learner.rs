@@ -76,6 +76,8 @@ pub struct Learner {
     pub(crate) roved: Roved,
     embeddings: EmbeddingJoin,
     stats: Stats,
+    /// Since when a due ROVED round waits for frame embeddings.
+    frame_wait: Option<Instant>,
 }
 
 impl Learner {
@@ -95,6 +97,7 @@ impl Learner {
             roved: Roved::new(cfg.run.method, &cfg.filter, &cfg.adapt),
             embeddings: EmbeddingJoin::default(),
             stats: Stats::default(),
+            frame_wait: None,
             cfg: cfg.clone(),
         })
     }
@@ -257,6 +260,9 @@ impl Learner {
                 let warm = self.warmup_end();
                 let room = self.prefs.len() < self.cfg.filter.total_prefs;
                 if let Some(first) = self.feedback.due(s, warm).filter(|_| room) {
+                    if !self.frames_ready() {
+                        return Ok(Work::Idle);
+                    }
                     if let Some(req) = self.start_round(s, first)? {
                         // Waiting, step s is done once the labels are in;
                         // training on, it is done now.
@@ -273,6 +279,23 @@ impl Learner {
         self.feedback.step();
         self.processed += 1;
         Ok(Work::Stepped { updates })
+    }
+
+    /// Whether a due round may start: always without VLE labels; with them,
+    /// once every stored step has its frame embedding (the labellers lag
+    /// the actor a little), or after waiting `vle.drain_timeout_s`, when
+    /// the round samples among the steps embedded by then.
+    fn frames_ready(&mut self) -> bool {
+        if !self.cfg.run.method.vle_labels() {
+            return true;
+        }
+        let since = *self.frame_wait.get_or_insert_with(Instant::now);
+        let ready = self.missing_embeddings() == 0 || since.elapsed().as_secs_f64() >= self.cfg.vle.drain_timeout_s;
+        if ready {
+            self.stats.timing.frame_wait += since.elapsed();
+            self.frame_wait = None;
+        }
+        ready
     }
 
     /// PEBBLE's update(s) of step `s` (entropy reward during the
@@ -438,6 +461,7 @@ impl Learner {
     fn take_filtered(&mut self, pending: &crate::feedback::Pending, evidence: &FilterEvidence, batch: &LabelBatch) -> Result<()> {
         let by_id: HashMap<u64, &roved_proto::PairEvidence> = evidence.pairs.iter().map(|e| (e.pair_id, e)).collect();
         let mut seen = std::collections::HashSet::new();
+        let mut known = HashMap::new();
         for label in &batch.labels {
             let (Some((l, r)), Some(ev)) = (pending.segments.get(&label.pair_id), by_id.get(&label.pair_id)) else {
                 self.roved.counts_mut().rejected_labels += 1;
@@ -466,10 +490,11 @@ impl Learner {
                     continue;
                 }
             }
+            known.insert(self.prefs.len(), ev.loss);
             self.roved.add_vle_pair(VlePair { pref: self.prefs.len(), left: l.at, right: r.at, label: y });
             self.prefs.push(&l.rows, &r.rows, y);
         }
-        self.roved.refilter(&mut self.prefs, &self.reward, &evidence.thresholds)
+        self.roved.refilter(&mut self.prefs, &self.reward, &evidence.thresholds, &known)
     }
 
     /// Gives up on the pending round (no labels came): training goes on and

@@ -9,12 +9,11 @@
 //!   label requests that never stall it, and [`cadence`] (weights and
 //!   checkpoints);
 //! - ROVED (paper Sec. IV): [`roved`] (VLE labels, the filter's evidence
-//!   and the buffer's re-filtering) and [`adapters`] (G_L, G_I and the
-//!   inverse-dynamics head);
+//!   and the buffer's re-filtering), with the adapters G_L, G_I and the
+//!   inverse-dynamics head of `roved_vle::adapters`;
 //! - the maths: [`replay`], [`sac`], [`entropy`], [`reward_model`],
 //!   [`pairs`]; persistence: [`checkpoint`].
 
-pub mod adapters;
 pub mod bench;
 pub mod cadence;
 pub mod checkpoint;

@@ -109,7 +109,7 @@ async fn instruction(svc: &Service) -> anyhow::Result<Option<TextEmbeddings>> {
         if svc.shutdown.is_triggered() {
             return Ok(None);
         }
-        match svc.ask::<_, TextEmbeddings>(&svc.keys.labeller_text(), &req, Duration::from_secs(30)).await {
+        match svc.ask::<_, TextEmbeddings>(&svc.keys.labeller_text(), &req, Duration::from_secs(5)).await {
             Ok(t) if t.dim > 0 && t.data.0.len() == t.dim as usize => {
                 tracing::info!(sentence, dim = t.dim, backbone = t.backbone, "task sentence embedded");
                 return Ok(Some(t));

@@ -7,7 +7,7 @@
 //! [`roved_nn::fused`] with the loss gradient written out, and candle's
 //! autograd over [`bt_loss`]; a test checks they agree step by step.
 
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::Rng;
 use rayon::prelude::*;
@@ -90,23 +90,7 @@ impl PreferenceBuffer {
     }
 }
 
-/// Bradley-Terry cross-entropy (Eq. 1-2). `returns` is `[batch, 2]`, the
-/// summed rewards of (sigma_0, sigma_1); `right_mass` is y(1), `[batch]`.
-/// Returns the mean over the batch of
-/// `-(y(0) ln P[sigma_0 > sigma_1] + y(1) ln P[sigma_1 > sigma_0])`,
-/// where P is the softmax of the two returns.
-pub fn bt_loss(returns: &Tensor, right_mass: &Tensor) -> Result<Tensor> {
-    let logp = candle_nn::ops::log_softmax(returns, D::Minus1)?;
-    let y1 = right_mass.unsqueeze(1)?;
-    let y0 = (y1.ones_like()? - &y1)?;
-    let y = Tensor::cat(&[&y0, &y1], 1)?;
-    (y * logp)?.sum(1)?.mean_all()?.neg()
-}
-
-/// P[sigma_1 > sigma_0] from the two returns (Eq. 1).
-pub fn prob_right(returns: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::softmax(returns, D::Minus1)?.narrow(1, 1, 1)?.squeeze(1)
-}
+pub use roved_nn::bt::{bt_loss, prob_right};
 
 /// The ensemble's members on one engine (`compute.engine`).
 enum Members {

@@ -15,7 +15,7 @@
 //!   with the new adapters (`adapt.relabel_buffer`), where the replay
 //!   buffer still holds their frames.
 
-use crate::adapters::{AdaptStats, AdapterShape, Adapters, PairBatch, TransitionBatch};
+use roved_vle::adapters::{AdaptStats, AdapterParams, AdapterShape, Adapters, PairBatch, TransitionBatch};
 use crate::replay::ReplayBuffer;
 use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
 use crate::LearnerError;
@@ -24,6 +24,7 @@ use roved_pref::filter::{self, Bounds, FilterParams, LossStats, Verdict};
 use roved_proto::{FilterEvidence, PairEvidence, SegmentPair, SegmentRef, Thresholds};
 use roved_runtime::config::{AdaptConfig, FilterConfig, Method};
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::path::Path;
 
 type Result<T> = std::result::Result<T, LearnerError>;
@@ -127,7 +128,8 @@ impl Roved {
                 out: self.adapt.out,
                 invdyn_hidden: self.adapt.invdyn_hidden,
             };
-            let mut a = Adapters::new(&self.adapt, shape)?;
+            let params = AdapterParams { lr: self.adapt.lr, invdyn_weight: self.adapt.invdyn_weight, temperature: self.adapt.temperature };
+            let mut a = Adapters::new(&params, shape)?;
             if !self.adapt.init_from.is_empty() {
                 let dir = Path::new(&self.adapt.init_from).join("checkpoints").join("final");
                 a.load(&dir).map_err(|e| LearnerError::Instruction(format!("adapt.init_from = {:?}: {e}", self.adapt.init_from)))?;
@@ -206,15 +208,21 @@ impl Roved {
     /// thresholds) against the reward model as it is: trusted pairs train
     /// with the VLE label, flipped ones with 1 - y, uncertain ones not at
     /// all. Then updates the running statistics with the losses below
-    /// tau_lower (RIME).
-    pub fn refilter(&mut self, prefs: &mut PreferenceBuffer, reward: &RewardEnsemble, t: &Thresholds) -> Result<()> {
+    /// tau_lower (RIME). The round's new pairs (`known`: preference-buffer
+    /// index to loss) keep the loss of their evidence, so that they are
+    /// trained exactly as the router decided.
+    pub fn refilter(&mut self, prefs: &mut PreferenceBuffer, reward: &RewardEnsemble, t: &Thresholds, known: &HashMap<usize, f32>) -> Result<()> {
         let b = bounds(t);
-        let rows: Vec<(&[f32], &[f32])> = self.state.vle_pairs.iter().map(|v| prefs.pair_rows(v.pref)).collect();
-        let probs = mean_probs(reward, &rows)?;
+        let old: Vec<&VlePair> = self.state.vle_pairs.iter().filter(|v| !known.contains_key(&v.pref)).collect();
+        let rows: Vec<(&[f32], &[f32])> = old.iter().map(|v| prefs.pair_rows(v.pref)).collect();
+        let mut probs = mean_probs(reward, &rows)?.into_iter();
         let (mut trusted_losses, mut counts) = (Vec::new(), [0u64; 3]);
-        let mut updates = Vec::with_capacity(probs.len());
-        for (v, p) in self.state.vle_pairs.iter().zip(probs) {
-            let l = filter::loss(v.label, p);
+        let mut updates = Vec::with_capacity(self.state.vle_pairs.len());
+        for v in &self.state.vle_pairs {
+            let l = match known.get(&v.pref) {
+                Some(&l) => l,
+                None => filter::loss(v.label, probs.next().unwrap_or(0.5)),
+            };
             if l < b.tau_lower {
                 trusted_losses.push(l);
             }

@@ -17,6 +17,8 @@ pub struct Timing {
     pub pair_sampling: Duration,
     /// ROVED's adapter training.
     pub adapt: Duration,
+    /// ROVED rounds waiting for the last frame embeddings.
+    pub frame_wait: Duration,
 }
 
 /// The learner's running statistics.
@@ -61,6 +63,7 @@ impl Stats {
             ("relabel_s".into(), t.relabel.as_secs_f64()),
             ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
             ("adapt_s".into(), t.adapt.as_secs_f64()),
+            ("frame_wait_s".into(), t.frame_wait.as_secs_f64()),
         ]
     }
 }

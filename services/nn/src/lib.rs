@@ -7,6 +7,7 @@
 //! - [`snapshot`]: model weights to and from the wire's
 //!   [`roved_proto::WeightSnapshot`].
 
+pub mod bt;
 pub mod fused;
 pub mod mlp;
 pub mod policy;

@@ -295,10 +295,11 @@ pub struct Agreement {
 }
 
 impl Agreement {
-    /// Scores a round's records (pairs without truth are skipped).
+    /// Scores a round's records; pairs without truth, or whose true
+    /// returns tie, are skipped.
     pub fn add(&mut self, records: &[DecisionRecord]) {
         for r in records {
-            let Some(truth) = r.truth_label else { continue };
+            let Some(truth) = r.truth_label.filter(|&t| t != 0.5) else { continue };
             if let Some(v) = r.vle_label {
                 self.vle.1 += 1;
                 self.vle.0 += u64::from(v == truth);

@@ -140,8 +140,8 @@ fn the_decision_log_has_one_record_per_pair_matching_the_labels_and_scores_again
         budget: 10,
     };
     let batch = plan.labels(Some(&reply), (0, 0));
-    // Truth: right wins on every pair but the second.
-    let truth = TruthReply { returns: (0..8).map(|i| Some(if i == 1 { [2.0, 1.0] } else { [1.0, 2.0] })).collect() };
+    // Truth: right wins on every pair but the second; the last is a tie.
+    let truth = TruthReply { returns: (0..8).map(|i| Some(if i == 1 { [2.0, 1.0] } else if i == 7 { [1.0, 1.0] } else { [1.0, 2.0] })).collect() };
     let records = plan.records(&batch, Some(&truth));
     assert_eq!(records.len(), 8);
     for (r, l) in records.iter().zip(&batch.labels) {
@@ -155,12 +155,14 @@ fn the_decision_log_has_one_record_per_pair_matching_the_labels_and_scores_again
     assert!(oracle.iter().all(|r| r.oracle_label == Some(0.0) && r.oracle_outcome == "answered"));
     let mut a = Agreement::default();
     a.add(&records);
-    // Trusted: pairs 0, 5, 6, 7, all right as the truth says; flipped:
-    // pair 1, left as the truth says; the VLE (always right) is wrong on pair 1 only.
-    assert_eq!(a.trusted, (4, 4));
+    // Trusted: pairs 0, 5, 6, right as the truth says (7 is a tie: not
+    // scored); flipped: pair 1, left as the truth says; the VLE (always
+    // right) is wrong on pair 1 only.
+    assert_eq!(records[7].truth_label, Some(0.5));
+    assert_eq!(a.trusted, (3, 3));
     assert_eq!(a.flipped, (1, 1));
-    assert_eq!(a.vle, (7, 8));
-    assert_eq!(Agreement::rate(a.vle), 7.0 / 8.0);
+    assert_eq!(a.vle, (6, 7));
+    assert_eq!(Agreement::rate(a.vle), 6.0 / 7.0);
     assert!(Agreement::rate((0, 0)).is_nan());
     let line = serde_json::to_string(&records[0]).unwrap();
     assert!(line.contains("\"decision\":\"vle\"") && line.contains("\"start_seq\":0"), "{line}");

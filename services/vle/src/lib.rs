@@ -4,8 +4,10 @@
 //! Hugging Face layout ([`clip::HfClip`]) with its image preprocessing
 //! ([`preprocess`]), and CLIP's modified ResNet image tower of RN50, LIV and
 //! DecisionNCE ([`rn50::ModifiedResNet`]), and the pretrained sentence
-//! encoder all-MiniLM-L6-v2 ([`minilm::SentenceEncoder`]).
+//! encoder all-MiniLM-L6-v2 ([`minilm::SentenceEncoder`]); and ROVED's
+//! trainable adapters on top of any backbone ([`adapters::Adapters`]).
 
+pub mod adapters;
 pub mod backbone;
 pub mod clip;
 pub mod minilm;

@@ -13,11 +13,10 @@
 //! `128 -> 64 -> action` with ReLU (Sec. V-A); Adam, lr 3e-4. The frozen
 //! backbone is never touched: its embeddings are inputs.
 
-use crate::reward_model::bt_loss;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use roved_nn::bt::bt_loss;
 use roved_nn::{Activation, Mlp};
-use roved_runtime::config::AdaptConfig;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -51,6 +50,23 @@ pub struct TransitionBatch<'a> {
     pub actions: &'a [f32],
 }
 
+/// How the adapters learn (`adapt.lr`, `adapt.invdyn_weight`,
+/// `adapt.temperature`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdapterParams {
+    pub lr: f64,
+    /// Weight of the inverse-dynamics loss against the preference loss.
+    pub invdyn_weight: f64,
+    /// The Bradley-Terry logits are the VLE returns divided by this.
+    pub temperature: f64,
+}
+
+impl Default for AdapterParams {
+    fn default() -> Self {
+        AdapterParams { lr: 3e-4, invdyn_weight: 1.0, temperature: 1.0 }
+    }
+}
+
 /// The losses of one step (0 where a part had no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct AdaptStats {
@@ -61,7 +77,7 @@ pub struct AdaptStats {
 
 pub struct Adapters {
     shape: AdapterShape,
-    cfg: AdaptConfig,
+    cfg: AdapterParams,
     device: Device,
     vars: VarMap,
     g_l: Mlp,
@@ -76,7 +92,7 @@ pub const WEIGHTS_FILE: &str = "adapters.safetensors";
 pub const SHAPE_FILE: &str = "adapters.json";
 
 impl Adapters {
-    pub fn new(cfg: &AdaptConfig, shape: AdapterShape) -> Result<Self> {
+    pub fn new(cfg: &AdapterParams, shape: AdapterShape) -> Result<Self> {
         let device = Device::Cpu;
         let vars = VarMap::new();
         let vb = VarBuilder::from_varmap(&vars, DType::F32, &device);
@@ -84,7 +100,7 @@ impl Adapters {
         let g_i = Mlp::new(vb.pp("g_i"), shape.image_dim, shape.hidden, 1, shape.out, Activation::Relu, Activation::Identity)?;
         let f = Mlp::new(vb.pp("f"), 2 * shape.out, shape.invdyn_hidden, 1, shape.act_dim, Activation::Relu, Activation::Identity)?;
         let opt = AdamW::new(vars.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
-        Ok(Adapters { shape, cfg: cfg.clone(), device, vars, g_l, g_i, f, opt, steps: 0 })
+        Ok(Adapters { shape, cfg: *cfg, device, vars, g_l, g_i, f, opt, steps: 0 })
     }
 
     pub fn shape(&self) -> &AdapterShape {
@@ -232,7 +248,7 @@ mod tests {
 
     #[test]
     fn rewards_are_cosines_of_the_adapted_embeddings() {
-        let a = Adapters::new(&AdaptConfig::default(), shape()).unwrap();
+        let a = Adapters::new(&AdapterParams::default(), shape()).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let (text, frames) = (random(&mut rng, 6), random(&mut rng, 15));
         let r = a.rewards(&frames, &text).unwrap();
@@ -260,7 +276,7 @@ mod tests {
 
     #[test]
     fn the_gradients_of_both_losses_are_the_finite_differences() {
-        let cfg = AdaptConfig { invdyn_weight: 0.7, temperature: 0.5, ..AdaptConfig::default() };
+        let cfg = AdapterParams { invdyn_weight: 0.7, temperature: 0.5, ..AdapterParams::default() };
         let a = Adapters::new(&cfg, shape()).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
         let text = random(&mut rng, 6);
@@ -289,7 +305,7 @@ mod tests {
     #[test]
     fn training_on_labelled_pairs_ranks_them_and_inverse_dynamics_learns_the_action() {
         let s = AdapterShape { text_dim: 3, image_dim: 3, act_dim: 1, ..shape() };
-        let cfg = AdaptConfig { lr: 1e-2, ..AdaptConfig::default() };
+        let cfg = AdapterParams { lr: 1e-2, ..AdapterParams::default() };
         let mut a = Adapters::new(&cfg, s).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let text = [1.0, 0.0, 0.0];
@@ -324,13 +340,13 @@ mod tests {
     #[test]
     fn saved_adapters_load_and_another_backbone_is_refused() {
         let dir = std::env::temp_dir().join(format!("roved-adapters-{}", std::process::id()));
-        let a = Adapters::new(&AdaptConfig::default(), shape()).unwrap();
+        let a = Adapters::new(&AdapterParams::default(), shape()).unwrap();
         a.save(&dir).unwrap();
-        let mut b = Adapters::new(&AdaptConfig::default(), shape()).unwrap();
+        let mut b = Adapters::new(&AdapterParams::default(), shape()).unwrap();
         b.load(&dir).unwrap();
         let (x, t) = ([0.1, 0.2, 0.3, 0.4, 0.5], [1.0, 0.0, 0.0, 0.5, 0.0, 0.0]);
         assert_eq!(a.rewards(&x, &t).unwrap(), b.rewards(&x, &t).unwrap());
-        let mut other = Adapters::new(&AdaptConfig::default(), AdapterShape { backbone: "clip-rn50".into(), ..shape() }).unwrap();
+        let mut other = Adapters::new(&AdapterParams::default(), AdapterShape { backbone: "clip-rn50".into(), ..shape() }).unwrap();
         let e = other.load(&dir).unwrap_err().to_string();
         assert!(e.contains("adapters.json") && e.contains("\"test\"") && e.contains("\"clip-rn50\"") && e.contains("adapt.init_from"), "{e}");
         let e = other.load(&dir.join("missing")).unwrap_err().to_string();
