@@ -192,6 +192,20 @@ impl Adapters {
         Ok(())
     }
 
+    /// The adapters saved in `dir` by [`Adapters::save`], whatever their
+    /// shape (for inspection and the VLE report; training parameters are
+    /// the defaults).
+    pub fn from_dir(dir: &Path) -> std::result::Result<Self, AdapterFileError> {
+        let path = dir.join(SHAPE_FILE);
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("{e} (a ROVED run writes it at its end)") })?;
+        let shape: AdapterShape =
+            serde_json::from_str(&text).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("not an adapter shape: {e}") })?;
+        let mut a = Adapters::new(&AdapterParams::default(), shape).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        a.load(dir)?;
+        Ok(a)
+    }
+
     /// Writes the weights and their shape into `dir`.
     pub fn save(&self, dir: &Path) -> std::result::Result<(), AdapterFileError> {
         std::fs::create_dir_all(dir).map_err(|e| AdapterFileError::Io { path: dir.display().to_string(), message: e.to_string() })?;
@@ -344,8 +358,11 @@ mod tests {
         a.save(&dir).unwrap();
         let mut b = Adapters::new(&AdapterParams::default(), shape()).unwrap();
         b.load(&dir).unwrap();
+        let c = Adapters::from_dir(&dir).unwrap();
+        assert_eq!(c.shape(), a.shape());
         let (x, t) = ([0.1, 0.2, 0.3, 0.4, 0.5], [1.0, 0.0, 0.0, 0.5, 0.0, 0.0]);
         assert_eq!(a.rewards(&x, &t).unwrap(), b.rewards(&x, &t).unwrap());
+        assert_eq!(a.rewards(&x, &t).unwrap(), c.rewards(&x, &t).unwrap());
         let mut other = Adapters::new(&AdapterParams::default(), AdapterShape { backbone: "clip-rn50".into(), ..shape() }).unwrap();
         let e = other.load(&dir).unwrap_err().to_string();
         assert!(e.contains("adapters.json") && e.contains("\"test\"") && e.contains("\"clip-rn50\"") && e.contains("adapt.init_from"), "{e}");

@@ -24,6 +24,7 @@ use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_vle::minilm::SentenceEncoder;
 use roved_vle::pretrain::{pretrain, Kind, PretrainConfig, TrainEpisode};
 use roved_vle::tasks::{pretraining_tasks, sentence, validation_tasks, EVAL_TASKS, SENTENCES};
+use roved_vle::adapters::Adapters;
 use roved_vle::{Backbone, BackboneSpec};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -43,7 +44,7 @@ enum Plan {
     /// Pretraining: 2 expert, noisy 0.3, noisy 1.0, random; a frame every 5 steps.
     Train,
 
-    /// Report: 2 expert, 2 noisy 0.5, 2 random; every step.
+    /// Report: 5 distinct expert, 2 noisy 0.5, 2 random; every step.
     Report,
 }
 
@@ -103,11 +104,17 @@ enum Cmd {
         pairs: usize,
         #[arg(long, default_value_t = 2)]
         jobs: usize,
-        #[arg(long, default_value_t = 7)]
-        seed: u64,
+        /// Seeds of the rollouts (each its own data in `<data>/seed-<s>`);
+        /// the report gives the mean and spread over them.
+        #[arg(long, value_delimiter = ',', default_value = "7,8,9")]
+        seeds: Vec<u64>,
         /// Which tasks: the 8 evaluation tasks, or the 8 held-out validation tasks.
         #[arg(long, value_enum, default_value = "eval")]
         tasks: TaskSet,
+        /// A ROVED run directory: its adapted VLE (`checkpoints/final/adapters.*`)
+        /// is reported next to the frozen one.
+        #[arg(long)]
+        run: Option<PathBuf>,
     },
     /// Frames rendered and embedded per second by `replicas` processes at once.
     Throughput {
@@ -136,12 +143,12 @@ fn main() -> anyhow::Result<()> {
             let cfg = PretrainConfig { steps, seed, ..Default::default() };
             run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation)
         }
-        Cmd::Report { venv, weights, data, out, pairs, jobs, seed, tasks } => {
+        Cmd::Report { venv, weights, data, out, pairs, jobs, seeds, tasks, run } => {
             let list = match tasks {
                 TaskSet::Eval => EVAL_TASKS.to_vec(),
                 TaskSet::Validation => validation_tasks(),
             };
-            run_report(&venv, &weights, &data, &out, &list, pairs, jobs, seed)
+            run_report(&ReportArgs { venv: &venv, weights: &weights, data: &data, out: &out, pairs, jobs, run: run.as_deref() }, &list, &seeds)
         }
         Cmd::Throughput { venv, backbone, weights, frames, replicas, worker } => {
             if worker {
@@ -163,11 +170,27 @@ fn collect(task: &str, dir: &Path, plan: Plan, venv: &Path, seed: u64) -> anyhow
     let mut env = MetaWorld::with_camera(task, seed, false, &camera()).with_context(|| format!("task {task}"))?;
     let (runs, every): (&[(Behaviour, usize)], u32) = match plan {
         Plan::Train => (&[(Behaviour::Expert, 2), (Behaviour::Noisy(0.3), 1), (Behaviour::Noisy(1.0), 1), (Behaviour::Random, 1)], 5),
-        Plan::Report => (&[(Behaviour::Expert, 2), (Behaviour::Noisy(0.5), 2), (Behaviour::Random, 2)], 1),
+        Plan::Report => (&[(Behaviour::Expert, 5), (Behaviour::Noisy(0.5), 2), (Behaviour::Random, 2)], 1),
     };
     let mut all = Vec::new();
     for (i, &(b, n)) in runs.iter().enumerate() {
-        all.extend(rollouts(&mut env, task, b, n, 500, every, seed * 1000 + i as u64)?);
+        if b == Behaviour::Expert && plan == Plan::Report {
+            // The scripted expert is deterministic: two episodes with the
+            // same goal are the same episode, so keep only distinct ones.
+            let mut kept: Vec<Episode> = Vec::new();
+            for k in 0..8 * n as u64 {
+                if kept.len() == n {
+                    break;
+                }
+                let e = rollouts(&mut env, task, b, 1, 500, every, seed * 1000 + 100 * i as u64 + k)?.remove(0);
+                if !kept.iter().any(|o| o.gt_rewards == e.gt_rewards) {
+                    kept.push(e);
+                }
+            }
+            all.extend(kept);
+        } else {
+            all.extend(rollouts(&mut env, task, b, n, 500, every, seed * 1000 + i as u64)?);
+        }
     }
     episodes::save(dir, task, &all)?;
     Ok(())
@@ -269,59 +292,121 @@ fn run_pretrain(venv: &Path, data: &Path, out: &Path, cfg: &PretrainConfig, jobs
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run_report(venv: &Path, weights: &Path, data: &Path, out: &Path, tasks: &[&str], pairs: usize, jobs: usize, seed: u64) -> anyhow::Result<()> {
-    collect_all(venv, data, tasks, "report", jobs, seed)?;
-    let vle = roved_vle::load(&BackboneSpec::Roved { weights: weights.to_path_buf(), venv: venv.to_path_buf() })?;
-    std::fs::create_dir_all(out)?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+/// What `roved-vle report` works on.
+struct ReportArgs<'a> {
+    venv: &'a Path,
+    weights: &'a Path,
+    data: &'a Path,
+    out: &'a Path,
+    pairs: usize,
+    jobs: usize,
+    run: Option<&'a Path>,
+}
+
+/// Mean and (population) standard deviation.
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt())
+}
+
+fn run_report(a: &ReportArgs, tasks: &[&str], seeds: &[u64]) -> anyhow::Result<()> {
+    let vle = roved_vle::load(&BackboneSpec::Roved { weights: a.weights.to_path_buf(), venv: a.venv.to_path_buf() })?;
+    let adapters = match a.run {
+        Some(run) => {
+            let dir = run.join("checkpoints").join("final");
+            let ad = Adapters::from_dir(&dir).with_context(|| format!("the adapters of run {}", run.display()))?;
+            anyhow::ensure!(
+                ad.shape().backbone == vle.name() && ad.shape().image_dim == vle.embed_dim(),
+                "{}: adapters of backbone {:?} ({} dims), the report's VLE is {:?} ({} dims)",
+                dir.display(),
+                ad.shape().backbone,
+                ad.shape().image_dim,
+                vle.name(),
+                vle.embed_dim()
+            );
+            Some(ad)
+        }
+        None => None,
+    };
+    std::fs::create_dir_all(a.out)?;
     let mut rows = Vec::new();
     let mut curves = serde_json::Map::new();
     for &task in tasks {
-        let eps: Vec<Episode> = episodes::load(data, task)?;
         let text = vle.embed_sentences(&[sentence(task).expect("a task sentence")])?;
-        let rewards: Vec<Vec<f32>> = eps
-            .iter()
-            .map(|e| -> anyhow::Result<Vec<f32>> {
-                roved_pref::vle::rewards(&vle.embed_frames(&e.frames)?, &text).context("frame and text embeddings of different sizes")
-            })
-            .collect::<Result<_, _>>()?;
-        // Spearman along expert trajectories, up to the first success.
-        let mut rhos = Vec::new();
-        let mut task_curves = Vec::new();
-        for (e, r) in eps.iter().zip(&rewards).filter(|(e, _)| e.behaviour == Behaviour::Expert) {
-            let end = e.success_at.map(|s| s as usize + 1).unwrap_or(r.len()).min(r.len());
-            let t: Vec<f32> = (0..end).map(|s| s as f32).collect();
-            rhos.push(spearman(&t, &r[..end]));
-            task_curves.push(serde_json::json!({"reward": r, "success_at": e.success_at}));
+        // Per seed: label accuracy of the frozen and the adapted VLE, and
+        // each expert episode's Spearman (reward against time up to success).
+        let (mut acc, mut acc_ad, mut rho, mut rho_ad, mut succ, mut counted_all) = (vec![], vec![], vec![], vec![], 0, 0);
+        for (si, &seed) in seeds.iter().enumerate() {
+            let data = a.data.join(format!("seed-{seed}"));
+            collect_all(a.venv, &data, &[task], "report", a.jobs, seed)?;
+            let eps: Vec<Episode> = episodes::load(&data, task)?;
+            let mut frozen = Vec::new();
+            let mut adapted = Vec::new();
+            for e in &eps {
+                let f = vle.embed_frames(&e.frames)?;
+                frozen.push(roved_pref::vle::rewards(&f, &text).context("frame and text embeddings of different sizes")?);
+                if let Some(ad) = &adapters {
+                    adapted.push(ad.rewards(&f, &text)?);
+                }
+            }
+            let mut task_curves = Vec::new();
+            for (k, e) in eps.iter().enumerate().filter(|(_, e)| e.behaviour == Behaviour::Expert) {
+                let r = &frozen[k];
+                let end = e.success_at.map(|s| s as usize + 1).unwrap_or(r.len()).min(r.len());
+                let t: Vec<f32> = (0..end).map(|s| s as f32).collect();
+                rho.push(spearman(&t, &r[..end]));
+                let mut c = serde_json::json!({"reward": r, "success_at": e.success_at});
+                if let Some(ra) = adapted.get(k) {
+                    rho_ad.push(spearman(&t, &ra[..end]));
+                    c["adapted"] = serde_json::json!(ra);
+                }
+                task_curves.push(c);
+                succ += usize::from(e.success_at.is_some());
+            }
+            if si == 0 {
+                curves.insert(task.to_string(), serde_json::Value::Array(task_curves));
+            }
+            // VLE labels vs the oracle on segment pairs of length 50 over all
+            // episodes (expert, noisy expert, random): the same pairs for both.
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let lengths: Vec<usize> = frozen.iter().map(|r| r.len()).collect();
+            let p = segment_pairs(&lengths, 50, a.pairs, &mut rng);
+            let gt: Vec<Vec<f32>> = eps.iter().map(|e| e.gt_rewards.clone()).collect();
+            let (agree, counted) = label_agreement(&p, &gt, &frozen);
+            acc.push(agree);
+            counted_all += counted;
+            if !adapted.is_empty() {
+                acc_ad.push(label_agreement(&p, &gt, &adapted).0);
+            }
         }
-        curves.insert(task.to_string(), serde_json::Value::Array(task_curves));
-        // VLE labels vs the oracle on segment pairs of length 50 over all
-        // episodes (expert, noisy expert, random).
-        let lengths: Vec<usize> = rewards.iter().map(|r| r.len()).collect();
-        let p = segment_pairs(&lengths, 50, pairs, &mut rng);
-        let gt: Vec<Vec<f32>> = eps.iter().map(|e| e.gt_rewards.clone()).collect();
-        let (agree, counted) = label_agreement(&p, &gt, &rewards);
-        let succ = eps.iter().filter(|e| e.behaviour == Behaviour::Expert && e.success_at.is_some()).count();
-        println!(
-            "{task:<18} spearman {:?}  label accuracy {:.3} on {counted} pairs  (experts reaching success: {succ}/2)",
-            rhos.iter().map(|r| (r * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
-            agree
-        );
-        rows.push(serde_json::json!({"task": task, "spearman": rhos, "label_accuracy": agree, "pairs": counted, "expert_successes": succ}));
+        let ((am, asd), (rm, _)) = (mean_sd(&acc), mean_sd(&rho));
+        let mut line = format!("{task:<18} frozen: label accuracy {am:.3} +- {asd:.3}, spearman {rm:.3}");
+        let mut row = serde_json::json!({"task": task, "label_accuracy": acc, "label_accuracy_mean": am, "label_accuracy_sd": asd,
+            "spearman": rho, "pairs": counted_all, "expert_episodes": rho.len(), "expert_successes": succ});
+        if adapters.is_some() {
+            let ((bm, bsd), (sm, _)) = (mean_sd(&acc_ad), mean_sd(&rho_ad));
+            line.push_str(&format!(" | adapted: label accuracy {bm:.3} +- {bsd:.3}, spearman {sm:.3}"));
+            row["adapted_label_accuracy"] = serde_json::json!(acc_ad);
+            row["adapted_label_accuracy_mean"] = serde_json::json!(bm);
+            row["adapted_spearman"] = serde_json::json!(rho_ad);
+        }
+        println!("{line}  ({} expert episodes, {succ} reached success, {} seeds)", rho.len(), seeds.len());
+        rows.push(row);
     }
-    let accs: Vec<f64> = rows.iter().filter_map(|r| r["label_accuracy"].as_f64()).collect();
-    let mean = accs.iter().sum::<f64>() / accs.len().max(1) as f64;
-    println!("mean label accuracy {mean:.3}");
-    let report = serde_json::json!({"weights": weights.display().to_string(), "seed": seed, "segment_len": 50, "mean_label_accuracy": mean, "tasks": rows});
-    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
-    std::fs::write(out.join("curves.json"), serde_json::to_string(&curves)?)?;
-    let script = out.join(".plot_vle.py");
+    let mean = |k: &str| mean_sd(&rows.iter().filter_map(|r| r[k].as_f64()).collect::<Vec<_>>()).0;
+    let (fm, am) = (mean("label_accuracy_mean"), mean("adapted_label_accuracy_mean"));
+    println!("mean label accuracy: frozen {fm:.3}{}", if adapters.is_some() { format!(", adapted {am:.3}") } else { String::new() });
+    let report = serde_json::json!({"weights": a.weights.display().to_string(), "run": a.run.map(|r| r.display().to_string()), "seeds": seeds,
+        "segment_len": 50, "mean_label_accuracy": fm, "mean_adapted_label_accuracy": adapters.as_ref().map(|_| am), "tasks": rows});
+    std::fs::write(a.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(a.out.join("curves.json"), serde_json::to_string(&curves)?)?;
+    let script = a.out.join(".plot_vle.py");
     std::fs::write(&script, include_str!("../../python/plot_vle.py"))?;
-    let status = std::process::Command::new(venv.join("bin/python")).arg(&script).arg(out).status()?;
+    let status = std::process::Command::new(a.venv.join("bin/python")).arg(&script).arg(a.out).status()?;
     let _ = std::fs::remove_file(&script);
     anyhow::ensure!(status.success(), "plotting failed");
-    println!("report: {}", out.join("report.json").display());
+    println!("report: {}", a.out.join("report.json").display());
     Ok(())
 }
 
