@@ -16,11 +16,13 @@ curves = json.load(open(os.path.join(out, "curves.json")))
 tasks = list(curves)
 adapted = any("adapted" in c for t in tasks for c in curves[t])
 kinds = [("reward", "frozen")] + ([("adapted", "adapted")] if adapted else [])
-rows = 2 * len(kinds)
-fig, axes = plt.subplots(rows, 4, figsize=(16, 3.3 * rows), sharex=True, squeeze=False)
+cols = min(4, len(tasks))
+per = (len(tasks) + cols - 1) // cols
+rows = per * len(kinds)
+fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.3 * rows), sharex=True, squeeze=False)
 for k, (key, label) in enumerate(kinds):
-    for j, task in enumerate(tasks[:8]):
-        ax = axes[2 * k + j // 4][j % 4]
+    for j, task in enumerate(tasks):
+        ax = axes[per * k + j // cols][j % cols]
         for i, c in enumerate(curves[task]):
             r = c.get(key)
             if r is None:
@@ -31,8 +33,8 @@ for k, (key, label) in enumerate(kinds):
         ax.set_title(f"{task} ({label})")
         ax.set_xlabel("time step")
         ax.grid(alpha=0.3)
-    for r in range(2):
-        axes[2 * k + r][0].set_ylabel(f"{label} VLE reward")
+    for r in range(per):
+        axes[per * k + r][0].set_ylabel(f"{label} VLE reward")
 axes[0][0].legend(fontsize=8)
 fig.suptitle("roved VLE reward along Meta-World expert trajectories (dashed: first success); tasks unseen in pretraining")
 fig.tight_layout()

@@ -43,8 +43,19 @@ impl MetricsCsv {
 
     /// One evaluation's row; `vle` holds the [`VLE_FIGURES`] (none: empty).
     pub fn row(&mut self, e: &EvalResult, oracle_used: u64, wall_s: f64, vle: &[Option<f64>]) -> std::io::Result<()> {
-        let extra: Vec<String> = (0..VLE_FIGURES.len()).map(|i| vle.get(i).copied().flatten().filter(|v| v.is_finite()).map(|v| format!("{v}")).unwrap_or_default()).collect();
-        writeln!(self.file, "{},{:.4},{:.3},{},{:.1},{},{}", e.env_steps, e.success_rate, e.mean_return, oracle_used, wall_s, e.policy_version, extra.join(","))?;
+        let extra: Vec<String> =
+            (0..VLE_FIGURES.len()).map(|i| vle.get(i).copied().flatten().filter(|v| v.is_finite()).map(|v| format!("{v}")).unwrap_or_default()).collect();
+        writeln!(
+            self.file,
+            "{},{:.4},{:.3},{},{:.1},{},{}",
+            e.env_steps,
+            e.success_rate,
+            e.mean_return,
+            oracle_used,
+            wall_s,
+            e.policy_version,
+            extra.join(",")
+        )?;
         self.file.flush()
     }
 }

@@ -26,8 +26,8 @@ use crate::entropy::{intrinsic_reward, RunningMeanStd};
 use crate::feedback::Feedback;
 use crate::pairs;
 use crate::replay::{ReplayBuffer, Segment};
-use crate::roved::{OraclePair, Roved, VlePair};
 use crate::reward_model::{PreferenceBuffer, RewardEnsemble, RewardTrainStats};
+use crate::roved::{OraclePair, Roved, VlePair};
 use crate::sac::Sac;
 use crate::stats::Stats;
 use crate::LearnerError;
@@ -386,10 +386,11 @@ impl Learner {
         let needs_frames = method.vle_labels();
         let keep = |seg: &Segment| !needs_frames || replay.segment_embedded(&seg.at);
         let uniform = first || self.cfg.feedback.sampling == PairSampling::Uniform || method == Method::RovedRandomOracle;
+        let draw = pairs::Draw { len, window, keep: &keep };
         let chosen = if uniform {
-            pairs::uniform_where(replay, n, len, window, &mut self.rng, &keep)
+            pairs::uniform_where(replay, n, &draw, &mut self.rng)
         } else {
-            pairs::by_disagreement(replay, &self.reward, n, self.cfg.feedback.candidate_factor, len, window, &mut self.rng, &keep)?
+            pairs::by_disagreement(replay, &self.reward, n, self.cfg.feedback.candidate_factor, &draw, &mut self.rng)?
         };
         let evidence = if vle_round {
             let pairs: Vec<(SegmentPair, &[f32], &[f32])> = chosen
@@ -397,7 +398,11 @@ impl Learner {
                 .enumerate()
                 .map(|(k, (l, r))| (SegmentPair { pair_id: self.feedback.next_pair_id() + k as u64, left: l.at, right: r.at }, &l.rows[..], &r.rows[..]))
                 .collect();
-            Some(self.roved.evidence(self.feedback.rounds(), &pairs, &self.replay, &self.reward)?)
+            let t = Instant::now();
+            let e = self.roved.evidence(self.feedback.rounds(), &pairs, &self.replay, &self.reward)?;
+            self.stats.timing.vle_label += t.elapsed();
+            self.stats.vle_pairs_labelled += pairs.len() as u64;
+            Some(e)
         } else {
             None
         };

@@ -9,14 +9,23 @@ use crate::reward_model::RewardEnsemble;
 use candle_core::Result;
 use rand::Rng;
 
-/// Up to `n` uniformly drawn pairs (fewer if the buffer has no segments).
-pub fn uniform(replay: &ReplayBuffer, n: usize, len: usize, window: u64, rng: &mut impl Rng) -> Vec<(Segment, Segment)> {
-    uniform_where(replay, n, len, window, rng, &|_| true)
+/// Which segments a round draws: of `len` steps, from the newest `window`
+/// episodes (0: all), accepted by `keep`.
+pub struct Draw<'a> {
+    pub len: usize,
+    pub window: u64,
+    pub keep: &'a dyn Fn(&Segment) -> bool,
 }
 
-/// Up to `n` uniformly drawn pairs of segments that `keep` accepts (a
+/// Up to `n` uniformly drawn pairs (fewer if the buffer has no segments).
+pub fn uniform(replay: &ReplayBuffer, n: usize, len: usize, window: u64, rng: &mut impl Rng) -> Vec<(Segment, Segment)> {
+    uniform_where(replay, n, &Draw { len, window, keep: &|_| true }, rng)
+}
+
+/// Up to `n` uniformly drawn pairs of segments that `draw.keep` accepts (a
 /// refused segment is drawn again, up to `20 n` draws in all).
-pub fn uniform_where(replay: &ReplayBuffer, n: usize, len: usize, window: u64, rng: &mut impl Rng, keep: &dyn Fn(&Segment) -> bool) -> Vec<(Segment, Segment)> {
+pub fn uniform_where(replay: &ReplayBuffer, n: usize, draw: &Draw, rng: &mut impl Rng) -> Vec<(Segment, Segment)> {
+    let (len, window, keep) = (draw.len, draw.window, draw.keep);
     let mut out = Vec::with_capacity(n);
     let mut half: Option<Segment> = None;
     for _ in 0..20 * n.max(1) {
@@ -53,12 +62,10 @@ pub fn by_disagreement(
     ensemble: &RewardEnsemble,
     n: usize,
     factor: usize,
-    len: usize,
-    window: u64,
+    draw: &Draw,
     rng: &mut impl Rng,
-    keep: &dyn Fn(&Segment) -> bool,
 ) -> Result<Vec<(Segment, Segment)>> {
-    let pool = uniform_where(replay, n * factor, len, window, rng, keep);
+    let pool = uniform_where(replay, n * factor, draw, rng);
     if pool.len() <= n {
         return Ok(pool);
     }

@@ -15,7 +15,6 @@
 //!   with the new adapters (`adapt.relabel_buffer`), where the replay
 //!   buffer still holds their frames.
 
-use roved_vle::adapters::{AdaptStats, AdapterParams, AdapterShape, Adapters, PairBatch, TransitionBatch};
 use crate::replay::ReplayBuffer;
 use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
 use crate::LearnerError;
@@ -23,6 +22,7 @@ use rand::Rng;
 use roved_pref::filter::{self, Bounds, FilterParams, LossStats, Verdict};
 use roved_proto::{FilterEvidence, PairEvidence, SegmentPair, SegmentRef, Thresholds};
 use roved_runtime::config::{AdaptConfig, FilterConfig, Method};
+use roved_vle::adapters::{AdaptStats, AdapterParams, AdapterShape, Adapters, PairBatch, TransitionBatch};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;

@@ -128,9 +128,9 @@ fn a_label_contradicting_the_evidence_is_rejected() {
                 let reply = (!oreq.pairs.is_empty()).then(|| oracle(&oreq, used));
                 used = reply.as_ref().map_or(used, |r| r.used);
                 let mut batch = plan.labels(reply.as_ref(), (used, 30));
-                if req.filter.is_some() {
+                if let Some(f) = &req.filter {
                     // A hostile router: a "trusted" label that is not the VLE's, and a pair twice.
-                    let e = req.filter.as_ref().unwrap().pairs[0];
+                    let e = f.pairs[0];
                     batch.labels[0].source = roved_proto::LabelSource::Vle;
                     batch.labels[0].preference = Some(if e.vle_label == 1.0 { Preference::Left } else { Preference::Right });
                     batch.labels.push(batch.labels[1]);
@@ -157,7 +157,13 @@ fn the_frozen_ablation_labels_with_eq_3_and_trains_no_adapters() {
     for (req, _, _) in &run.rounds[1..] {
         for (p, e) in req.pairs.iter().zip(&req.filter.as_ref().unwrap().pairs) {
             let (a, b) = (p.left.start_seq % 50, p.right.start_seq % 50);
-            let want = if b > a { 1.0 } else if b < a { 0.0 } else { 0.5 };
+            let want = if b > a {
+                1.0
+            } else if b < a {
+                0.0
+            } else {
+                0.5
+            };
             assert_eq!(e.vle_label, want, "{p:?} {e:?}");
         }
     }

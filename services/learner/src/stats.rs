@@ -19,6 +19,9 @@ pub struct Timing {
     pub adapt: Duration,
     /// ROVED rounds waiting for the last frame embeddings.
     pub frame_wait: Duration,
+    /// ROVED's VLE labels and filter evidence of the rounds' pairs (Eq. 4-5
+    /// and the reward model's P_theta).
+    pub vle_label: Duration,
 }
 
 /// The learner's running statistics.
@@ -28,6 +31,8 @@ pub struct Stats {
     pub(crate) reward_history: Vec<RewardTrainStats>,
     pub(crate) last_update: UpdateStats,
     pub(crate) rejected_transitions: u64,
+    /// Pairs the VLE labelled (with their evidence).
+    pub(crate) vle_pairs_labelled: u64,
 }
 
 impl Stats {
@@ -64,6 +69,12 @@ impl Stats {
             ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
             ("adapt_s".into(), t.adapt.as_secs_f64()),
             ("frame_wait_s".into(), t.frame_wait.as_secs_f64()),
+            ("vle_label_s".into(), t.vle_label.as_secs_f64()),
+            ("vle_pairs_labelled".into(), self.vle_pairs_labelled as f64),
+            (
+                "vle_label_ms_per_pair".into(),
+                if self.vle_pairs_labelled > 0 { 1e3 * t.vle_label.as_secs_f64() / self.vle_pairs_labelled as f64 } else { f64::NAN },
+            ),
         ]
     }
 }

@@ -20,4 +20,3 @@ pub fn bt_loss(returns: &Tensor, right_mass: &Tensor) -> Result<Tensor> {
 pub fn prob_right(returns: &Tensor) -> Result<Tensor> {
     candle_nn::ops::softmax(returns, D::Minus1)?.narrow(1, 1, 1)?.squeeze(1)
 }
-

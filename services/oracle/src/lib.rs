@@ -80,9 +80,7 @@ impl Gateway {
     /// [`MAX_TRUTH_PAIRS`] pairs are answered.
     pub fn truth(&self, req: &TruthRequest) -> TruthReply {
         let ret = |s| self.store.segment(s).map(|r| r.iter().sum::<f32>());
-        TruthReply {
-            returns: req.pairs.iter().take(MAX_TRUTH_PAIRS).map(|p| Some([ret(&p.left)?, ret(&p.right)?])).collect(),
-        }
+        TruthReply { returns: req.pairs.iter().take(MAX_TRUTH_PAIRS).map(|p| Some([ret(&p.left)?, ret(&p.right)?])).collect() }
     }
 }
 

@@ -50,9 +50,9 @@ impl Default for FilterParams {
     }
 }
 
-/// The cross-entropy of label `y1` = y(1) against `p_right` = P_theta[sigma_1
-/// > sigma_0]; P is kept in [1e-7, 1 - 1e-7] so a confident model gives a
-/// large finite loss.
+/// The cross-entropy of label `y1` = y(1) against `p_right`, the model's
+/// P_theta that sigma_1 is preferred; P is kept in [1e-7, 1 - 1e-7] so a
+/// confident model gives a large finite loss.
 pub fn loss(y1: f32, p_right: f32) -> f32 {
     let p = p_right.clamp(1e-7, 1.0 - 1e-7);
     -((1.0 - y1) * (1.0 - p).ln() + y1 * p.ln())

@@ -241,7 +241,16 @@ impl Plan {
                     oracle_label,
                     oracle_outcome: roved_proto_outcome(label.outcome),
                     truth_returns,
-                    truth_label: truth_returns.map(|r| preference_of(if r[1] > r[0] { 1.0 } else if r[1] < r[0] { 0.0 } else { 0.5 }).right_mass()),
+                    truth_label: truth_returns.map(|r| {
+                        preference_of(if r[1] > r[0] {
+                            1.0
+                        } else if r[1] < r[0] {
+                            0.0
+                        } else {
+                            0.5
+                        })
+                        .right_mass()
+                    }),
                 }
             })
             .collect()

@@ -81,7 +81,8 @@ async fn main() -> anyhow::Result<()> {
         last_round: [0; 4],
         log: Some(log),
     }));
-    let rule = Rule { oracle_fraction: cfg.filter.oracle_fraction, selection: cfg.filter.selection, random_oracle: cfg.run.method == Method::RovedRandomOracle };
+    let rule =
+        Rule { oracle_fraction: cfg.filter.oracle_fraction, selection: cfg.filter.selection, random_oracle: cfg.run.method == Method::RovedRandomOracle };
 
     let figures = Arc::new(FrameFigures::default());
     let (f, r) = (figures.clone(), routing.clone());
@@ -149,7 +150,10 @@ async fn main() -> anyhow::Result<()> {
                 // the agreement figures only.
                 let truth = if scripted && plan.round.is_some() {
                     let tr = TruthRequest { pairs: plan.decisions.iter().map(|d| d.0).collect() };
-                    svc.ask::<_, TruthReply>(truth_key, &tr, Duration::from_secs(10)).await.map_err(|e| tracing::warn!(error = %e, "no ground truth for the decision log")).ok()
+                    svc.ask::<_, TruthReply>(truth_key, &tr, Duration::from_secs(10))
+                        .await
+                        .map_err(|e| tracing::warn!(error = %e, "no ground truth for the decision log"))
+                        .ok()
                 } else {
                     None
                 };

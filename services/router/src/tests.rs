@@ -56,10 +56,7 @@ fn the_filter_trusts_flips_and_sends_the_largest_uncertain_losses_up_to_a_quarte
     let losses = [0.2, 6.0, 2.0, 4.0, 3.0, 0.5, 1.5, 0.1, 2.5, 9.0, 0.3, 0.7];
     let plan = Plan::decide(&filtered(&losses), &RULE, None, &mut rng()).unwrap();
     // 12 pairs: at most 3 to the oracle, the uncertain ones of largest loss (4, 3, 2.5).
-    assert_eq!(
-        decisions(&plan),
-        ["vle", "vle-flipped", "uncertain", "oracle", "oracle", "vle", "uncertain", "vle", "oracle", "vle-flipped", "vle", "vle"]
-    );
+    assert_eq!(decisions(&plan), ["vle", "vle-flipped", "uncertain", "oracle", "oracle", "vle", "uncertain", "vle", "oracle", "vle-flipped", "vle", "vle"]);
     assert_eq!(plan.oracle_request().pairs.iter().map(|p| p.pair_id).collect::<Vec<_>>(), [3, 4, 8]);
     let b = plan.labels(None, (5, 9));
     assert_eq!(b.labels[0].preference, Some(Preference::Right), "trusted: the VLE's label");
@@ -141,7 +138,19 @@ fn the_decision_log_has_one_record_per_pair_matching_the_labels_and_scores_again
     };
     let batch = plan.labels(Some(&reply), (0, 0));
     // Truth: right wins on every pair but the second; the last is a tie.
-    let truth = TruthReply { returns: (0..8).map(|i| Some(if i == 1 { [2.0, 1.0] } else if i == 7 { [1.0, 1.0] } else { [1.0, 2.0] })).collect() };
+    let truth = TruthReply {
+        returns: (0..8)
+            .map(|i| {
+                Some(if i == 1 {
+                    [2.0, 1.0]
+                } else if i == 7 {
+                    [1.0, 1.0]
+                } else {
+                    [1.0, 2.0]
+                })
+            })
+            .collect(),
+    };
     let records = plan.records(&batch, Some(&truth));
     assert_eq!(records.len(), 8);
     for (r, l) in records.iter().zip(&batch.labels) {

@@ -705,14 +705,32 @@ impl RunConfig {
                 return Err(ConfigError::invalid(name, "must be positive"));
             }
         }
-        if !(self.adapt.temperature > 0.0) {
-            return Err(ConfigError::invalid("adapt.temperature", "must be positive"));
+        let (a, f) = (&self.adapt, &self.filter);
+        for (name, v) in [("adapt.temperature", a.temperature), ("adapt.lr", a.lr)] {
+            if v.is_nan() || v <= 0.0 || v.is_infinite() {
+                return Err(ConfigError::invalid(name, "must be a positive number"));
+            }
         }
-        if !(0.0..=1.0).contains(&self.filter.oracle_fraction) {
+        if a.invdyn_weight.is_nan() || a.invdyn_weight < 0.0 {
+            return Err(ConfigError::invalid("adapt.invdyn_weight", "must be 0 or more"));
+        }
+        let floats = [("filter.alpha", f.alpha), ("filter.beta_min", f.beta_min), ("filter.beta_max", f.beta_max), ("filter.beta_decay", f.beta_decay), ("filter.uncertainty_cap", f.uncertainty_cap)];
+        for (name, v) in floats {
+            if !v.is_finite() || v < 0.0 {
+                return Err(ConfigError::invalid(name, "must be a finite number, 0 or more"));
+            }
+        }
+        if f.beta_min > f.beta_max {
+            return Err(ConfigError::invalid("filter.beta_min", "must be at most filter.beta_max"));
+        }
+        if !f.tau_upper.is_finite() || f.tau_upper <= 0.0 {
+            return Err(ConfigError::invalid("filter.tau_upper", "must be a positive number"));
+        }
+        if !(f.momentum > 0.0 && f.momentum <= 1.0) {
+            return Err(ConfigError::invalid("filter.momentum", "must be in (0, 1]"));
+        }
+        if !(0.0..=1.0).contains(&f.oracle_fraction) {
             return Err(ConfigError::invalid("filter.oracle_fraction", "must be in [0, 1]"));
-        }
-        if !(self.filter.beta_min <= self.filter.beta_max) || !(self.filter.tau_upper > 0.0) {
-            return Err(ConfigError::invalid("filter.beta_min", "must be at most filter.beta_max, with filter.tau_upper positive"));
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
             return Err(ConfigError::invalid("zenoh.mode", format!("{:?} must be \"peer\" or \"client\"", self.zenoh.mode)));

@@ -199,9 +199,10 @@ impl Adapters {
         let path = dir.join(SHAPE_FILE);
         let text = std::fs::read_to_string(&path)
             .map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("{e} (a ROVED run writes it at its end)") })?;
-        let shape: AdapterShape =
-            serde_json::from_str(&text).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("not an adapter shape: {e}") })?;
-        let mut a = Adapters::new(&AdapterParams::default(), shape).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        let shape: AdapterShape = serde_json::from_str(&text)
+            .map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("not an adapter shape: {e}") })?;
+        let mut a =
+            Adapters::new(&AdapterParams::default(), shape).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
         a.load(dir)?;
         Ok(a)
     }
@@ -222,8 +223,8 @@ impl Adapters {
     pub fn load(&mut self, dir: &Path) -> std::result::Result<(), AdapterFileError> {
         let path = dir.join(SHAPE_FILE);
         let text = std::fs::read_to_string(&path).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
-        let theirs: AdapterShape =
-            serde_json::from_str(&text).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("not an adapter shape: {e}") })?;
+        let theirs: AdapterShape = serde_json::from_str(&text)
+            .map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("not an adapter shape: {e}") })?;
         if theirs != self.shape {
             return Err(AdapterFileError::Mismatch { path: path.display().to_string(), ours: Box::new(self.shape.clone()), theirs: Box::new(theirs) });
         }

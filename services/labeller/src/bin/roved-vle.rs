@@ -21,10 +21,10 @@ use roved_labeller::rollouts::{rollouts, Behaviour, Episode};
 use roved_labeller::{episodes, Worker};
 use roved_proto::{Doubles, FrameJob, FrameState};
 use roved_sim::{init_python, Camera, Env, MetaWorld};
+use roved_vle::adapters::Adapters;
 use roved_vle::minilm::SentenceEncoder;
 use roved_vle::pretrain::{pretrain, Kind, PretrainConfig, TrainEpisode};
 use roved_vle::tasks::{pretraining_tasks, sentence, validation_tasks, EVAL_TASKS, SENTENCES};
-use roved_vle::adapters::Adapters;
 use roved_vle::{Backbone, BackboneSpec};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -111,6 +111,9 @@ enum Cmd {
         /// Which tasks: the 8 evaluation tasks, or the 8 held-out validation tasks.
         #[arg(long, value_enum, default_value = "eval")]
         tasks: TaskSet,
+        /// Only these tasks (repeatable; default: the whole `--tasks` set).
+        #[arg(long = "task")]
+        only: Vec<String>,
         /// A ROVED run directory: its adapted VLE (`checkpoints/final/adapters.*`)
         /// is reported next to the frozen one.
         #[arg(long)]
@@ -143,11 +146,22 @@ fn main() -> anyhow::Result<()> {
             let cfg = PretrainConfig { steps, seed, ..Default::default() };
             run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation)
         }
-        Cmd::Report { venv, weights, data, out, pairs, jobs, seeds, tasks, run } => {
-            let list = match tasks {
+        Cmd::Report { venv, weights, data, out, pairs, jobs, seeds, tasks, only, run } => {
+            let mut list = match tasks {
                 TaskSet::Eval => EVAL_TASKS.to_vec(),
                 TaskSet::Validation => validation_tasks(),
             };
+            if !only.is_empty() {
+                list.retain(|t| only.iter().any(|o| o == t));
+                anyhow::ensure!(
+                    list.len() == only.len(),
+                    "--task {only:?}: each must be one of {:?}",
+                    match tasks {
+                        TaskSet::Eval => EVAL_TASKS.to_vec(),
+                        TaskSet::Validation => validation_tasks(),
+                    }
+                );
+            }
             run_report(&ReportArgs { venv: &venv, weights: &weights, data: &data, out: &out, pairs, jobs, run: run.as_deref() }, &list, &seeds)
         }
         Cmd::Throughput { venv, backbone, weights, frames, replicas, worker } => {
