@@ -714,7 +714,13 @@ impl RunConfig {
         if a.invdyn_weight.is_nan() || a.invdyn_weight < 0.0 {
             return Err(ConfigError::invalid("adapt.invdyn_weight", "must be 0 or more"));
         }
-        let floats = [("filter.alpha", f.alpha), ("filter.beta_min", f.beta_min), ("filter.beta_max", f.beta_max), ("filter.beta_decay", f.beta_decay), ("filter.uncertainty_cap", f.uncertainty_cap)];
+        let floats = [
+            ("filter.alpha", f.alpha),
+            ("filter.beta_min", f.beta_min),
+            ("filter.beta_max", f.beta_max),
+            ("filter.beta_decay", f.beta_decay),
+            ("filter.uncertainty_cap", f.uncertainty_cap),
+        ];
         for (name, v) in floats {
             if !v.is_finite() || v < 0.0 {
                 return Err(ConfigError::invalid(name, "must be a finite number, 0 or more"));
