@@ -90,7 +90,8 @@ impl GtStore {
     /// The per-step rewards of a segment, if every step is known.
     pub fn segment(&self, s: &SegmentRef) -> Option<Vec<f32>> {
         let log = self.actors.get(&s.actor)?;
-        let (a, b) = (s.start_seq as usize, s.start_seq as usize + s.len as usize);
+        let a = usize::try_from(s.start_seq).ok()?;
+        let b = a.checked_add(s.len as usize)?;
         let r = log.rewards.get(a..b)?;
         (!r.iter().any(|x| x.is_nan())).then(|| r.to_vec())
     }

@@ -169,3 +169,23 @@ fn ground_truth_survives_a_restart() {
     assert_eq!(s.segment(&seg), Some(vec![40.0, 41.0, 42.0, 43.0, 44.0]));
     assert_eq!(s.segment(&SegmentRef { start_seq: 48, ..seg }), None, "steps 50.. were never seen");
 }
+
+#[test]
+fn the_ground_truth_is_free_and_unknown_or_hostile_segments_have_none() {
+    let path = tmp("truth");
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::default(), 3, 0.1);
+    g.observe(&stream(60));
+    let mut ps = pairs(0, 2);
+    ps.push(SegmentPair { pair_id: 9, left: SegmentRef { actor: 0, start_seq: u64::MAX, len: 5 }, right: ps[0].right });
+    ps.push(SegmentPair { pair_id: 10, left: SegmentRef { actor: 3, start_seq: 0, len: 5 }, right: ps[0].right });
+    let t = g.truth(&roved_proto::TruthRequest { pairs: ps.clone() });
+    // Rewards are the step numbers: pair 0 is steps 0..5 against 0..5
+    // (10 each), pair 1 steps 1..6 (15) against 7..12 (45).
+    assert_eq!(t.returns[0], Some([10.0, 10.0]));
+    assert_eq!(t.returns[1], Some([15.0, 45.0]));
+    assert_eq!(&t.returns[2..], &[None, None], "a far-future step and an unknown actor");
+    assert_eq!(g.used(), 0, "never charged");
+    assert_eq!(std::fs::read_to_string(&path).unwrap_or_default().lines().count(), 0, "never in the ledger");
+    let many = roved_proto::TruthRequest { pairs: vec![ps[0]; MAX_TRUTH_PAIRS + 5] };
+    assert_eq!(g.truth(&many).returns.len(), MAX_TRUTH_PAIRS);
+}
