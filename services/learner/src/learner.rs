@@ -398,9 +398,8 @@ impl Learner {
                 .enumerate()
                 .map(|(k, (l, r))| (SegmentPair { pair_id: self.feedback.next_pair_id() + k as u64, left: l.at, right: r.at }, &l.rows[..], &r.rows[..]))
                 .collect();
-            let t = Instant::now();
-            let e = self.roved.evidence(self.feedback.rounds(), &pairs, &self.replay, &self.reward)?;
-            self.stats.timing.vle_label += t.elapsed();
+            let (e, label_time) = self.roved.evidence(self.feedback.rounds(), &pairs, &self.replay, &self.reward)?;
+            self.stats.timing.vle_label += label_time;
             self.stats.vle_pairs_labelled += pairs.len() as u64;
             Some(e)
         } else {

@@ -168,9 +168,36 @@ impl Roved {
     /// A pair's VLE returns (R_0, R_1) and label y(1) (Eq. 4), if both
     /// segments' frames are embedded.
     pub fn label(&self, replay: &ReplayBuffer, left: &SegmentRef, right: &SegmentRef) -> Result<Option<([f32; 2], f32)>> {
-        let (Some(l), Some(r)) = (replay.segment_embeddings(left), replay.segment_embeddings(right)) else { return Ok(None) };
-        let (Some(rl), Some(rr)) = (self.frame_rewards(&l)?, self.frame_rewards(&r)?) else { return Ok(None) };
-        Ok(Some(([rl.iter().sum(), rr.iter().sum()], roved_pref::vle::label(&rl, &rr))))
+        Ok(self.labels(replay, &[(*left, *right)])?.remove(0))
+    }
+
+    /// [`Roved::label`] of many pairs, with one pass of the adapters over
+    /// all their frames.
+    pub fn labels(&self, replay: &ReplayBuffer, pairs: &[(SegmentRef, SegmentRef)]) -> Result<Vec<Option<([f32; 2], f32)>>> {
+        let mut frames = Vec::new();
+        // Per pair: the frame counts of its two segments, if embedded.
+        let mut spans = Vec::with_capacity(pairs.len());
+        for (l, r) in pairs {
+            match (replay.segment_embeddings(l), replay.segment_embeddings(r)) {
+                (Some(a), Some(b)) => {
+                    spans.push(Some((l.len as usize, r.len as usize)));
+                    frames.extend_from_slice(&a);
+                    frames.extend_from_slice(&b);
+                }
+                _ => spans.push(None),
+            }
+        }
+        let Some(rewards) = self.frame_rewards(&frames)? else { return Ok(vec![None; pairs.len()]) };
+        let mut at = 0;
+        Ok(spans
+            .into_iter()
+            .map(|span| {
+                let (nl, nr) = span?;
+                let (rl, rr) = (&rewards[at..at + nl], &rewards[at + nl..at + nl + nr]);
+                at += nl + nr;
+                Some(([rl.iter().sum(), rr.iter().sum()], roved_pref::vle::label(rl, rr)))
+            })
+            .collect())
     }
 
     /// The thresholds now (Eq. 7-9 with t = reward gradient steps so far).
@@ -180,11 +207,22 @@ impl Roved {
 
     /// The evidence on a round's new pairs: VLE returns and label, the
     /// ensemble-mean P_theta and the loss; pairs whose frames are not all
-    /// embedded are left out (and so go unlabelled).
-    pub fn evidence(&self, round: u64, pairs: &[(SegmentPair, &[f32], &[f32])], replay: &ReplayBuffer, reward: &RewardEnsemble) -> Result<FilterEvidence> {
+    /// embedded are left out (and so go unlabelled). Also returns the time
+    /// the VLE's labels took (Eq. 4-5, without P_theta).
+    pub fn evidence(
+        &self,
+        round: u64,
+        pairs: &[(SegmentPair, &[f32], &[f32])],
+        replay: &ReplayBuffer,
+        reward: &RewardEnsemble,
+    ) -> Result<(FilterEvidence, std::time::Duration)> {
+        let refs: Vec<(SegmentRef, SegmentRef)> = pairs.iter().map(|(p, _, _)| (p.left, p.right)).collect();
+        let t = std::time::Instant::now();
+        let labels = self.labels(replay, &refs)?;
+        let label_time = t.elapsed();
         let mut kept = Vec::new();
-        for (p, l, r) in pairs {
-            if let Some(x) = self.label(replay, &p.left, &p.right)? {
+        for ((p, l, r), x) in pairs.iter().zip(labels) {
+            if let Some(x) = x {
                 kept.push((p.pair_id, x, (*l, *r)));
             }
         }
@@ -201,7 +239,7 @@ impl Roved {
                 loss: filter::loss(*label, p),
             })
             .collect();
-        Ok(FilterEvidence { round, thresholds: thresholds(&self.bounds()), pairs })
+        Ok((FilterEvidence { round, thresholds: thresholds(&self.bounds()), pairs }, label_time))
     }
 
     /// Re-filters every VLE pair of `prefs` with `t` (the round's
@@ -299,11 +337,12 @@ impl Roved {
     /// are still stored.
     fn relabel_vle_pairs(&mut self, replay: &ReplayBuffer) -> Result<()> {
         let mut labels = Vec::with_capacity(self.state.vle_pairs.len());
-        for v in &self.state.vle_pairs {
-            labels.push(self.label(replay, &v.left, &v.right)?.map(|x| x.1));
+        for chunk in self.state.vle_pairs.chunks(256) {
+            let refs: Vec<(SegmentRef, SegmentRef)> = chunk.iter().map(|v| (v.left, v.right)).collect();
+            labels.extend(self.labels(replay, &refs)?);
         }
         for (v, l) in self.state.vle_pairs.iter_mut().zip(labels) {
-            if let Some(l) = l {
+            if let Some((_, l)) = l {
                 v.label = l;
             }
         }

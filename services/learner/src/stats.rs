@@ -19,8 +19,8 @@ pub struct Timing {
     pub adapt: Duration,
     /// ROVED rounds waiting for the last frame embeddings.
     pub frame_wait: Duration,
-    /// ROVED's VLE labels and filter evidence of the rounds' pairs (Eq. 4-5
-    /// and the reward model's P_theta).
+    /// ROVED's VLE labels of the rounds' pairs (Eq. 4-5: frame embeddings
+    /// gathered, the adapters' pass, returns and labels).
     pub vle_label: Duration,
 }
 
