@@ -8,7 +8,7 @@
 use roved_tests::*;
 use std::collections::BTreeMap;
 
-const PAIRS: usize = 16;
+const PAIRS: usize = 24;
 
 fn roved_sets(run: &Run, extra: &[String]) -> Vec<String> {
     let weights = workspace_root().join("services/vle/weights/roved-vle.safetensors");
@@ -23,12 +23,15 @@ fn roved_sets(run: &Run, extra: &[String]) -> Vec<String> {
         "adapt.steps_per_round=20".into(),
         "adapt.pair_batch=8".into(),
         "adapt.invdyn_batch=64".into(),
-        // A low flip threshold and no uncertainty term, so that a run this
-        // small has pairs of every kind: flipped where P_theta < 0.05 for
-        // the VLE's label.
-        "filter.tau_upper=3.0".into(),
+        // A run this small, whose reward model is never very sure, has
+        // pairs of every kind with a low flip threshold (P_theta < 0.37 for
+        // the VLE's label), no uncertainty term and rho the last round's
+        // max trusted loss: the first VLE round trusts or flips (rho = 0),
+        // later ones leave an uncertain band below tau_upper.
+        "filter.tau_upper=1.0".into(),
         "filter.beta_min=0.0".into(),
         "filter.beta_max=0.0".into(),
+        "filter.momentum=1.0".into(),
     ];
     sets.extend(extra.iter().cloned());
     let _ = run;
@@ -62,7 +65,7 @@ fn roved_end_to_end_trusts_flips_and_asks_the_oracle_within_a_quarter_of_each_ro
     let f = |svc: &str, k: &str| fig(&s, svc, k);
     assert_eq!(f("learner", "env_steps"), 3000.0, "{out}");
 
-    // Rounds at 500 (20 oracle pairs), 1100, 1700, 2300, 2900 (16 VLE-labelled pairs each).
+    // Rounds at 500 (20 oracle pairs), 1100, 1700, 2300, 2900 (24 VLE-labelled pairs each).
     let log = rounds(&rd);
     let sizes: Vec<usize> = log.values().map(|r| r.len()).collect();
     assert_eq!(sizes, vec![20, PAIRS, PAIRS, PAIRS, PAIRS], "one line per pair per round");
@@ -91,7 +94,7 @@ fn roved_end_to_end_trusts_flips_and_asks_the_oracle_within_a_quarter_of_each_ro
         oracle_answered += recs.iter().filter(|r| r["decision"] == "oracle" && r["oracle_outcome"] == "answered").count() as u64;
     }
     for k in ["vle", "vle-flipped", "oracle"] {
-        assert!(kinds.get(k).copied().unwrap_or(0) > 0, "no {k} pairs: {kinds:?}");
+        assert!(kinds.get(k).copied().unwrap_or(0) > 0, "no {k} pairs after the first round: {kinds:?}; see {}", rd.display());
     }
     // The budget holds exactly: the ledger, the gateway and the learner agree with the log.
     let ledger = std::fs::read_to_string(rd.join("oracle-ledger.jsonl")).unwrap().lines().count() as u64;
