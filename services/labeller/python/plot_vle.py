@@ -36,7 +36,7 @@ for k, (key, label) in enumerate(kinds):
     for r in range(per):
         axes[per * k + r][0].set_ylabel(f"{label} VLE reward")
 axes[0][0].legend(fontsize=8)
-fig.suptitle("roved VLE reward along Meta-World expert trajectories (dashed: first success); tasks unseen in pretraining")
+fig.suptitle("roved VLE reward along Meta-World expert trajectories\n(dashed: first success; tasks unseen in pretraining)", fontsize=10 if cols < 4 else 12)
 fig.tight_layout()
 fig.savefig(os.path.join(out, "vle-reward-expert.png"), dpi=110)
 print(os.path.join(out, "vle-reward-expert.png"))
