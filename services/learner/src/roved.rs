@@ -85,6 +85,9 @@ pub struct Roved {
     pub(crate) state: RovedState,
 }
 
+/// A pair's VLE returns (R_0, R_1) and its VLE label y(1).
+pub type VleLabel = ([f32; 2], f32);
+
 /// The filter's parameters from the config.
 pub fn filter_params(c: &FilterConfig) -> FilterParams {
     FilterParams {
@@ -167,13 +170,13 @@ impl Roved {
 
     /// A pair's VLE returns (R_0, R_1) and label y(1) (Eq. 4), if both
     /// segments' frames are embedded.
-    pub fn label(&self, replay: &ReplayBuffer, left: &SegmentRef, right: &SegmentRef) -> Result<Option<([f32; 2], f32)>> {
+    pub fn label(&self, replay: &ReplayBuffer, left: &SegmentRef, right: &SegmentRef) -> Result<Option<VleLabel>> {
         Ok(self.labels(replay, &[(*left, *right)])?.remove(0))
     }
 
     /// [`Roved::label`] of many pairs, with one pass of the adapters over
     /// all their frames.
-    pub fn labels(&self, replay: &ReplayBuffer, pairs: &[(SegmentRef, SegmentRef)]) -> Result<Vec<Option<([f32; 2], f32)>>> {
+    pub fn labels(&self, replay: &ReplayBuffer, pairs: &[(SegmentRef, SegmentRef)]) -> Result<Vec<Option<VleLabel>>> {
         let mut frames = Vec::new();
         // Per pair: the frame counts of its two segments, if embedded.
         let mut spans = Vec::with_capacity(pairs.len());
