@@ -3,7 +3,8 @@
 //! (Eq. 7-9), the re-filtering of every VLE label in the preference buffer
 //! before each reward update, and the adapters' training (Sec. IV-B).
 //!
-//! Choices where the paper is silent, each a config field:
+//! Choices where the paper is silent (those of the adapters are the
+//! `[adapt]` config fields):
 //! - The filter (RIME) is evaluated once per round, before the reward
 //!   update, on every VLE-labelled pair in the buffer with the thresholds
 //!   of that round; a pair uncertain this round is left out of this
@@ -85,6 +86,9 @@ pub struct Roved {
     pub(crate) state: RovedState,
 }
 
+/// The largest embedding a backbone may have (CLIP RN50's is 1,024).
+pub const MAX_EMBED_DIM: usize = 8192;
+
 /// A pair's VLE returns (R_0, R_1) and its VLE label y(1).
 pub type VleLabel = ([f32; 2], f32);
 
@@ -118,8 +122,11 @@ impl Roved {
     /// adapters when the method trains them, started from
     /// `adapt.init_from`'s final checkpoint when set.
     pub fn set_instruction(&mut self, text: Vec<f32>, backbone: &str, act_dim: usize) -> Result<()> {
-        if text.is_empty() || text.iter().any(|x| !x.is_finite()) {
-            return Err(LearnerError::Instruction(format!("the task sentence's embedding has {} values, some not finite or none", text.len())));
+        if text.is_empty() || text.len() > MAX_EMBED_DIM || text.iter().any(|x| !x.is_finite()) {
+            return Err(LearnerError::Instruction(format!(
+                "the task sentence's embedding has {} values (1 to {MAX_EMBED_DIM} finite ones expected)",
+                text.len()
+            )));
         }
         if self.method.trains_adapters() {
             let shape = AdapterShape {

@@ -78,6 +78,8 @@ const RULE: Rule = Rule { oracle_fraction: 0.25, selection: Selection::LargestLo
 fn roved_labels_rounds_with_the_vle_sends_at_most_a_quarter_to_the_oracle_and_trains_the_adapters() {
     let mut l = Learner::new(&cfg(Method::Roved), 3, 2).unwrap();
     assert!(l.needs_instruction());
+    assert!(l.set_instruction(vec![f32::NAN; 4], "test").is_err());
+    assert!(l.set_instruction(vec![0.5; crate::roved::MAX_EMBED_DIM + 1], "test").is_err(), "a hostile size makes no adapters");
     l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
     let run = drive(&mut l, &RULE);
     // Rounds at 200 (oracle only, 10 pairs), 500 and 800 (8 VLE pairs each).
