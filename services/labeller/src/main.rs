@@ -68,7 +68,7 @@ async fn main() -> anyhow::Result<()> {
             match work {
                 Work::Frames(job, reply) => {
                     let r = worker.embed(&job).map_err(|e| e.to_string());
-                    *t.lock().unwrap() = worker.time;
+                    *t.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = worker.time;
                     let _ = reply.send(r);
                 }
                 Work::Text(req, reply) => {
@@ -95,7 +95,7 @@ async fn main() -> anyhow::Result<()> {
     tracing::info!(backbone, dim, frame_size = svc.config.vle.frame_size(), "serving frame jobs");
     let t = time.clone();
     svc.spawn_heartbeat(move || {
-        let w = *t.lock().unwrap();
+        let w = *t.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let v = vec![
             ("frames".to_string(), w.frames as f64),
             ("jobs".into(), w.jobs as f64),

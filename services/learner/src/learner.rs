@@ -159,9 +159,18 @@ impl Learner {
 
     /// Takes F_L(l), the task sentence's embedding from a labeller, and
     /// makes the adapters (from `adapt.init_from` when set).
+    /// Frame embeddings of another size than the sentence's are refused
+    /// from then on (counted as malformed), whoever sends them first.
     pub fn set_instruction(&mut self, text: Vec<f32>, backbone: &str) -> Result<()> {
-        let act_dim = self.replay.row_dim() - self.replay.obs_dim();
-        self.roved.set_instruction(text, backbone, act_dim)
+        let (act_dim, dim) = (self.replay.row_dim() - self.replay.obs_dim(), text.len());
+        self.roved.set_instruction(text, backbone, act_dim)?;
+        if !self.replay.fix_emb_dim(dim) {
+            return Err(LearnerError::Instruction(format!(
+                "the task sentence's embedding has {dim} values, the stored frame embeddings {}",
+                self.replay.emb_dim()
+            )));
+        }
+        Ok(())
     }
 
     /// Whether a round's labels are outstanding.

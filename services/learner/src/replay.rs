@@ -119,6 +119,18 @@ impl ReplayBuffer {
         (self.seq[i] == seq && self.actor[i] == actor).then_some(i)
     }
 
+    /// Fixes the size of the frame embeddings before any arrives (the
+    /// backbone's, once known), so that one of another size is refused
+    /// rather than setting it. False if embeddings of another size are
+    /// stored already.
+    pub fn fix_emb_dim(&mut self, d: usize) -> bool {
+        if self.emb_dim == 0 && d > 0 {
+            self.emb_dim = d;
+            self.emb = vec![0.0; self.capacity * d];
+        }
+        self.emb_dim == d
+    }
+
     /// Stores the frame embedding of transition `seq` of `actor`; a
     /// transition keeps the first embedding it gets.
     pub fn set_embedding(&mut self, actor: u32, seq: u64, e: &[f32]) -> EmbeddingOutcome {

@@ -217,3 +217,20 @@ fn the_roved_state_survives_a_checkpoint_and_adapters_transfer_to_another_run() 
     assert!(e.contains("adapt.init_from") && e.contains("adapters.json") && e.contains("\"clip-rn50\""), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn frame_embeddings_of_another_size_than_the_sentence_are_refused_and_the_run_goes_on() {
+    let mut l = Learner::new(&cfg(Method::Roved), 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    l.add_transitions(&steps(0, 100)).unwrap();
+    // A hostile labeller answers first, with 2-d embeddings.
+    let two = FrameEmbeddings { dim: 2, data: roved_proto::Floats(vec![0.5; 200]), ..frames(0, 100) };
+    l.add_embeddings(&two);
+    assert_eq!((l.embeddings().counts().malformed, l.replay().embedded()), (100, 0), "each frame counted, none stored");
+    assert_eq!(l.replay().emb_dim(), 4, "the sentence fixed the size");
+    l.add_embeddings(&frames(0, 100));
+    assert_eq!(l.replay().embedded(), 100);
+    // The run still goes to its end, every round labelled.
+    let run = drive(&mut l, &RULE);
+    assert_eq!(run.rounds.len(), 3);
+}

@@ -42,23 +42,23 @@ async fn main() -> anyhow::Result<()> {
     let used_gauge = svc.metrics.gauge("oracle_budget_used", "Oracle queries spent");
     let budget_gauge = svc.metrics.gauge("oracle_budget", "Oracle query budget");
     budget_gauge.set(cfg.oracle.budget as f64);
-    used_gauge.set(gateway.lock().unwrap().used() as f64);
+    used_gauge.set(lock(&gateway).used() as f64);
 
     let g = gateway.clone();
-    let _sub = svc.subscribe(svc.keys.transitions(), move |b: TransitionBatch| g.lock().unwrap().observe(&b)).await?;
+    let _sub = svc.subscribe(svc.keys.transitions(), move |b: TransitionBatch| lock(&g).observe(&b)).await?;
 
     let g = gateway.clone();
     svc.spawn_heartbeat(move || {
-        let g = g.lock().unwrap();
+        let g = lock(&g);
         (vec![("oracle_used".into(), g.used() as f64), ("oracle_budget".into(), g.budget() as f64)], false)
     });
 
     let (truth_key, query_key) = (svc.keys.oracle_truth(), svc.keys.oracle_query());
     // The ground truth's labels for the router's decision log: free, and
     // never sent to the learner.
-    let truth = svc.serve(&truth_key, |req: TruthRequest| std::future::ready(Ok::<_, String>(gateway.lock().unwrap().truth(&req))));
+    let truth = svc.serve(&truth_key, |req: TruthRequest| std::future::ready(Ok::<_, String>(lock(&gateway).truth(&req))));
     let queries_served = svc.serve(&query_key, |req: OracleRequest| {
-        let answered = gateway.lock().unwrap().answer(&req);
+        let answered = lock(&gateway).answer(&req);
         let result = match answered {
             Ok((reply, fresh)) => {
                 for o in fresh {
@@ -79,4 +79,10 @@ async fn main() -> anyhow::Result<()> {
     b?;
     svc.close().await;
     Ok(())
+}
+
+/// The gateway, also after a panic elsewhere poisoned its lock: its ledger
+/// is synced before every reply, so what it holds stays usable.
+fn lock(g: &Mutex<Gateway>) -> std::sync::MutexGuard<'_, Gateway> {
+    g.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
