@@ -291,14 +291,17 @@ impl ReplayBuffer {
     /// The stored segment `at` refers to, if all its steps are still stored
     /// (consecutive, one actor and episode).
     pub fn segment(&self, at: &SegmentRef) -> Option<Segment> {
-        let len = at.len as usize;
-        let first = self.slot_of(at.actor, at.start_seq)?;
-        let last = self.slot_of(at.actor, at.start_seq.checked_add(at.len.checked_sub(1)? as u64)?)?;
-        if self.episode[first] != self.episode[last] {
-            return None;
-        }
+        let first = self.segment_start(at)?;
         let k = (first + self.capacity - self.pos(0)) % self.capacity;
-        Some(self.segment_at(k, len))
+        Some(self.segment_at(k, at.len as usize))
+    }
+
+    /// The slot of the first step of `at`, if all its steps are stored (an
+    /// actor's steps are stored contiguously) and of one episode.
+    fn segment_start(&self, at: &SegmentRef) -> Option<usize> {
+        let first = self.slot_of(at.actor, at.start_seq)?;
+        let last = self.slot_of(at.actor, at.start_seq.checked_add(u64::from(at.len.checked_sub(1)?))?)?;
+        (self.episode[first] == self.episode[last]).then_some(first)
     }
 
     fn segment_at(&self, k: usize, len: usize) -> Segment {
@@ -316,14 +319,7 @@ impl ReplayBuffer {
     /// The frame embeddings of the segment `at` refers to, `len x emb_dim`,
     /// if its steps are all stored and embedded.
     pub fn segment_embeddings(&self, at: &SegmentRef) -> Option<Vec<f32>> {
-        if self.emb_dim == 0 || at.len == 0 {
-            return None;
-        }
-        let first = self.slot_of(at.actor, at.start_seq)?;
-        let last = self.slot_of(at.actor, at.start_seq.checked_add(at.len as u64 - 1)?)?;
-        if self.episode[first] != self.episode[last] {
-            return None;
-        }
+        let first = self.segment_start(at)?;
         let mut out = Vec::with_capacity(at.len as usize * self.emb_dim);
         for j in 0..at.len as usize {
             out.extend_from_slice(self.embedding((first + j) % self.capacity)?);
@@ -331,19 +327,10 @@ impl ReplayBuffer {
         Some(out)
     }
 
-    /// Whether every step of `at` has its frame embedding.
+    /// Whether every step of `at` is stored and has its frame embedding
+    /// ([`ReplayBuffer::segment_embeddings`] without the copy).
     pub fn segment_embedded(&self, at: &SegmentRef) -> bool {
-        self.slot_of(at.actor, at.start_seq).is_some_and(|first| {
-            (0..at.len as usize).all(|j| {
-                let i = (first + j) % self.capacity;
-                self.has_emb[i] && self.seq[i] == at.start_seq + j as u64 && self.actor[i] == at.actor
-            })
-        })
-    }
-
-    /// Sets the stored reward of slot `i`.
-    pub fn set_reward(&mut self, i: usize, r: f32) {
-        self.rewards[i] = r;
+        self.segment_start(at).is_some_and(|first| (0..at.len as usize).all(|j| self.has_emb[(first + j) % self.capacity]))
     }
 
     /// Up to `n` uniformly drawn steps whose frame and the next frame of the

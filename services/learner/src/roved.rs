@@ -92,19 +92,6 @@ pub const MAX_EMBED_DIM: usize = 8192;
 /// A pair's VLE returns (R_0, R_1) and its VLE label y(1).
 pub type VleLabel = ([f32; 2], f32);
 
-/// The filter's parameters from the config.
-pub fn filter_params(c: &FilterConfig) -> FilterParams {
-    FilterParams {
-        alpha: c.alpha,
-        beta_min: c.beta_min,
-        beta_max: c.beta_max,
-        beta_decay: c.beta_decay,
-        tau_upper: c.tau_upper,
-        momentum: c.momentum,
-        uncertainty_cap: c.uncertainty_cap,
-    }
-}
-
 fn thresholds(b: &Bounds) -> Thresholds {
     Thresholds { tau_lower: b.tau_lower, tau_upper: b.tau_upper, rho: b.rho, beta: b.beta, var: b.var }
 }
@@ -115,7 +102,7 @@ fn bounds(t: &Thresholds) -> Bounds {
 
 impl Roved {
     pub fn new(method: Method, filter: &FilterConfig, adapt: &AdaptConfig) -> Self {
-        Roved { method, params: filter_params(filter), adapt: adapt.clone(), text: None, adapters: None, state: RovedState::default() }
+        Roved { method, params: filter.params(), adapt: adapt.clone(), text: None, adapters: None, state: RovedState::default() }
     }
 
     /// Takes F_L(l) (`dim` values, the backbone's embedding size): makes the
@@ -175,14 +162,9 @@ impl Roved {
         }
     }
 
-    /// A pair's VLE returns (R_0, R_1) and label y(1) (Eq. 4), if both
-    /// segments' frames are embedded.
-    pub fn label(&self, replay: &ReplayBuffer, left: &SegmentRef, right: &SegmentRef) -> Result<Option<VleLabel>> {
-        Ok(self.labels(replay, &[(*left, *right)])?.remove(0))
-    }
-
-    /// [`Roved::label`] of many pairs, with one pass of the adapters over
-    /// all their frames.
+    /// Each pair's VLE returns (R_0, R_1) and label y(1) (Eq. 4), if both
+    /// segments' frames are embedded; one pass of the adapters over all
+    /// their frames.
     pub fn labels(&self, replay: &ReplayBuffer, pairs: &[(SegmentRef, SegmentRef)]) -> Result<Vec<Option<VleLabel>>> {
         let mut frames = Vec::new();
         // Per pair: the frame counts of its two segments, if embedded.

@@ -6,6 +6,7 @@
 //! test keeps it equal to these defaults.
 
 use crate::StartError;
+use roved_pref::filter::FilterParams;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -134,18 +135,35 @@ pub enum Selection {
 }
 
 impl Default for FilterConfig {
+    /// RIME's values ([`FilterParams::default`]) and the paper's share.
     fn default() -> Self {
+        let p = FilterParams::default();
         FilterConfig {
-            alpha: 0.5,
-            beta_min: 1.0,
-            beta_max: 3.0,
-            beta_decay: 1.0 / 300.0,
-            tau_upper: 3.0 * std::f32::consts::LN_10,
-            momentum: 0.1,
-            uncertainty_cap: 3.0,
+            alpha: p.alpha,
+            beta_min: p.beta_min,
+            beta_max: p.beta_max,
+            beta_decay: p.beta_decay,
+            tau_upper: p.tau_upper,
+            momentum: p.momentum,
+            uncertainty_cap: p.uncertainty_cap,
             oracle_fraction: 0.25,
             selection: Selection::LargestLoss,
             total_prefs: 30_000,
+        }
+    }
+}
+
+impl FilterConfig {
+    /// The filter's maths' parameters.
+    pub fn params(&self) -> FilterParams {
+        FilterParams {
+            alpha: self.alpha,
+            beta_min: self.beta_min,
+            beta_max: self.beta_max,
+            beta_decay: self.beta_decay,
+            tau_upper: self.tau_upper,
+            momentum: self.momentum,
+            uncertainty_cap: self.uncertainty_cap,
         }
     }
 }

@@ -196,43 +196,49 @@ impl Adapters {
     /// shape (for inspection and the VLE report; training parameters are
     /// the defaults).
     pub fn from_dir(dir: &Path) -> std::result::Result<Self, AdapterFileError> {
-        let path = dir.join(SHAPE_FILE);
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("{e} (a ROVED run writes it at its end)") })?;
-        let shape: AdapterShape = serde_json::from_str(&text)
-            .map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("not an adapter shape: {e}") })?;
-        let mut a =
-            Adapters::new(&AdapterParams::default(), shape).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
-        a.load(dir)?;
+        let mut a = Adapters::new(&AdapterParams::default(), read_shape(dir)?).map_err(|e| io_error(&dir.join(SHAPE_FILE), e))?;
+        a.load_weights(dir)?;
         Ok(a)
     }
 
     /// Writes the weights and their shape into `dir`.
     pub fn save(&self, dir: &Path) -> std::result::Result<(), AdapterFileError> {
-        std::fs::create_dir_all(dir).map_err(|e| AdapterFileError::Io { path: dir.display().to_string(), message: e.to_string() })?;
+        std::fs::create_dir_all(dir).map_err(|e| io_error(dir, e))?;
         let shape = serde_json::to_string_pretty(&self.shape).expect("shape serialises");
         let path = dir.join(SHAPE_FILE);
-        std::fs::write(&path, shape).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        std::fs::write(&path, shape).map_err(|e| io_error(&path, e))?;
         let path = dir.join(WEIGHTS_FILE);
-        let tensors = self.tensors().map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
-        candle_core::safetensors::save(&tensors, &path).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })
+        let tensors = self.tensors().map_err(|e| io_error(&path, e))?;
+        candle_core::safetensors::save(&tensors, &path).map_err(|e| io_error(&path, e))
     }
 
     /// Loads the weights saved in `dir` by [`Adapters::save`]; refuses
     /// adapters made for another backbone or of other sizes.
     pub fn load(&mut self, dir: &Path) -> std::result::Result<(), AdapterFileError> {
-        let path = dir.join(SHAPE_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() })?;
-        let theirs: AdapterShape = serde_json::from_str(&text)
-            .map_err(|e| AdapterFileError::Io { path: path.display().to_string(), message: format!("not an adapter shape: {e}") })?;
+        let theirs = read_shape(dir)?;
         if theirs != self.shape {
-            return Err(AdapterFileError::Mismatch { path: path.display().to_string(), ours: Box::new(self.shape.clone()), theirs: Box::new(theirs) });
+            let path = dir.join(SHAPE_FILE).display().to_string();
+            return Err(AdapterFileError::Mismatch { path, ours: Box::new(self.shape.clone()), theirs: Box::new(theirs) });
         }
-        let path = dir.join(WEIGHTS_FILE);
-        let io = |e: candle_core::Error| AdapterFileError::Io { path: path.display().to_string(), message: e.to_string() };
-        let tensors = candle_core::safetensors::load(&path, &self.device).map_err(io)?;
-        self.set_tensors(&tensors).map_err(io)
+        self.load_weights(dir)
     }
+
+    fn load_weights(&mut self, dir: &Path) -> std::result::Result<(), AdapterFileError> {
+        let path = dir.join(WEIGHTS_FILE);
+        let tensors = candle_core::safetensors::load(&path, &self.device).map_err(|e| io_error(&path, e))?;
+        self.set_tensors(&tensors).map_err(|e| io_error(&path, e))
+    }
+}
+
+fn io_error(path: &Path, message: impl std::fmt::Display) -> AdapterFileError {
+    AdapterFileError::Io { path: path.display().to_string(), message: message.to_string() }
+}
+
+/// The shape of the adapters saved in `dir` (its `adapters.json`).
+pub fn read_shape(dir: &Path) -> std::result::Result<AdapterShape, AdapterFileError> {
+    let path = dir.join(SHAPE_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| io_error(&path, format!("{e} (a ROVED run writes it at its end)")))?;
+    serde_json::from_str(&text).map_err(|e| io_error(&path, format!("not an adapter shape: {e}")))
 }
 
 /// Why saved adapters cannot be used.
