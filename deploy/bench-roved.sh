@@ -6,7 +6,9 @@
 # drawer-close-v3). ROVED and its ablations run one labeller replica
 # (the own VLE). Writes runs/$PREFIX-<task>-<method>-b<budget>-s<seed>/;
 # runs that finished (summary.json exists) are skipped, so the script can
-# be re-run after an interruption. Extra arguments go to every `roved train`.
+# be re-run after an interruption. Extra arguments go to every `roved train`;
+# CONFIG (default deploy/roved.toml) and BIN (default target/release) choose
+# the config and the binaries.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps=${STEPS:-20000}
@@ -16,6 +18,7 @@ seeds=${SEEDS:-1 2 3}
 task=${TASK:-drawer-close-v3}
 prefix=${PREFIX:-rb}
 bin=${BIN:-target/release}
+config=${CONFIG:-deploy/roved.toml}
 evals=${EVAL_EPISODES:-10}
 for seed in $seeds; do
   for budget in $budgets; do
@@ -26,7 +29,7 @@ for seed in $seeds; do
       case "$method" in
         roved*|vle-reward) vle=(--set vle.replicas=1) ;;
       esac
-      "$bin/roved" train --config deploy/roved.toml --name "$name" --fresh \
+      "$bin/roved" train --config "$config" --name "$name" --fresh \
         --set env.task="\"$task\"" --set run.total_env_steps="$steps" --set actor.eval_every=2500 \
         --set actor.eval_episodes="$evals" --set oracle.budget="$budget" \
         --set run.seed="$seed" --set run.method="\"$method\"" "${vle[@]}" \

@@ -6,16 +6,23 @@
 //!   `43-256-256-256-1`, targets, temperature, Adam;
 //! - one reward-ensemble step: 3 members `43-256-256-256-1` over 128 pairs
 //!   of two 50-step segments (12,800 rows), Bradley-Terry loss, Adam;
-//! - relabelling 100,000 transitions with the ensemble mean (forward only).
+//! - relabelling 100,000 transitions with the ensemble mean (forward only);
+//! - ROVED's VLE labels of one round (Eq. 4-5): N = 128 pairs of 50-step
+//!   segments with the own VLE's 128-d frame embeddings, gathered from a
+//!   replay buffer of 20,000 steps, through the adapters (256-64), timed
+//!   against the reward ensemble's P_theta on the same pairs (the part of
+//!   the round PEBBLE pays too).
 
-use crate::replay::Batch;
+use crate::replay::{Batch, ReplayBuffer};
 use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
+use crate::roved::Roved;
 use crate::sac::Sac;
 use candle_core::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roved_nn::FusedMlp;
-use roved_runtime::config::{ComputeSection, Engine, RewardConfig, SacConfig};
+use roved_proto::{Floats, SegmentRef, Transition};
+use roved_runtime::config::{AdaptConfig, ComputeSection, Engine, FilterConfig, Method, RewardConfig, SacConfig};
 use std::time::Instant;
 
 pub const OBS_DIM: usize = roved_proto::META_WORLD_OBS_DIM;
@@ -165,6 +172,54 @@ impl Workload {
     }
 }
 
+/// The own VLE's embedding size.
+pub const VLE_DIM: usize = 128;
+
+/// Median seconds of one round's VLE labels (`pairs` pairs) and of the
+/// reward ensemble's probabilities on the same pairs, over `reps` rounds.
+pub fn vle_label_round(pairs: usize, reps: usize) -> std::result::Result<(f64, f64), crate::LearnerError> {
+    const STEPS: u64 = 20_000;
+    const EPISODE: u64 = 500;
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let seg = RewardConfig::default().segment_len;
+    let mut replay = ReplayBuffer::new(OBS_DIM, ACT_DIM, STEPS as usize);
+    replay.fix_emb_dim(VLE_DIM);
+    for seq in 0..STEPS {
+        let t = Transition {
+            seq,
+            episode: seq / EPISODE,
+            t: (seq % EPISODE) as u32,
+            obs: Floats(random(&mut rng, OBS_DIM)),
+            action: Floats(random(&mut rng, ACT_DIM)),
+            next_obs: Floats(random(&mut rng, OBS_DIM)),
+            truncated: seq % EPISODE == EPISODE - 1,
+            ..Default::default()
+        };
+        replay.push(0, &t, 0.0);
+        replay.set_embedding(0, seq, &random(&mut rng, VLE_DIM));
+    }
+    let mut roved = Roved::new(Method::Roved, &FilterConfig::default(), &AdaptConfig::default());
+    roved.set_instruction(random(&mut rng, VLE_DIM), "roved", ACT_DIM)?;
+    let segment = |rng: &mut ChaCha8Rng| {
+        let episode = rng.gen_range(0..STEPS / EPISODE);
+        SegmentRef { actor: 0, start_seq: episode * EPISODE + rng.gen_range(0..EPISODE - seg as u64), len: seg }
+    };
+    let refs: Vec<(SegmentRef, SegmentRef)> = (0..pairs).map(|_| (segment(&mut rng), segment(&mut rng))).collect();
+    let rows: Vec<(Vec<f32>, Vec<f32>)> =
+        refs.iter().map(|(l, r)| (replay.segment(l).expect("stored").rows, replay.segment(r).expect("stored").rows)).collect();
+    let rows: Vec<(&[f32], &[f32])> = rows.iter().map(|(l, r)| (l.as_slice(), r.as_slice())).collect();
+    let ens = RewardEnsemble::new(&RewardConfig::default(), &ComputeSection::default(), OBS_DIM + ACT_DIM)?;
+    let label = time_it(1, reps, || {
+        let labels = roved.labels(&replay, &refs).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        match labels.iter().all(Option::is_some) {
+            true => Ok(()),
+            false => Err(candle_core::Error::Msg("a pair went unlabelled".into())),
+        }
+    })?;
+    let probs = time_it(1, reps, || ens.pair_probs(&rows).map(|_| ()))?;
+    Ok((label, probs))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -184,5 +239,11 @@ mod tests {
         // critics' unused weight gradients in the actor step are counted).
         let s = sac_flops(&SacConfig::default(), 512);
         assert!((2.2e9..2.5e9).contains(&s), "{s}");
+    }
+
+    #[test]
+    fn the_vle_label_round_labels_every_pair_and_times_both_parts() {
+        let (label, probs) = vle_label_round(3, 1).unwrap();
+        assert!(label > 0.0 && probs > 0.0, "{label} {probs}");
     }
 }

@@ -44,6 +44,11 @@ struct Args {
     /// Also write the results here as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Time only ROVED's VLE labels of a round of this many pairs (the
+    /// paper's N = 128) against the reward ensemble's P_theta on the same
+    /// pairs, and print ms per pair.
+    #[arg(long)]
+    vle_labels: Option<usize>,
 }
 
 /// Peak f32 FLOP/s of one core: a loop of independent 512-bit (or 256-bit)
@@ -218,6 +223,19 @@ fn main() -> anyhow::Result<()> {
     }
     roved_nn::set_threads(args.threads);
     let threads = rayon::current_num_threads();
+    if let Some(pairs) = args.vle_labels {
+        anyhow::ensure!(pairs > 0, "--vle-labels must be positive");
+        let (label, probs) = bench::vle_label_round(pairs, args.reps)?;
+        let per = |s: f64| s * 1e3 / pairs as f64;
+        println!(
+            "vle labels of {pairs} pairs on {threads} thread(s): {:.3} ms per pair ({:.1} ms a round); reward ensemble P_theta {:.3} ms per pair; ratio {:.2}",
+            per(label),
+            label * 1e3,
+            per(probs),
+            label / probs
+        );
+        return Ok(());
+    }
     let (sac_cfg, reward_cfg) = (SacConfig::default(), RewardConfig::default());
     anyhow::ensure!(args.rounds > 0, "--rounds must be positive");
     let row = bench::OBS_DIM + bench::ACT_DIM;
