@@ -7,9 +7,10 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roved_nn::{snapshot, GaussianPolicy};
-use roved_proto::{Doubles, EpisodeResult, EvalResult, Floats, FrameState, StateBatch, Transition, TransitionBatch, WeightSnapshot};
+use roved_proto::{Doubles, EpisodeResult, EvalResult, Floats, FrameState, ModelKind, StateBatch, Transition, TransitionBatch, WeightSnapshot};
 use roved_runtime::config::RunConfig;
 use roved_sim::{Env, EnvError};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::Duration;
@@ -49,6 +50,48 @@ impl From<candle_core::Error> for ActorError {
     }
 }
 
+/// What a policy snapshot must be for the actor to take it: of the policy
+/// kind, with exactly the network's tensor names and shapes and the data
+/// they need, and a version (the learner's SAC update count) the run can
+/// reach, so that no snapshot can win for ever by a version from the far
+/// future.
+pub struct SnapshotCheck {
+    shapes: HashMap<String, Vec<usize>>,
+    max_version: u64,
+}
+
+impl SnapshotCheck {
+    pub fn new(cfg: &RunConfig, obs_dim: usize, act_dim: usize) -> Result<Self, ActorError> {
+        let shapes = PolicyHolder::new(cfg, obs_dim, act_dim)?.shapes();
+        let max_version = cfg.run.total_env_steps.saturating_mul(cfg.sac.updates_per_step).saturating_add(cfg.sac.reset_updates + 1);
+        Ok(SnapshotCheck { shapes, max_version })
+    }
+
+    /// Why `s` is refused (a metric reason), if it is.
+    pub fn refusal(&self, s: &WeightSnapshot) -> Option<&'static str> {
+        if s.kind != ModelKind::Policy {
+            return Some("wrong_kind");
+        }
+        if s.version > self.max_version {
+            return Some("version_beyond_horizon");
+        }
+        let names: std::collections::HashSet<&str> = s.tensors.iter().map(|t| t.name.as_str()).collect();
+        if s.tensors.len() != self.shapes.len() || names.len() != s.tensors.len() {
+            return Some("tensor_names");
+        }
+        for t in &s.tensors {
+            let Some(want) = self.shapes.get(&t.name) else { return Some("tensor_names") };
+            if t.shape.len() != want.len() || t.shape.iter().zip(want).any(|(&g, &w)| g as usize != w) {
+                return Some("tensor_shape");
+            }
+            if t.data.0.len() != want.iter().product::<usize>() || t.data.0.iter().any(|x| !x.is_finite()) {
+                return Some("tensor_data");
+            }
+        }
+        None
+    }
+}
+
 /// The current policy, hot-swapped by snapshot version.
 pub struct PolicyHolder {
     vars: VarMap,
@@ -67,6 +110,11 @@ impl PolicyHolder {
 
     pub fn version(&self) -> Option<u64> {
         self.version
+    }
+
+    /// The names and shapes a snapshot of this policy has.
+    pub fn shapes(&self) -> HashMap<String, Vec<usize>> {
+        self.vars.data().lock().unwrap_or_else(std::sync::PoisonError::into_inner).iter().map(|(k, v)| (k.clone(), v.dims().to_vec())).collect()
     }
 
     /// Loads a newer snapshot; an older or equal one is ignored.
@@ -121,11 +169,15 @@ impl<'a> Actor<'a> {
         })
     }
 
+    /// Takes the newest snapshot offered; one the policy cannot load is
+    /// logged and dropped (the wiring checks snapshots before offering).
     fn swap_weights(&mut self) -> Result<(), ActorError> {
-        let snap = self.controls.weights.lock().expect("weights lock").take();
+        let snap = self.controls.weights.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take();
         if let Some(s) = snap {
-            if self.policy.offer(&s)? {
-                tracing::debug!(version = s.version, "policy weights swapped in");
+            match self.policy.offer(&s) {
+                Ok(true) => tracing::debug!(version = s.version, "policy weights swapped in"),
+                Ok(false) => {}
+                Err(e) => tracing::warn!(version = s.version, error = %e, "dropped a policy snapshot that does not fit the network"),
             }
         }
         Ok(())

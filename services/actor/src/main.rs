@@ -6,7 +6,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use roved_actor::actor::{Actor, Controls, Outgoing};
+use roved_actor::actor::{Actor, Controls, Outgoing, SnapshotCheck};
 use roved_proto::{encode, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
 use roved_runtime::{Service, ServiceArgs};
 use roved_sim::{init_python, Env, MetaWorld};
@@ -35,6 +35,12 @@ async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let svc = Service::start("actor", &args.service).await?;
     let cfg = svc.config.clone();
+    anyhow::ensure!(
+        cfg.actor.known(args.actor_id),
+        "--actor-id {} is not one of the run's actors 0..{}: raise actor.count in the config or give another id",
+        args.actor_id,
+        cfg.actor.count
+    );
     let venv = args.venv.clone().unwrap_or_else(|| PathBuf::from(&cfg.python.venv));
     init_python(&venv, &cfg.python.mujoco_gl)?;
     // Make the envs first: a bad task name stops the actor at start-up.
@@ -61,10 +67,15 @@ async fn main() -> anyhow::Result<()> {
             n.notify_one();
         })
         .await?;
-    let c = controls.clone();
+    let (c, check, rejected, topic) =
+        (controls.clone(), SnapshotCheck::new(&cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?, svc.metrics.rejected.clone(), svc.keys.policy_weights());
     let _weights = svc
-        .subscribe(svc.keys.policy_weights(), move |w: WeightSnapshot| {
-            let mut slot = c.weights.lock().unwrap();
+        .subscribe(topic.clone(), move |w: WeightSnapshot| {
+            if let Some(reason) = check.refusal(&w) {
+                rejected.reject(&topic, reason, format_args!("policy snapshot version {} ({} tensors)", w.version, w.tensors.len()));
+                return;
+            }
+            let mut slot = c.weights.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
             if slot.as_ref().is_none_or(|cur| w.version > cur.version) {
                 *slot = Some(w);
             }

@@ -8,11 +8,11 @@ pub mod report;
 pub mod rollouts;
 
 use roved_proto::{Floats, FrameEmbeddings, FrameJob};
-use roved_runtime::config::{BackboneKind, RunConfig};
+use roved_runtime::config::RunConfig;
 use roved_sim::{Camera, EnvError, MetaWorld, SimSnapshot};
 use roved_vle::preprocess::Rgb8;
 use roved_vle::{Backbone, BackboneSpec};
-use std::path::PathBuf;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 #[derive(Debug, thiserror::Error)]
@@ -25,12 +25,7 @@ pub enum LabelError {
 
 /// The backbone a run's config asks for.
 pub fn backbone_spec(cfg: &RunConfig) -> BackboneSpec {
-    let path = PathBuf::from(&cfg.vle.weights);
-    match cfg.vle.backbone {
-        BackboneKind::Roved => BackboneSpec::Roved { weights: path, venv: PathBuf::from(&cfg.python.venv) },
-        BackboneKind::ClipVitB32 => BackboneSpec::ClipVitB32 { dir: path },
-        BackboneKind::ClipRn50 => BackboneSpec::ClipRn50 { file: path },
-    }
+    BackboneSpec::named(cfg.vle.backbone.as_str(), Path::new(&cfg.vle.weights), Path::new(&cfg.python.venv)).expect("every BackboneKind has a spec")
 }
 
 /// The camera a run's config fixes.

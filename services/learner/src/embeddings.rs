@@ -1,6 +1,9 @@
 //! The embedding join: each frame embedding F_I(o_t) a labeller made is
 //! stored with its transition in the replay buffer, once. An embedding may
-//! arrive before its transition; it waits here until the transition does.
+//! arrive before its transition; it waits here until the transition does,
+//! if it is of the buffer's size, of one of the run's actors and at most
+//! `ahead` steps beyond the newest transition received: the waiting room
+//! is bounded by `actors x ahead` embeddings, whatever a peer sends.
 
 use crate::replay::{EmbeddingOutcome, ReplayBuffer};
 use roved_proto::FrameEmbeddings;
@@ -16,16 +19,31 @@ pub struct EmbeddingCounts {
     pub unknown: u64,
     /// Of a size other than the buffer's embeddings, or an inconsistent message.
     pub malformed: u64,
+    /// For a step too far ahead of the transitions received, or of an
+    /// actor not in the run.
+    pub out_of_range: u64,
 }
 
-#[derive(Default)]
 pub struct EmbeddingJoin {
     /// Embeddings of transitions not received yet, by (actor, seq).
     early: HashMap<(u32, u64), Vec<f32>>,
     counts: EmbeddingCounts,
+    actors: u32,
+    ahead: u64,
 }
 
 impl EmbeddingJoin {
+    /// A join for actors `0..actors` whose embeddings may arrive up to
+    /// `ahead` steps before their transitions.
+    pub fn new(actors: u32, ahead: u64) -> Self {
+        EmbeddingJoin { early: HashMap::new(), counts: EmbeddingCounts::default(), actors, ahead }
+    }
+
+    /// Embeddings waiting for their transitions.
+    pub fn waiting(&self) -> usize {
+        self.early.len()
+    }
+
     pub fn counts(&self) -> EmbeddingCounts {
         self.counts
     }
@@ -34,14 +52,20 @@ impl EmbeddingJoin {
     /// not received yet (`seq >= received`) wait for them. Each transition
     /// keeps the first embedding it gets.
     pub fn offer(&mut self, e: &FrameEmbeddings, received: u64, replay: &mut ReplayBuffer) {
-        if !e.is_consistent() {
+        if !e.is_consistent() || e.dim as usize != replay.emb_dim() {
             self.counts.malformed += 1;
+            return;
+        }
+        if e.actor >= self.actors {
+            self.counts.out_of_range += e.seqs.len() as u64;
             return;
         }
         let d = e.dim as usize;
         for (k, &seq) in e.seqs.iter().enumerate() {
             let v = &e.data.0[k * d..(k + 1) * d];
-            if seq >= received {
+            if seq >= received.saturating_add(self.ahead) {
+                self.counts.out_of_range += 1;
+            } else if seq >= received {
                 if self.early.insert((e.actor, seq), v.to_vec()).is_some() {
                     self.counts.duplicates += 1;
                 }
@@ -83,6 +107,8 @@ impl EmbeddingJoin {
             ("embedding_duplicates".into(), c.duplicates as f64),
             ("embedding_unknown".into(), c.unknown as f64),
             ("embedding_malformed".into(), c.malformed as f64),
+            ("embedding_out_of_range".into(), c.out_of_range as f64),
+            ("embeddings_waiting".into(), self.early.len() as f64),
             ("embedding_dim".into(), replay.emb_dim() as f64),
         ]
     }

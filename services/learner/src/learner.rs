@@ -80,6 +80,13 @@ pub struct Learner {
     frame_wait: Option<Instant>,
 }
 
+/// How far ahead of the newest transition received a frame embedding may
+/// arrive: the actor leads the learner by at most `actor.max_lead` steps
+/// plus a batch in flight; four times that leaves room for timing.
+fn embeddings_ahead(cfg: &RunConfig) -> u64 {
+    4 * (cfg.actor.max_lead + cfg.actor.transition_batch as u64)
+}
+
 impl Learner {
     pub fn new(cfg: &RunConfig, obs_dim: usize, act_dim: usize) -> Result<Self> {
         let row = obs_dim + act_dim;
@@ -95,7 +102,7 @@ impl Learner {
             reward_trained: false,
             feedback: Feedback::new(&cfg.feedback, cfg.oracle.budget),
             roved: Roved::new(cfg.run.method, &cfg.filter, &cfg.adapt),
-            embeddings: EmbeddingJoin::default(),
+            embeddings: EmbeddingJoin::new(cfg.actor.count, embeddings_ahead(cfg)),
             stats: Stats::default(),
             frame_wait: None,
             cfg: cfg.clone(),
@@ -155,6 +162,16 @@ impl Learner {
     /// [`Learner::set_instruction`]) before it runs.
     pub fn needs_instruction(&self) -> bool {
         self.cfg.run.method.needs_frames()
+    }
+
+    /// Fixes the frame embeddings' size to the configured backbone's
+    /// (`dim`): from then on an embedding of another size is refused,
+    /// whoever sends it first. Without this no frame embedding is stored.
+    pub fn expect_frame_embeddings(&mut self, dim: usize) -> Result<()> {
+        if dim == 0 || dim > crate::roved::MAX_EMBED_DIM || !self.replay.fix_emb_dim(dim) {
+            return Err(LearnerError::Instruction(format!("frame embeddings of {dim} values expected, the replay buffer holds {}", self.replay.emb_dim())));
+        }
+        Ok(())
     }
 
     /// Takes F_L(l), the task sentence's embedding from a labeller, and
@@ -676,6 +693,7 @@ mod tests {
     #[test]
     fn embeddings_wait_for_their_transitions_and_are_stored_once() {
         let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
+        l.expect_frame_embeddings(2).unwrap();
         let emb = |seqs: Vec<u64>| {
             let data = seqs.iter().flat_map(|&s| [s as f32, 1.0]).collect();
             FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into() }
@@ -693,9 +711,41 @@ mod tests {
         assert_eq!(l.replay.embedding(l.replay.slot_of(0, 9).unwrap()), Some(&[9.0, 1.0][..]));
         // Inconsistent sizes are refused whole.
         l.add_embeddings(&FrameEmbeddings { dim: 3, ..emb(vec![0, 1]) });
-        assert_eq!(l.embeddings().counts(), EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1 });
+        assert_eq!(l.embeddings().counts(), EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1, out_of_range: 0 });
         l.add_embeddings(&emb((0..8).collect()));
         assert_eq!(l.missing_embeddings(), 0);
+    }
+
+    #[test]
+    fn hostile_embeddings_cannot_grow_the_waiting_room() {
+        let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
+        l.expect_frame_embeddings(2).unwrap();
+        feed(&mut l, 0, 10);
+        let emb = |actor: u32, seqs: Vec<u64>| {
+            let data = seqs.iter().flat_map(|&s| [s as f32, 1.0]).collect();
+            FrameEmbeddings { job_id: 0, actor, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into() }
+        };
+        // The far future, an actor not in the run, and a huge size.
+        l.add_embeddings(&emb(0, vec![u64::MAX, 1_000_000]));
+        l.add_embeddings(&emb(7, vec![10, 11]));
+        l.add_embeddings(&FrameEmbeddings { dim: 100_000, data: Floats(vec![0.0; 100_000]), ..emb(0, vec![12]) });
+        let c = l.embeddings().counts();
+        assert_eq!((c.out_of_range, c.malformed, l.embeddings().waiting()), (4, 1, 0));
+        assert_eq!(l.replay.emb_dim(), 2, "the size stays the configured one");
+        // Within reach of the actor's lead they wait, as before.
+        l.add_embeddings(&emb(0, vec![10, 11]));
+        assert_eq!(l.embeddings().waiting(), 2);
+    }
+
+    #[test]
+    fn without_an_expected_size_no_frame_embedding_is_stored() {
+        let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
+        feed(&mut l, 0, 10);
+        let e =
+            FrameEmbeddings { job_id: 0, actor: 0, seqs: vec![1], dim: 100_000, data: Floats(vec![0.0; 100_000]), replica: "r".into(), backbone: "b".into() };
+        l.add_embeddings(&e);
+        assert_eq!((l.replay.emb_dim(), l.replay.embedded(), l.embeddings().counts().malformed), (0, 0, 1));
+        assert!(l.expect_frame_embeddings(100_000).is_err(), "beyond any backbone's size");
     }
 
     #[test]

@@ -13,6 +13,7 @@ use roved_proto::{
 };
 use roved_runtime::service::Client;
 use roved_runtime::{Service, ServiceArgs};
+use std::path::Path;
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::Duration;
 use zenoh::Wait;
@@ -56,6 +57,12 @@ async fn main() -> anyhow::Result<()> {
     let cfg = svc.config.clone();
     roved_nn::set_threads(cfg.compute.threads);
     let mut learner = Learner::new(&cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?;
+    if cfg.run.method.needs_frames() || cfg.vle.replicas > 0 {
+        let spec =
+            roved_vle::BackboneSpec::named(cfg.vle.backbone.as_str(), Path::new(&cfg.vle.weights), Path::new(&cfg.python.venv)).context("vle.backbone")?;
+        let dim = roved_vle::backbone::embed_dim(&spec)?;
+        learner.expect_frame_embeddings(dim)?;
+    }
     if learner.needs_instruction() {
         let Some(text) = instruction(&svc).await? else {
             svc.close().await;

@@ -132,13 +132,11 @@ impl ReplayBuffer {
     }
 
     /// Stores the frame embedding of transition `seq` of `actor`; a
-    /// transition keeps the first embedding it gets.
+    /// transition keeps the first embedding it gets. Only embeddings of the
+    /// size fixed by [`ReplayBuffer::fix_emb_dim`] are stored (none before
+    /// it), so no message can choose how much the buffer allocates.
     pub fn set_embedding(&mut self, actor: u32, seq: u64, e: &[f32]) -> EmbeddingOutcome {
-        if self.emb_dim == 0 && !e.is_empty() {
-            self.emb_dim = e.len();
-            self.emb = vec![0.0; self.capacity * e.len()];
-        }
-        if e.len() != self.emb_dim {
+        if self.emb_dim == 0 || e.len() != self.emb_dim {
             return EmbeddingOutcome::WrongSize;
         }
         let Some(i) = self.slot_of(actor, seq) else { return EmbeddingOutcome::Unknown };
@@ -406,9 +404,13 @@ impl ReplayBuffer {
         c
     }
 
-    /// Appends columns made by [`ReplayBuffer::columns`].
+    /// Appends columns made by [`ReplayBuffer::columns`] (their frame
+    /// embeddings too, if of this buffer's size or if none is fixed yet).
     pub fn extend(&mut self, c: &Columns) {
         let (o, a) = (self.obs_dim, self.act_dim);
+        if c.emb_dim > 0 {
+            self.fix_emb_dim(c.emb_dim);
+        }
         for k in 0..c.rewards.len() {
             let i = self.next;
             self.obs[i * o..(i + 1) * o].copy_from_slice(&c.obs[k * o..(k + 1) * o]);
@@ -554,6 +556,10 @@ mod tests {
     #[test]
     fn embeddings_are_stored_once_with_their_transition_and_leave_with_it() {
         let mut b = ReplayBuffer::new(2, 1, 4);
+        b.push(0, &tr(0, 0), 0.0);
+        assert_eq!(b.set_embedding(0, 0, &[1.0, 2.0]), EmbeddingOutcome::WrongSize, "no size fixed: nothing is stored");
+        let mut b = ReplayBuffer::new(2, 1, 4);
+        assert!(b.fix_emb_dim(2));
         assert_eq!(b.set_embedding(0, 0, &[1.0, 2.0]), EmbeddingOutcome::Unknown, "nothing stored yet");
         for s in 0..3 {
             b.push(0, &tr(s, 0), 0.0);

@@ -226,7 +226,7 @@ fn frame_embeddings_of_another_size_than_the_sentence_are_refused_and_the_run_go
     // A hostile labeller answers first, with 2-d embeddings.
     let two = FrameEmbeddings { dim: 2, data: roved_proto::Floats(vec![0.5; 200]), ..frames(0, 100) };
     l.add_embeddings(&two);
-    assert_eq!((l.embeddings().counts().malformed, l.replay().embedded()), (100, 0), "each frame counted, none stored");
+    assert_eq!((l.embeddings().counts().malformed, l.replay().embedded()), (1, 0), "the message counted, none stored");
     assert_eq!(l.replay().emb_dim(), 4, "the sentence fixed the size");
     l.add_embeddings(&frames(0, 100));
     assert_eq!(l.replay().embedded(), 100);

@@ -1,7 +1,14 @@
 //! The budget ledger: an append-only JSON-lines file with one record per
 //! oracle query made. The count of records is the budget used, so the
 //! budget holds across restarts; a query already recorded is answered from
-//! the ledger without being asked (and charged) again.
+//! the ledger without being asked (and charged) again. A query is known
+//! by its two segments, in either order, whatever its pair id: a peer that
+//! asks the same comparison again, under a new id or with the sides
+//! swapped, is answered from the ledger for free.
+//!
+//! The file is locked while a gateway holds it open: a second gateway on
+//! the same ledger refuses to start, so two processes can never spend one
+//! budget twice.
 
 use roved_proto::{OracleOutcome, SegmentPair, SegmentRef};
 use serde::{Deserialize, Serialize};
@@ -36,6 +43,8 @@ struct Record {
 pub enum LedgerError {
     #[error("oracle ledger {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("oracle ledger {path} is held by another oracle gateway: stop that one first (two gateways must never share one budget)")]
+    Locked { path: PathBuf },
     #[error("oracle ledger {path} line {line} is corrupt ({message}); it is the record of queries spent: repair or move it aside only if you mean to reset the budget")]
     Corrupt { path: PathBuf, line: usize, message: String },
 }
@@ -43,8 +52,20 @@ pub enum LedgerError {
 pub struct Ledger {
     path: PathBuf,
     file: File,
-    answers: HashMap<LedgerKey, OracleOutcome>,
+    /// Outcomes by (left, right) segments.
+    answers: HashMap<(SegmentRef, SegmentRef), OracleOutcome>,
     used: u64,
+}
+
+/// The outcome with the sides swapped.
+fn swapped(o: OracleOutcome) -> OracleOutcome {
+    use roved_proto::Preference::{Equal, Left, Right};
+    match o {
+        OracleOutcome::Answered(Left) => OracleOutcome::Answered(Right),
+        OracleOutcome::Answered(Right) => OracleOutcome::Answered(Left),
+        OracleOutcome::Answered(Equal) => OracleOutcome::Answered(Equal),
+        other => other,
+    }
 }
 
 impl Ledger {
@@ -65,11 +86,16 @@ impl Ledger {
                 }
                 let rec: Record =
                     serde_json::from_str(&line).map_err(|e| LedgerError::Corrupt { path: path.to_path_buf(), line: i + 1, message: e.to_string() })?;
-                answers.insert(rec.key, rec.outcome);
+                answers.insert((rec.key.left, rec.key.right), rec.outcome);
                 used += 1;
             }
         }
         let file = OpenOptions::new().create(true).append(true).open(path).map_err(io)?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => return Err(LedgerError::Locked { path: path.to_path_buf() }),
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+        }
         Ok(Ledger { path: path.to_path_buf(), file, answers, used })
     }
 
@@ -81,8 +107,9 @@ impl Ledger {
         self.used
     }
 
+    /// The recorded outcome of this comparison, asked either way round.
     pub fn recorded(&self, key: &LedgerKey) -> Option<OracleOutcome> {
-        self.answers.get(key).copied()
+        self.answers.get(&(key.left, key.right)).copied().or_else(|| self.answers.get(&(key.right, key.left)).copied().map(swapped))
     }
 
     /// Appends the records and syncs them to disk before returning.
@@ -98,7 +125,7 @@ impl Ledger {
         self.file.write_all(text.as_bytes())?;
         self.file.sync_data()?;
         for (key, outcome) in records {
-            self.answers.insert(*key, *outcome);
+            self.answers.insert((key.left, key.right), *outcome);
         }
         self.used += records.len() as u64;
         Ok(())

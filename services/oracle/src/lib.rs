@@ -8,7 +8,8 @@ pub mod teacher;
 
 use ledger::{Ledger, LedgerKey};
 use roved_proto::{OracleAnswer, OracleBackend, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest};
-use store::GtStore;
+use std::collections::HashSet;
+use store::{GtStore, Refusal};
 use teacher::{ScriptedTeacher, TeacherLabel};
 
 /// Answers oracle requests within the budget, recording every query.
@@ -17,14 +18,27 @@ pub struct Gateway {
     ledger: Ledger,
     store: GtStore,
     budget: u64,
+    segment_len: u32,
     segment_scale: f64,
 }
 
+/// A request's answer: the reply, the outcomes of the queries newly made
+/// or refused (for the metrics), and the pairs dropped from the reply
+/// with the reason (a metric label).
+#[derive(Debug)]
+pub struct Answered {
+    pub reply: OracleReply,
+    pub fresh: Vec<OracleOutcome>,
+    pub dropped: Vec<(u64, &'static str)>,
+}
+
 impl Gateway {
-    /// `segment_scale` is segment length / episode length, used to turn the
-    /// mean episode return into the teacher's margin (B-Pref).
-    pub fn new(teacher: ScriptedTeacher, ledger: Ledger, store: GtStore, budget: u64, segment_scale: f64) -> Self {
-        Gateway { teacher, ledger, store, budget, segment_scale }
+    /// `segment_len` is the run's segment length (a pair of other lengths
+    /// is not asked); `segment_scale` is segment length / episode length,
+    /// used to turn the mean episode return into the teacher's margin
+    /// (B-Pref).
+    pub fn new(teacher: ScriptedTeacher, ledger: Ledger, store: GtStore, budget: u64, segment_len: u32, segment_scale: f64) -> Self {
+        Gateway { teacher, ledger, store, budget, segment_len, segment_scale }
     }
 
     pub fn used(&self) -> u64 {
@@ -35,20 +49,36 @@ impl Gateway {
         self.budget
     }
 
-    pub fn observe(&mut self, batch: &TransitionBatch) {
-        self.store.observe(batch);
+    /// Stores a transition batch's ground truth, or refuses all of it.
+    pub fn observe(&mut self, batch: &TransitionBatch) -> Result<(), Refusal> {
+        self.store.observe(batch)
     }
 
-    /// Answers each pair: a pair already in the ledger gets its recorded
-    /// answer (free); a new one is asked only while `used < budget`, and is
-    /// written to the ledger (and synced) before the reply leaves. Returns
-    /// the reply and the outcomes of the queries newly made or refused.
-    pub fn answer(&mut self, req: &OracleRequest) -> std::io::Result<(OracleReply, Vec<OracleOutcome>)> {
+    /// Answers each pair once: a comparison already in the ledger gets its
+    /// recorded answer (free); a new one is asked only while `used <
+    /// budget`, and is written to the ledger (and synced) before the reply
+    /// leaves. A pair whose id or segments appeared earlier in the same
+    /// request, or whose segments are not of the run's length, is dropped
+    /// from the reply, never charged.
+    pub fn answer(&mut self, req: &OracleRequest) -> std::io::Result<Answered> {
         let margin = self.store.mean_episode_return() * self.segment_scale;
         let mut answers = Vec::with_capacity(req.pairs.len());
-        let mut fresh = Vec::new();
-        let mut records = Vec::new();
+        let (mut fresh, mut records, mut dropped) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut ids, mut comparisons) = (HashSet::new(), HashSet::new());
         for pair in &req.pairs {
+            if pair.left.len != self.segment_len || pair.right.len != self.segment_len {
+                dropped.push((pair.pair_id, "segment_length"));
+                continue;
+            }
+            let sides = if (pair.left.actor, pair.left.start_seq) <= (pair.right.actor, pair.right.start_seq) {
+                (pair.left, pair.right)
+            } else {
+                (pair.right, pair.left)
+            };
+            if !ids.insert(pair.pair_id) || !comparisons.insert(sides) {
+                dropped.push((pair.pair_id, "duplicate_pair"));
+                continue;
+            }
             let key = LedgerKey::of(pair);
             if let Some(outcome) = self.ledger.recorded(&key) {
                 answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
@@ -70,7 +100,7 @@ impl Gateway {
         }
         self.ledger.append(req.request_id, &records)?;
         let reply = OracleReply { request_id: req.request_id, backend: OracleBackend::Scripted, answers, used: self.used(), budget: self.budget };
-        Ok((reply, fresh))
+        Ok(Answered { reply, fresh, dropped })
     }
 }
 

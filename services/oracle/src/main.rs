@@ -7,7 +7,7 @@ use clap::Parser;
 use roved_oracle::{
     ledger::Ledger,
     outcome_label,
-    store::GtStore,
+    store::{GtStore, StoreLimits},
     teacher::{ScriptedTeacher, TeacherParams},
     Gateway,
 };
@@ -35,8 +35,10 @@ async fn main() -> anyhow::Result<()> {
     let ledger = Ledger::open(&ledger_path)?;
     tracing::info!(ledger = %ledger_path.display(), used = ledger.used(), budget = cfg.oracle.budget, ?params, "oracle ready");
     let scale = cfg.reward.segment_len as f64 / EPISODE_LEN;
-    let store = GtStore::open(&svc.run_dir.join("oracle-gt")).with_context(|| format!("ground-truth store in {}", svc.run_dir.display()))?;
-    let gateway = Arc::new(Mutex::new(Gateway::new(ScriptedTeacher::new(params, cfg.run.seed), ledger, store, cfg.oracle.budget, scale)));
+    let limits = StoreLimits { actors: cfg.actor.count, horizon: cfg.run.total_env_steps };
+    let store = GtStore::open(&svc.run_dir.join("oracle-gt"), limits).with_context(|| format!("ground-truth store in {}", svc.run_dir.display()))?;
+    let teacher = ScriptedTeacher::new(params, cfg.run.seed);
+    let gateway = Arc::new(Mutex::new(Gateway::new(teacher, ledger, store, cfg.oracle.budget, cfg.reward.segment_len, scale)));
 
     let queries = svc.metrics.counter_vec("oracle_queries_total", "Oracle queries by backend and outcome", &["backend", "outcome"]);
     let used_gauge = svc.metrics.gauge("oracle_budget_used", "Oracle queries spent");
@@ -44,8 +46,14 @@ async fn main() -> anyhow::Result<()> {
     budget_gauge.set(cfg.oracle.budget as f64);
     used_gauge.set(lock(&gateway).used() as f64);
 
-    let g = gateway.clone();
-    let _sub = svc.subscribe(svc.keys.transitions(), move |b: TransitionBatch| lock(&g).observe(&b)).await?;
+    let (g, rejected, topic) = (gateway.clone(), svc.metrics.rejected.clone(), svc.keys.transitions());
+    let _sub = svc
+        .subscribe(topic.clone(), move |b: TransitionBatch| {
+            if let Err(r) = lock(&g).observe(&b) {
+                rejected.reject(&topic, r.reason(), format_args!("transition batch of actor {} ({} steps)", b.actor, b.transitions.len()));
+            }
+        })
+        .await?;
 
     let g = gateway.clone();
     svc.spawn_heartbeat(move || {
@@ -57,15 +65,19 @@ async fn main() -> anyhow::Result<()> {
     // The ground truth's labels for the router's decision log: free, and
     // never sent to the learner.
     let truth = svc.serve(&truth_key, |req: TruthRequest| std::future::ready(Ok::<_, String>(lock(&gateway).truth(&req))));
+    let rejected = svc.metrics.rejected.clone();
     let queries_served = svc.serve(&query_key, |req: OracleRequest| {
         let answered = lock(&gateway).answer(&req);
         let result = match answered {
-            Ok((reply, fresh)) => {
-                for o in fresh {
+            Ok(a) => {
+                for o in a.fresh {
                     queries.with_label_values(&["scripted", outcome_label(o)]).inc();
                 }
-                used_gauge.set(reply.used as f64);
-                Ok(reply)
+                for (pair, reason) in a.dropped {
+                    rejected.reject(&query_key, reason, format_args!("pair {pair} of request {}", req.request_id));
+                }
+                used_gauge.set(a.reply.used as f64);
+                Ok(a.reply)
             }
             Err(e) => {
                 tracing::error!(error = %e, ledger = %ledger_path.display(), "cannot write the ledger; refusing the request");

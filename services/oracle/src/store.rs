@@ -1,15 +1,51 @@
 //! Ground-truth rewards the gateway saw on the transition stream, by actor
 //! and step, and the recent episode returns (the teacher's margin).
 //!
-//! With a directory, rewards are also written to `gt-rewards-<actor>.f32`
-//! (little-endian f32 at offset 4 * seq) and read back on start, so a
-//! restarted gateway (or a resumed run) can still label old segments.
+//! A batch is checked against what the run allows before it touches the
+//! store: its actor must be one of the run's ids and every step below the
+//! run's length (the horizon), so a hostile or broken sender cannot make
+//! the store allocate beyond `actors x horizon` rewards or open more than
+//! one file per actor.
+//!
+//! With a directory, each step seen is appended to `gt-steps-<actor>.bin`
+//! as a 12-byte record (little-endian u64 step, f32 reward) and read back on
+//! start, so a restarted gateway (or a resumed run) still labels the old
+//! segments, and a step it never saw stays unknown: a query on it is
+//! answered `Unavailable`, never from a zero.
 
 use roved_proto::{SegmentRef, TransitionBatch};
 use std::collections::{HashMap, VecDeque};
 use std::fs::File;
-use std::os::unix::fs::FileExt;
+use std::io::Write;
 use std::path::{Path, PathBuf};
+
+/// Bytes of one persisted step.
+const RECORD: usize = 12;
+
+/// What the run allows a transition batch to name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StoreLimits {
+    /// Actor ids are `0..actors`.
+    pub actors: u32,
+    /// Steps are `0..horizon` (the run's length in env steps).
+    pub horizon: u64,
+}
+
+/// Why a batch was refused (the metric's reason label).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    UnknownActor,
+    SeqBeyondHorizon,
+}
+
+impl Refusal {
+    pub fn reason(self) -> &'static str {
+        match self {
+            Refusal::UnknownActor => "unknown_actor",
+            Refusal::SeqBeyondHorizon => "seq_beyond_horizon",
+        }
+    }
+}
 
 #[derive(Default)]
 struct ActorLog {
@@ -19,8 +55,8 @@ struct ActorLog {
     file: Option<File>,
 }
 
-#[derive(Default)]
 pub struct GtStore {
+    limits: StoreLimits,
     actors: HashMap<u32, ActorLog>,
     /// Returns of the last 10 finished episodes (B-Pref's window).
     recent_returns: VecDeque<f64>,
@@ -28,55 +64,83 @@ pub struct GtStore {
 }
 
 impl GtStore {
+    /// An empty store kept in memory only.
+    pub fn new(limits: StoreLimits) -> Self {
+        GtStore { limits, actors: HashMap::new(), recent_returns: VecDeque::new(), dir: None }
+    }
+
     /// A store persisted in `dir` (created if needed), with what it holds.
-    pub fn open(dir: &Path) -> std::io::Result<Self> {
+    /// Records outside `limits` (a file of another run's size) are skipped.
+    pub fn open(dir: &Path, limits: StoreLimits) -> std::io::Result<Self> {
         std::fs::create_dir_all(dir)?;
-        let mut store = GtStore { dir: Some(dir.to_path_buf()), ..Default::default() };
+        let mut store = GtStore { dir: Some(dir.to_path_buf()), ..GtStore::new(limits) };
         for entry in std::fs::read_dir(dir)? {
             let path = entry?.path();
             let Some(actor) = path
                 .file_name()
                 .and_then(|n| n.to_str())
-                .and_then(|n| n.strip_prefix("gt-rewards-"))
-                .and_then(|n| n.strip_suffix(".f32"))
+                .and_then(|n| n.strip_prefix("gt-steps-"))
+                .and_then(|n| n.strip_suffix(".bin"))
                 .and_then(|n| n.parse::<u32>().ok())
+                .filter(|&a| a < limits.actors)
             else {
                 continue;
             };
             let bytes = std::fs::read(&path)?;
-            let rewards = roved_proto::le::decode(&bytes);
-            let file = std::fs::OpenOptions::new().write(true).open(&path)?;
-            store.actors.insert(actor, ActorLog { rewards, episode_return: 0.0, file: Some(file) });
+            let mut log = ActorLog::default();
+            // A record cut short by a crash mid-write is the one step lost.
+            for r in bytes.chunks_exact(RECORD) {
+                let seq = u64::from_le_bytes(r[..8].try_into().expect("8 bytes"));
+                let reward = f32::from_le_bytes(r[8..].try_into().expect("4 bytes"));
+                if seq < limits.horizon {
+                    set(&mut log.rewards, seq as usize, reward);
+                }
+            }
+            log.file = Some(std::fs::OpenOptions::new().append(true).open(&path)?);
+            store.actors.insert(actor, log);
         }
         Ok(store)
+    }
+
+    /// Checks a batch against the limits; nothing is stored unless every
+    /// transition passes.
+    pub fn check(&self, batch: &TransitionBatch) -> Result<(), Refusal> {
+        if batch.actor >= self.limits.actors {
+            return Err(Refusal::UnknownActor);
+        }
+        if batch.transitions.iter().any(|t| t.seq >= self.limits.horizon) {
+            return Err(Refusal::SeqBeyondHorizon);
+        }
+        Ok(())
     }
 
     fn log(&mut self, actor: u32) -> &mut ActorLog {
         let dir = self.dir.clone();
         self.actors.entry(actor).or_insert_with(|| ActorLog {
-            file: dir.and_then(|d| std::fs::OpenOptions::new().create(true).write(true).truncate(false).open(d.join(format!("gt-rewards-{actor}.f32"))).ok()),
+            file: dir.and_then(|d| std::fs::OpenOptions::new().create(true).append(true).open(d.join(format!("gt-steps-{actor}.bin"))).ok()),
             ..Default::default()
         })
     }
 
-    pub fn observe(&mut self, batch: &TransitionBatch) {
+    /// Stores a batch's ground-truth rewards, or refuses the whole batch.
+    pub fn observe(&mut self, batch: &TransitionBatch) -> Result<(), Refusal> {
+        self.check(batch)?;
         let mut finished = Vec::new();
         let log = self.log(batch.actor);
+        let mut bytes = Vec::with_capacity(batch.transitions.len() * RECORD);
         for t in &batch.transitions {
-            let i = t.seq as usize;
-            if log.rewards.len() <= i {
-                log.rewards.resize(i + 1, f32::NAN);
-            }
-            log.rewards[i] = t.gt_reward;
-            if let Some(f) = &log.file {
-                if let Err(e) = f.write_at(&t.gt_reward.to_le_bytes(), 4 * t.seq) {
-                    tracing::warn!(error = %e, "cannot persist a ground-truth reward");
-                }
-            }
+            set(&mut log.rewards, t.seq as usize, t.gt_reward);
+            bytes.extend_from_slice(&t.seq.to_le_bytes());
+            bytes.extend_from_slice(&t.gt_reward.to_le_bytes());
             log.episode_return += t.gt_reward as f64;
             if t.truncated || t.terminated {
                 finished.push(log.episode_return);
                 log.episode_return = 0.0;
+            }
+        }
+        if let Some(f) = &mut log.file {
+            if let Err(e) = f.write_all(&bytes) {
+                tracing::warn!(error = %e, "cannot persist ground-truth rewards");
             }
         }
         for r in finished {
@@ -85,6 +149,7 @@ impl GtStore {
                 self.recent_returns.pop_front();
             }
         }
+        Ok(())
     }
 
     /// The per-step rewards of a segment, if every step is known.
@@ -104,4 +169,13 @@ impl GtStore {
             self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64
         }
     }
+}
+
+/// `rewards[i] = r`, growing the log with unknown (NaN) steps; `i` is
+/// below the horizon, which bounds the growth.
+fn set(rewards: &mut Vec<f32>, i: usize, r: f32) {
+    if rewards.len() <= i {
+        rewards.resize(i + 1, f32::NAN);
+    }
+    rewards[i] = r;
 }

@@ -1,6 +1,6 @@
 use super::*;
 use crate::ledger::Ledger;
-use crate::store::GtStore;
+use crate::store::{GtStore, Refusal, StoreLimits};
 use crate::teacher::{ScriptedTeacher, TeacherLabel, TeacherParams};
 use roved_proto::{Preference, SegmentPair, SegmentRef, Transition};
 
@@ -84,10 +84,17 @@ fn config_overrides_the_preset() {
     assert!(TeacherParams::from_config(&bad).unwrap_err().to_string().contains("\"wise\""));
 }
 
+/// One actor, runs of 1,000 steps.
+const LIMITS: StoreLimits = StoreLimits { actors: 1, horizon: 1000 };
+
 fn stream(n: u64) -> TransitionBatch {
+    steps(0..n)
+}
+
+fn steps(seqs: std::ops::Range<u64>) -> TransitionBatch {
     TransitionBatch {
         actor: 0,
-        transitions: (0..n)
+        transitions: seqs
             .map(|seq| Transition { seq, episode: seq / 10, t: (seq % 10) as u32, truncated: seq % 10 == 9, gt_reward: seq as f32, ..Default::default() })
             .collect(),
     }
@@ -112,9 +119,9 @@ fn tmp(name: &str) -> std::path::PathBuf {
 #[test]
 fn budget_is_never_exceeded_even_across_a_restart() {
     let path = tmp("budget");
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::default(), 25, 0.1);
-    g.observe(&stream(60));
-    let (reply, fresh) = g.answer(&OracleRequest { request_id: 0, pairs: pairs(0, 20) }).unwrap();
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 25, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
+    let Answered { reply, fresh, .. } = g.answer(&OracleRequest { request_id: 0, pairs: pairs(0, 20) }).unwrap();
     assert_eq!((reply.used, fresh.len()), (20, 20));
     assert!(reply.answers.iter().all(|a| matches!(a.outcome, OracleOutcome::Answered(_))));
     // Right-hand rewards are the step numbers: pair 1 compares 1..6 with 7..12.
@@ -122,15 +129,15 @@ fn budget_is_never_exceeded_even_across_a_restart() {
     drop(g);
 
     // Restart: the ledger still holds 20; only 5 more may be asked.
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::default(), 25, 0.1);
-    g.observe(&stream(60));
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 25, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
     assert_eq!(g.used(), 20);
-    let (reply, fresh) = g.answer(&OracleRequest { request_id: 1, pairs: pairs(20, 10) }).unwrap();
+    let Answered { reply, fresh, .. } = g.answer(&OracleRequest { request_id: 1, pairs: pairs(20, 10) }).unwrap();
     assert_eq!(reply.used, 25);
     let refused = reply.answers.iter().filter(|a| a.outcome == OracleOutcome::RefusedOverBudget).count();
     assert_eq!((refused, fresh.len()), (5, 10));
     // A query already made is answered from the ledger, free of charge.
-    let (again, fresh) = g.answer(&OracleRequest { request_id: 2, pairs: pairs(0, 3) }).unwrap();
+    let Answered { reply: again, fresh, .. } = g.answer(&OracleRequest { request_id: 2, pairs: pairs(0, 3) }).unwrap();
     assert_eq!((again.used, fresh.len()), (25, 0));
     assert!(again.answers.iter().all(|a| matches!(a.outcome, OracleOutcome::Answered(_))));
     let lines = std::fs::read_to_string(&path).unwrap().lines().count();
@@ -139,10 +146,10 @@ fn budget_is_never_exceeded_even_across_a_restart() {
 
 #[test]
 fn unknown_segments_are_unavailable_and_free() {
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("unavail")).unwrap(), GtStore::default(), 10, 0.1);
-    g.observe(&stream(20));
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("unavail")).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&stream(20)).unwrap();
     let p = SegmentPair { pair_id: 0, left: SegmentRef { actor: 0, start_seq: 18, len: 5 }, right: SegmentRef { actor: 3, start_seq: 0, len: 5 } };
-    let (reply, _) = g.answer(&OracleRequest { request_id: 0, pairs: vec![p] }).unwrap();
+    let reply = g.answer(&OracleRequest { request_id: 0, pairs: vec![p] }).unwrap().reply;
     assert_eq!(reply.answers[0].outcome, OracleOutcome::Unavailable);
     assert_eq!(reply.used, 0);
 }
@@ -161,11 +168,11 @@ fn ground_truth_survives_a_restart() {
     let dir = tmp("gt").parent().unwrap().join("gt");
     let seg = SegmentRef { actor: 0, start_seq: 40, len: 5 };
     {
-        let mut s = GtStore::open(&dir).unwrap();
-        s.observe(&stream(50));
+        let mut s = GtStore::open(&dir, LIMITS).unwrap();
+        s.observe(&stream(50)).unwrap();
         assert_eq!(s.segment(&seg), Some(vec![40.0, 41.0, 42.0, 43.0, 44.0]));
     }
-    let s = GtStore::open(&dir).unwrap();
+    let s = GtStore::open(&dir, LIMITS).unwrap();
     assert_eq!(s.segment(&seg), Some(vec![40.0, 41.0, 42.0, 43.0, 44.0]));
     assert_eq!(s.segment(&SegmentRef { start_seq: 48, ..seg }), None, "steps 50.. were never seen");
 }
@@ -173,8 +180,8 @@ fn ground_truth_survives_a_restart() {
 #[test]
 fn the_ground_truth_is_free_and_unknown_or_hostile_segments_have_none() {
     let path = tmp("truth");
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::default(), 3, 0.1);
-    g.observe(&stream(60));
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 3, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
     let mut ps = pairs(0, 2);
     ps.push(SegmentPair { pair_id: 9, left: SegmentRef { actor: 0, start_seq: u64::MAX, len: 5 }, right: ps[0].right });
     ps.push(SegmentPair { pair_id: 10, left: SegmentRef { actor: 3, start_seq: 0, len: 5 }, right: ps[0].right });
@@ -188,4 +195,87 @@ fn the_ground_truth_is_free_and_unknown_or_hostile_segments_have_none() {
     assert_eq!(std::fs::read_to_string(&path).unwrap_or_default().lines().count(), 0, "never in the ledger");
     let many = roved_proto::TruthRequest { pairs: vec![ps[0]; MAX_TRUTH_PAIRS + 5] };
     assert_eq!(g.truth(&many).returns.len(), MAX_TRUTH_PAIRS);
+}
+
+fn pair(id: u64, left: u64, right: u64) -> SegmentPair {
+    SegmentPair { pair_id: id, left: SegmentRef { actor: 0, start_seq: left, len: 5 }, right: SegmentRef { actor: 0, start_seq: right, len: 5 } }
+}
+
+#[test]
+fn a_pair_named_twice_in_one_request_is_answered_and_charged_once() {
+    let path = tmp("dup");
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
+    // The same id twice, and the same comparison under a new id with its
+    // sides swapped.
+    let req = OracleRequest { request_id: 0, pairs: vec![pair(1, 0, 20), pair(1, 0, 20), pair(2, 20, 0), pair(3, 5, 30)] };
+    let a = g.answer(&req).unwrap();
+    assert_eq!(a.reply.used, 2);
+    assert_eq!(a.reply.answers.iter().map(|x| x.pair_id).collect::<Vec<_>>(), vec![1, 3]);
+    assert_eq!(a.dropped, vec![(1, "duplicate_pair"), (2, "duplicate_pair")]);
+    assert_eq!(std::fs::read_to_string(&path).unwrap().lines().count(), 2);
+}
+
+#[test]
+fn the_same_comparison_asked_again_under_a_new_id_or_swapped_is_free() {
+    let path = tmp("again");
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
+    let first = g.answer(&OracleRequest { request_id: 0, pairs: vec![pair(1, 0, 20)] }).unwrap();
+    assert_eq!(first.reply.answers[0].outcome, OracleOutcome::Answered(Preference::Right));
+    for (id, left, right, want) in [(7, 0, 20, Preference::Right), (8, 20, 0, Preference::Left)] {
+        let again = g.answer(&OracleRequest { request_id: id, pairs: vec![pair(id, left, right)] }).unwrap();
+        assert_eq!(again.reply.used, 1, "never charged again");
+        assert!(again.fresh.is_empty());
+        let outcomes: Vec<_> = again.reply.answers.iter().map(|a| (a.pair_id, a.outcome)).collect();
+        assert_eq!(outcomes, vec![(id, OracleOutcome::Answered(want))], "the recorded answer, sides as asked");
+    }
+}
+
+#[test]
+fn segments_of_another_length_are_dropped_and_free() {
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("len")).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
+    let mut long = pair(1, 0, 20);
+    long.right.len = 1;
+    let a = g.answer(&OracleRequest { request_id: 0, pairs: vec![long] }).unwrap();
+    assert_eq!((a.reply.used, a.reply.answers.len()), (0, 0));
+    assert_eq!(a.dropped, vec![(1, "segment_length")]);
+}
+
+#[test]
+fn a_second_gateway_cannot_open_a_held_ledger() {
+    let path = tmp("lock");
+    let held = Ledger::open(&path).unwrap();
+    let e = Ledger::open(&path).err().expect("refused").to_string();
+    assert!(e.contains(&path.display().to_string()) && e.contains("another oracle gateway"), "{e}");
+    drop(held);
+    Ledger::open(&path).expect("free again once the first is closed");
+}
+
+#[test]
+fn a_batch_from_an_unknown_actor_or_beyond_the_horizon_is_refused_whole() {
+    let mut s = GtStore::new(LIMITS);
+    let mut far = steps(0..10);
+    far.transitions[9].seq = u64::MAX;
+    assert_eq!(s.observe(&far), Err(Refusal::SeqBeyondHorizon));
+    assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 0, len: 5 }), None, "nothing of it stored");
+    let mut stranger = steps(0..10);
+    stranger.actor = 7;
+    assert_eq!(s.observe(&stranger), Err(Refusal::UnknownActor));
+    assert_eq!(s.observe(&steps(990..1000)), Ok(()), "the last steps of the run are fine");
+}
+
+#[test]
+fn after_a_restart_steps_never_seen_stay_unknown() {
+    let dir = tmp("gaps").parent().unwrap().join("gt");
+    {
+        let mut s = GtStore::open(&dir, LIMITS).unwrap();
+        s.observe(&steps(0..20)).unwrap();
+        s.observe(&steps(30..50)).unwrap();
+    }
+    let s = GtStore::open(&dir, LIMITS).unwrap();
+    assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 10, len: 5 }), Some(vec![10.0, 11.0, 12.0, 13.0, 14.0]));
+    assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 18, len: 5 }), None, "steps 20..30 were never seen: not zeros");
+    assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 30, len: 5 }), Some(vec![30.0, 31.0, 32.0, 33.0, 34.0]));
 }

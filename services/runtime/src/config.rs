@@ -266,11 +266,21 @@ pub struct ActorSection {
     pub transition_batch: usize,
     /// How far the actor may run ahead of the learner's gradient updates.
     pub max_lead: u64,
+    /// Actors in the run, ids `0..count`; receivers refuse messages naming
+    /// any other id.
+    pub count: u32,
+}
+
+impl ActorSection {
+    /// Whether `actor` is one of the run's actor ids.
+    pub fn known(&self, actor: u32) -> bool {
+        actor < self.count
+    }
 }
 
 impl Default for ActorSection {
     fn default() -> Self {
-        ActorSection { num_seed_steps: 1000, eval_every: 10_000, eval_episodes: 10, transition_batch: 50, max_lead: 500 }
+        ActorSection { num_seed_steps: 1000, eval_every: 10_000, eval_episodes: 10, transition_batch: 50, max_lead: 500, count: 1 }
     }
 }
 
@@ -684,6 +694,7 @@ impl RunConfig {
             ("actor.transition_batch", self.actor.transition_batch as u64),
             ("actor.eval_every", self.actor.eval_every),
             ("actor.max_lead", self.actor.max_lead),
+            ("actor.count", self.actor.count as u64),
             ("unsup.k", self.unsup.k as u64),
             ("vle.frames_per_job", self.vle.frames_per_job as u64),
             ("vle.max_inflight", self.vle.max_inflight as u64),

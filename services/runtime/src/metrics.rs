@@ -2,7 +2,10 @@
 
 use crate::StartError;
 use prometheus::{Encoder, IntCounterVec, Opts, Registry, TextEncoder};
+use std::collections::HashMap;
 use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpListener;
 
@@ -14,6 +17,43 @@ pub struct Metrics {
     pub malformed: IntCounterVec,
     /// Payload bytes received on subscriptions, by topic.
     pub received_bytes: IntCounterVec,
+    /// Well-formed messages whose contents were refused, by topic and reason.
+    pub rejected: Rejections,
+}
+
+/// Counts well-formed messages whose contents a service refused
+/// (`roved_rejected_messages_total{topic,reason}`) and logs each
+/// (topic, reason) at most once per [`Rejections::LOG_EVERY`], so that a
+/// flood of hostile messages cannot flood the log.
+#[derive(Clone)]
+pub struct Rejections {
+    counter: IntCounterVec,
+    /// When each (topic, reason) was last logged; reasons are a fixed set
+    /// of static strings, so this stays small.
+    logged: Arc<Mutex<HashMap<(String, &'static str), Instant>>>,
+}
+
+impl Rejections {
+    pub const LOG_EVERY: Duration = Duration::from_secs(10);
+
+    /// Counts one refused message and logs `detail` unless this (topic,
+    /// reason) was logged within [`Rejections::LOG_EVERY`].
+    pub fn reject(&self, topic: &str, reason: &'static str, detail: impl std::fmt::Display) {
+        self.counter.with_label_values(&[topic, reason]).inc();
+        let now = Instant::now();
+        let mut logged = self.logged.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let due = logged.get(&(topic.to_string(), reason)).is_none_or(|t| now.duration_since(*t) >= Self::LOG_EVERY);
+        if due {
+            logged.insert((topic.to_string(), reason), now);
+            let total = self.count(topic, reason);
+            tracing::warn!(topic, reason, total, "refused a message: {detail}");
+        }
+    }
+
+    /// How many messages were refused on `topic` for `reason`.
+    pub fn count(&self, topic: &str, reason: &str) -> u64 {
+        self.counter.with_label_values(&[topic, reason]).get()
+    }
 }
 
 impl Metrics {
@@ -23,7 +63,12 @@ impl Metrics {
         registry.register(Box::new(malformed.clone())).unwrap();
         let received_bytes = IntCounterVec::new(Opts::new("received_bytes_total", "Payload bytes received on subscriptions"), &["topic"]).unwrap();
         registry.register(Box::new(received_bytes.clone())).unwrap();
-        Metrics { registry, malformed, received_bytes }
+        let counter =
+            IntCounterVec::new(Opts::new("rejected_messages_total", "Well-formed messages whose contents were refused and dropped"), &["topic", "reason"])
+                .unwrap();
+        registry.register(Box::new(counter.clone())).unwrap();
+        let rejected = Rejections { counter, logged: Arc::default() };
+        Metrics { registry, malformed, received_bytes, rejected }
     }
 
     /// Registers a counter family and returns it.
@@ -91,6 +136,18 @@ impl Metrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rejections_are_counted_by_topic_and_reason() {
+        let m = Metrics::new("test");
+        for _ in 0..3 {
+            m.rejected.reject("transitions", "seq_beyond_horizon", "seq 18446744073709551615");
+        }
+        m.rejected.reject("transitions", "unknown_actor", "actor 7");
+        assert_eq!(m.rejected.count("transitions", "seq_beyond_horizon"), 3);
+        assert_eq!(m.rejected.count("transitions", "unknown_actor"), 1);
+        assert!(m.render().contains("roved_rejected_messages_total{reason=\"seq_beyond_horizon\",topic=\"transitions\",service=\"test\"} 3"), "{}", m.render());
+    }
 
     #[tokio::test]
     async fn serves_metrics_and_health() {

@@ -138,6 +138,21 @@ pub enum BackboneSpec {
     },
 }
 
+impl BackboneSpec {
+    /// The backbone a `vle.backbone` name (`roved`, `clip-vit-b32`,
+    /// `clip-rn50`) and `vle.weights` path stand for; `venv` holds the own
+    /// VLE's text model. `None` for an unknown name.
+    pub fn named(name: &str, weights: &Path, venv: &Path) -> Option<Self> {
+        let path = weights.to_path_buf();
+        Some(match name {
+            "roved" => BackboneSpec::Roved { weights: path, venv: venv.to_path_buf() },
+            "clip-vit-b32" => BackboneSpec::ClipVitB32 { dir: path },
+            "clip-rn50" => BackboneSpec::ClipRn50 { file: path },
+            _ => return None,
+        })
+    }
+}
+
 /// Loads a backbone on the CPU; missing or mismatched weights are a
 /// [`BackboneError`] naming the file, the layout expected and the fix.
 pub fn load(spec: &BackboneSpec) -> std::result::Result<Box<dyn Backbone>, BackboneError> {
@@ -147,4 +162,34 @@ pub fn load(spec: &BackboneSpec) -> std::result::Result<Box<dyn Backbone>, Backb
         BackboneSpec::ClipVitB32 { dir } => Box::new(Clip::vit(dir, &dev)?),
         BackboneSpec::ClipRn50 { file } => Box::new(Clip::rn50(file, &dev)?),
     })
+}
+
+/// The size of the embeddings a backbone makes, known without loading its
+/// weights: the own VLE's and RN50's are fixed; a CLIP ViT directory's
+/// `config.json` declares its projection size (a missing or unreadable one
+/// is the [`BackboneError`] the labeller would stop with).
+pub fn embed_dim(spec: &BackboneSpec) -> std::result::Result<usize, BackboneError> {
+    Ok(match spec {
+        BackboneSpec::Roved { .. } => crate::own::EMBED_DIM,
+        BackboneSpec::ClipVitB32 { dir } => crate::clip::projection_dim(dir)?,
+        BackboneSpec::ClipRn50 { .. } => crate::rn50::TextConfig::rn50().embed_dim,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_config_name_has_a_spec_and_a_known_size_of_fixed_backbones() {
+        let (w, v) = (Path::new("w"), Path::new("v"));
+        for name in ["roved", "clip-vit-b32", "clip-rn50"] {
+            assert!(BackboneSpec::named(name, w, v).is_some(), "{name}");
+        }
+        assert_eq!(BackboneSpec::named("clip-vit-l14", w, v), None);
+        assert_eq!(embed_dim(&BackboneSpec::named("roved", w, v).unwrap()).unwrap(), 128);
+        assert_eq!(embed_dim(&BackboneSpec::named("clip-rn50", w, v).unwrap()).unwrap(), 1024);
+        let e = embed_dim(&BackboneSpec::named("clip-vit-b32", Path::new("/nonexistent/clip"), v).unwrap()).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/clip/config.json"), "{e}");
+    }
 }

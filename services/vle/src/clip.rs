@@ -41,6 +41,11 @@ pub struct HfClip {
     config: ClipConfig,
 }
 
+/// The embedding size `dir/config.json` declares (the image projection's).
+pub fn projection_dim(dir: &Path) -> Result<usize, BackboneError> {
+    Ok(read_config(&dir.join("config.json"))?.vision_config.projection_dim)
+}
+
 /// `config.json`'s sections, with the fields roved's CLIP reads.
 fn read_config(path: &Path) -> Result<ClipConfig, BackboneError> {
     let text = std::fs::read_to_string(path).map_err(|e| layout(path, format!("cannot read it: {e}")))?;

@@ -128,6 +128,48 @@ fn policy_is_hot_swapped_by_version() {
 }
 
 #[test]
+fn snapshots_of_another_shape_or_from_the_far_future_are_refused_before_the_actor_sees_them() {
+    let cfg = cfg();
+    let check = SnapshotCheck::new(&cfg, 39, 4).unwrap();
+    let other = PolicyHolder::new(&cfg, 39, 4).unwrap();
+    let good = WeightSnapshot { kind: roved_proto::ModelKind::Policy, version: 5, env_steps: 0, tensors: snapshot::export(&other.vars).unwrap() };
+    assert_eq!(check.refusal(&good), None);
+    let with = |f: &dyn Fn(&mut WeightSnapshot)| {
+        let mut s = good.clone();
+        f(&mut s);
+        check.refusal(&s)
+    };
+    assert_eq!(with(&|s| s.tensors.clear()), Some("tensor_names"));
+    assert_eq!(with(&|s| s.tensors[1] = s.tensors[0].clone()), Some("tensor_names"), "a name twice, another missing");
+    assert_eq!(with(&|s| s.tensors[0].name = "critic.w".into()), Some("tensor_names"));
+    assert_eq!(with(&|s| s.tensors[0].shape.push(1)), Some("tensor_shape"));
+    assert_eq!(
+        with(&|s| {
+            s.tensors[0].data.0.pop();
+        }),
+        Some("tensor_data")
+    );
+    assert_eq!(with(&|s| s.tensors[0].data.0[0] = f32::NAN), Some("tensor_data"));
+    assert_eq!(with(&|s| s.kind = roved_proto::ModelKind::RewardEnsemble), Some("wrong_kind"));
+    assert_eq!(with(&|s| s.version = u64::MAX), Some("version_beyond_horizon"));
+    // The run's last update (23 steps, one update each, plus the reset's) is fine.
+    assert_eq!(with(&|s| s.version = 23 + cfg.sac.reset_updates), None);
+}
+
+#[test]
+fn a_snapshot_the_policy_cannot_load_is_dropped_and_the_actor_runs_on() {
+    let cfg = cfg();
+    let controls = Controls::default();
+    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
+    *controls.weights.lock().unwrap() = Some(WeightSnapshot { kind: roved_proto::ModelKind::Policy, version: 9, env_steps: 0, tensors: vec![] });
+    let never = || false;
+    let mut actor = Actor::new(&cfg, 0, 39, 4, &controls, &never).unwrap();
+    let (mut env, mut eval) = (toy(), toy());
+    assert_eq!(actor.run(&mut env, &mut eval, &mut |_| {}).unwrap(), 23);
+    assert_eq!(actor.policy.version(), None);
+}
+
+#[test]
 fn with_frames_each_batch_is_followed_by_its_states_and_episode_scene() {
     let mut cfg = cfg();
     cfg.run.total_env_steps = 12;
