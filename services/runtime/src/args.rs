@@ -71,8 +71,12 @@ impl ServiceArgs {
     }
 }
 
+/// Where a peer listens when neither `--listen`, `zenoh.listen` nor a
+/// Zenoh config file says: loopback only, a port the system picks.
+pub const LOOPBACK_LISTEN: &str = "tcp/127.0.0.1:0";
+
 /// Builds the Zenoh config: the optional base file, then mode and explicit
-/// endpoints. Multicast scouting is always off (it fails in containers and
+/// endpoints (a peer without any listens on loopback only). Multicast scouting is always off (it fails in containers and
 /// is not wanted on loopback); gossip stays on so that peers given one seed
 /// endpoint still form a full mesh.
 pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
@@ -87,6 +91,10 @@ pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
     config.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
     if !z.listen.is_empty() {
         config.insert_json5("listen/endpoints", &serde_json::to_string(&z.listen).unwrap()).map_err(zerr)?;
+    } else if z.config_file.is_none() && z.mode != "client" {
+        // Zenoh's own default listens on every interface; a service given no
+        // endpoint is reachable from this machine only.
+        config.insert_json5("listen/endpoints", &serde_json::to_string(&[LOOPBACK_LISTEN]).unwrap()).map_err(zerr)?;
     }
     if !z.connect.is_empty() {
         config.insert_json5("connect/endpoints", &serde_json::to_string(&z.connect).unwrap()).map_err(zerr)?;
@@ -106,6 +114,14 @@ mod tests {
         assert!(text.contains("tcp/127.0.0.1:7601") && text.contains("tcp/127.0.0.1:7600"), "{text}");
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
         assert_eq!(c.get_json("mode").unwrap(), "\"peer\"");
+    }
+
+    #[test]
+    fn a_peer_given_no_endpoint_listens_on_loopback_only() {
+        let c = zenoh_config(&ZenohSection::default()).unwrap();
+        assert_eq!(c.get_json("listen/endpoints").unwrap(), format!("[\"{LOOPBACK_LISTEN}\"]"));
+        let client = ZenohSection { mode: "client".into(), ..Default::default() };
+        assert_ne!(zenoh_config(&client).unwrap().get_json("listen/endpoints").unwrap(), format!("[\"{LOOPBACK_LISTEN}\"]"));
     }
 
     #[test]
