@@ -20,7 +20,8 @@ use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -57,16 +58,45 @@ struct State {
     roved: crate::roved::RovedState,
 }
 
+/// A new directory beside `dir` for the next checkpoint of that name.
+fn fresh_dir(dir: &Path) -> PathBuf {
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    dir.with_file_name(format!("{name}.{nanos}"))
+}
+
+/// Points the symbolic link `dir` at `fresh` (a sibling) by renaming a new
+/// link over it, then removes what `dir` named before: a directory the
+/// link pointed at, or a directory of the layout before links.
+fn swap_in(fresh: &Path, dir: &Path) -> std::io::Result<()> {
+    let before = std::fs::read_link(dir).ok().map(|target| dir.with_file_name(target));
+    let legacy = dir.with_extension("legacy");
+    if before.is_none() && dir.is_dir() {
+        let _ = std::fs::remove_dir_all(&legacy);
+        std::fs::rename(dir, &legacy)?;
+    }
+    let link = dir.with_extension("link");
+    let _ = std::fs::remove_file(&link);
+    std::os::unix::fs::symlink(fresh.file_name().unwrap_or_default(), &link)?;
+    std::fs::rename(&link, dir)?;
+    if let Some(old) = before.filter(|old| old.as_path() != fresh) {
+        let _ = std::fs::remove_dir_all(old);
+    }
+    let _ = std::fs::remove_dir_all(&legacy);
+    Ok(())
+}
+
 fn u64s(v: &[u64]) -> candle_core::Result<Tensor> {
     Tensor::from_vec(v.iter().map(|&x| x as i64).collect::<Vec<_>>(), v.len(), &Device::Cpu)
 }
 
 impl Learner {
-    /// Writes a checkpoint into `dir` atomically (a temporary directory
-    /// renamed over the old one).
+    /// Writes a checkpoint and makes `dir` name it atomically: `dir` is a
+    /// symbolic link to a directory written whole beside it, switched by a
+    /// rename, so that at every moment `dir` is a complete checkpoint (the
+    /// old one or the new one); the old one is removed after the switch.
     pub fn save_checkpoint(&self, dir: &Path) -> Result<(), CheckpointError> {
-        let tmp = dir.with_extension("tmp");
-        let _ = std::fs::remove_dir_all(&tmp);
+        let tmp = fresh_dir(dir);
         std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
         self.save_weights(&tmp).map_err(from_learner(&tmp))?;
         let nets = self.network_tensors().map_err(from_learner(&tmp))?;
@@ -104,9 +134,7 @@ impl Learner {
         };
         let state_file = tmp.join("state.json");
         std::fs::write(&state_file, serde_json::to_string_pretty(&state).expect("state serialises")).map_err(io(&state_file))?;
-        let _ = std::fs::remove_dir_all(dir);
-        std::fs::rename(&tmp, dir).map_err(io(dir))?;
-        Ok(())
+        swap_in(&tmp, dir).map_err(io(dir))
     }
 
     /// Restores a checkpoint written by [`Learner::save_checkpoint`] into a
@@ -169,5 +197,39 @@ impl Learner {
     /// The episode id the actor should continue with.
     pub fn next_episode(&self) -> u64 {
         self.replay.next_episode()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_checkpoint(dir: &Path, step: &str) {
+        let fresh = fresh_dir(dir);
+        std::fs::create_dir_all(&fresh).unwrap();
+        std::fs::write(fresh.join("state.json"), step).unwrap();
+        swap_in(&fresh, dir).unwrap();
+    }
+
+    #[test]
+    fn latest_always_names_a_whole_checkpoint_and_old_ones_are_removed() {
+        let root = std::env::temp_dir().join(format!("roved-swap-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let latest = root.join("latest");
+        // A checkpoint of the layout before links: a plain directory.
+        std::fs::create_dir_all(&latest).unwrap();
+        std::fs::write(latest.join("state.json"), "old layout").unwrap();
+        write_checkpoint(&latest, "1000");
+        assert_eq!(std::fs::read_to_string(latest.join("state.json")).unwrap(), "1000");
+        write_checkpoint(&latest, "2000");
+        assert_eq!(std::fs::read_to_string(latest.join("state.json")).unwrap(), "2000");
+        // Only the link and the one directory it names are left.
+        let mut names: Vec<String> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        names.sort();
+        assert_eq!(names.len(), 2, "{names:?}");
+        assert_eq!(names[0], "latest");
+        assert_eq!(std::fs::read_link(&latest).unwrap().to_string_lossy(), names[1]);
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -777,7 +777,8 @@ mod tests {
                 _ => {}
             }
         }
-        let dir = std::env::temp_dir().join(format!("roved-ckpt-test-{}", std::process::id()));
+        let root = std::env::temp_dir().join(format!("roved-ckpt-test-{}", std::process::id()));
+        let dir = root.join("latest");
         l.save_checkpoint(&dir).unwrap();
         let mut back = Learner::new(&c, 3, 2).unwrap();
         back.load_checkpoint(&dir).unwrap();
@@ -796,7 +797,7 @@ mod tests {
         let q = drive(&mut back);
         assert_eq!(q.iter().map(|x| x.0).collect::<Vec<_>>(), vec![800]);
         assert!(Learner::new(&c, 3, 2).unwrap().load_checkpoint(&dir.join("nope")).unwrap_err().to_string().contains("state.json"));
-        std::fs::remove_dir_all(&dir).unwrap();
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]
