@@ -160,6 +160,18 @@ fn bad_config_and_bad_task_stop_at_start_up_with_the_fix() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("nope-v3") && err.contains("Invalid MT env name"), "{err}");
 
+    // `roved train` refuses the task before any service starts.
+    let out = Command::new(bin_dir().join("roved"))
+        .current_dir(&dir.0)
+        .args(["train", "--name", "badtask", "--set", "env.task=\"not-a-task-v3\""])
+        .args(["--set", &format!("python.venv={:?}", venv().display().to_string()), "--set", "run.runs_dir=\"runs\""])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("\"not-a-task-v3\" is not a Meta-World v3 task") && err.contains("drawer-close-v3"), "{err}");
+    assert!(!dir.0.join("runs/badtask/logs/actor.log").exists(), "no service was started");
+
     // A labeller without its VLE weights names the file and the fix.
     let out = Command::new(bin_dir().join("roved-labeller"))
         .current_dir(&dir.0)
@@ -169,4 +181,32 @@ fn bad_config_and_bad_task_stop_at_start_up_with_the_fix() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("/nonexistent/vle.safetensors") && err.contains("missing") && err.contains("roved vle pretrain"), "{err}");
+}
+
+#[test]
+fn a_service_that_leaves_early_is_reported_at_once_and_never_hangs_the_run() {
+    let (run, mut child) = start("early");
+    let dir = run.dir.0.clone();
+    // Once the learner has taken steps, the router stops cleanly (exit 0).
+    assert!(wait_until(Duration::from_secs(120), || std::fs::read_to_string(dir.join("runs/early/logs/actor.log"))
+        .is_ok_and(|l| l.contains("learner's run control"))));
+    std::thread::sleep(Duration::from_secs(2));
+    let pid = pid_of(&dir, &["roved-router"]).expect("the router runs");
+    // SAFETY: a signal to a process this test's launcher started.
+    unsafe { libc::kill(pid, libc::SIGTERM) };
+    let mut status = None;
+    wait_until(Duration::from_secs(90), || {
+        status = child.try_wait().unwrap();
+        status.is_some()
+    });
+    let Some(status) = status else {
+        let _ = child.kill();
+        panic!("the launcher waited on after the router left; see {}", dir.display())
+    };
+    // The learner gives up the rounds it cannot have labelled and may still
+    // finish; either way the launcher said at once that the router left.
+    let out = std::fs::read_to_string(dir.join("launcher0.out")).unwrap();
+    let err = std::fs::read_to_string(dir.join("launcher0.err")).unwrap();
+    assert!(out.contains("service router exited (code 0) before the run's end"), "{out}\n{err}");
+    assert!(status.success() || err.contains("service router exited before the run's end"), "{out}\n{err}");
 }

@@ -176,6 +176,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         .with_context(|| format!("python.venv {:?} does not exist: run deploy/setup.sh", cfg.python.venv))?
         .display()
         .to_string();
+    roved_launcher::preflight::check_task(&Path::new(&cfg.python.venv).join("bin/python"), &cfg.env.task).map_err(anyhow::Error::msg)?;
     if cfg.renders_frames() {
         cfg.vle.weights = std::fs::canonicalize(&cfg.vle.weights)
             .with_context(|| format!("vle.weights {:?} does not exist: the own VLE's weights ship in services/vle/weights/ (run from the repository root, or `roved vle pretrain`); CLIP/LIV weights are converted with services/vle/convert_checkpoint.py", cfg.vle.weights))?
@@ -221,6 +222,9 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     let mut last_eval: Option<EvalResult> = None;
     let mut last_steps = (0.0, Instant::now());
     let mut failure = None;
+    // Services that exited with code 0, and when.
+    let mut left: Vec<(String, Instant)> = Vec::new();
+    let mut noticed: Vec<String> = Vec::new();
     let mut exits = BTreeMap::new();
     loop {
         tokio::select! {
@@ -246,9 +250,27 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
                     sm.figure("learner", "updates").unwrap_or(0.0), eval, oracle, rate
                 );
                 let done = sm.finished("learner");
+                let all_sent = sm.figure("learner", "received").unwrap_or(0.0).max(steps) >= cfg.run.total_env_steps as f64;
                 drop(sm);
-                if let Some(msg) = reap(&mut running, &mut exits) {
+                if let Some(msg) = reap(&mut running, &mut exits, &mut left, &run_dir.join("logs")) {
                     failure = Some(msg);
+                    break;
+                }
+                // A service that exited 0 is done if the run is: the actor
+                // once everything it sent is received, the others once the
+                // learner has finished. Otherwise it left early, whatever
+                // its exit code, noticed after a grace for the last
+                // heartbeats.
+                let needed = |service: &str| if service == "actor" { !all_sent && !done } else { !done };
+                for (service, _) in &left {
+                    if needed(service) && !noticed.contains(service) {
+                        println!("service {service} exited (code 0) before the run's end; see {}", run_dir.join(format!("logs/{service}.log")).display());
+                        noticed.push(service.clone());
+                    }
+                }
+                let early = left.iter().find(|(service, since)| needed(service) && since.elapsed() > LEFT_GRACE);
+                if let Some((service, _)) = early {
+                    failure = Some(format!("service {service} exited before the run's end (at step {steps} of {}); see {}", cfg.run.total_env_steps, run_dir.join(format!("logs/{service}.log")).display()));
                     break;
                 }
                 if done && !running.iter().any(|r| r.name == "actor") {
@@ -330,9 +352,13 @@ fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, 
     Ok(Running { service: p.service.clone(), name: p.name.clone(), child })
 }
 
-/// Removes services that exited (recording their exit codes); a failed
-/// one is an error message.
-fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>) -> Option<String> {
+/// How long a service that exited 0 may precede the run's end.
+const LEFT_GRACE: Duration = Duration::from_secs(15);
+
+/// Removes services that exited, recording their exit codes, and those
+/// that exited 0 in `left`. A service that failed is an error message with
+/// the last error lines of its log.
+fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>, left: &mut Vec<(String, Instant)>, logs: &Path) -> Option<String> {
     let mut failed = None;
     running.retain_mut(|r| match r.child.try_wait() {
         Ok(Some(status)) => {
@@ -341,8 +367,12 @@ fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>) -
                 // Replicas may leave while a run goes on: the router gives
                 // their work to the others.
                 println!("labeller replica {} left ({status}); the run goes on", r.name);
-            } else if !status.success() {
-                failed = Some(format!("service {} exited with {status}; see its log", r.name));
+            } else if status.success() {
+                left.push((r.name.clone(), Instant::now()));
+            } else {
+                let log = logs.join(format!("{}.log", r.name));
+                let why = roved_launcher::preflight::last_errors(&std::fs::read_to_string(&log).unwrap_or_default(), 5);
+                failed = Some(format!("service {} exited with {status}; the end of {}:\n  {}", r.name, log.display(), why.join("\n  ")));
             }
             false
         }
