@@ -210,3 +210,62 @@ fn a_service_that_leaves_early_is_reported_at_once_and_never_hangs_the_run() {
     assert!(out.contains("service router exited (code 0) before the run's end"), "{out}\n{err}");
     assert!(status.success() || err.contains("service router exited before the run's end"), "{out}\n{err}");
 }
+
+#[test]
+fn a_killed_oracle_and_actor_are_started_again_and_the_run_completes_within_budget() {
+    let run = Run::new("restart", 5);
+    let child = train(&run, "restart", &["--set", "run.total_env_steps=9000"]);
+    let dir = run.dir.0.clone();
+    let out = || std::fs::read_to_string(dir.join("launcher0.out")).unwrap_or_default();
+    assert!(wait_until(Duration::from_secs(120), || std::fs::read_to_string(dir.join("runs/restart/logs/actor.log"))
+        .is_ok_and(|l| l.contains("learner's run control"))));
+    std::thread::sleep(Duration::from_secs(2));
+    for service in ["roved-actor", "roved-oracle"] {
+        let pid = pid_of(&dir, &[service]).unwrap_or_else(|| panic!("{service} runs"));
+        // SAFETY: a signal to a process this test's launcher started.
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        let name = service.trim_start_matches("roved-");
+        assert!(wait_until(Duration::from_secs(30), || out().contains(&format!("service {name} exited with signal: 9"))), "{}", out());
+        assert!(wait_until(Duration::from_secs(30), || pid_of(&dir, &[service]).is_some_and(|p| p != pid)), "{service} started again");
+        std::thread::sleep(Duration::from_secs(3));
+    }
+    finish(&run, child);
+    let s = summary(&run, "restart");
+    assert_eq!((s["restarts"]["oracle"].as_u64(), s["restarts"]["actor"].as_u64()), (Some(1), Some(1)), "{s}");
+    assert_eq!(fig(&s, "learner", "received"), 9000.0, "the new actor went on where the learner was");
+    let ledger = std::fs::read_to_string(dir.join("runs/restart/oracle-ledger.jsonl")).unwrap().lines().count() as f64;
+    assert!(ledger <= 50.0 && fig(&s, "oracle", "oracle_used") == ledger, "the budget holds across the restart: {s}");
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_with_a_new_actor_or_the_run_says_why_it_cannot() {
+    // With checkpoints: the learner resumes, a new actor goes on from its
+    // checkpoint's step, and the run completes within its budget.
+    let run = Run::new("relearn", 5);
+    let child = train(&run, "relearn", &["--set", "run.total_env_steps=9000", "--set", "run.checkpoint_every=1000"]);
+    let dir = run.dir.0.clone();
+    let latest = dir.join("runs/relearn/checkpoints/latest/state.json");
+    assert!(wait_until(Duration::from_secs(120), || latest.exists()), "a first checkpoint");
+    let pid = pid_of(&dir, &["roved-learner"]).expect("the learner runs");
+    // SAFETY: a signal to a process this test's launcher started.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    finish(&run, child);
+    let s = summary(&run, "relearn");
+    assert_eq!((s["restarts"]["learner"].as_u64(), s["restarts"]["actor"].as_u64()), (Some(1), None), "{s}");
+    assert_eq!(fig(&s, "learner", "received"), 9000.0);
+    let log = std::fs::read_to_string(dir.join("runs/relearn/logs/learner.log")).unwrap();
+    assert!(log.contains("resumed from"), "{log}");
+    let ledger = std::fs::read_to_string(dir.join("runs/relearn/oracle-ledger.jsonl")).unwrap().lines().count() as f64;
+    assert!(ledger <= 50.0 && fig(&s, "oracle", "oracle_used") == ledger, "{s}");
+
+    // Without a checkpoint it cannot resume: the run stops and says so.
+    let (run, mut child) = start("nockpt");
+    let dir = run.dir.0.clone();
+    assert!(wait_until(Duration::from_secs(120), || pid_of(&dir, &["roved-learner"]).is_some()));
+    std::thread::sleep(Duration::from_secs(3));
+    // SAFETY: as above.
+    unsafe { libc::kill(pid_of(&dir, &["roved-learner"]).unwrap(), libc::SIGKILL) };
+    assert!(wait_until(Duration::from_secs(60), || child.try_wait().unwrap().is_some()), "the launcher stops");
+    let err = std::fs::read_to_string(dir.join("launcher0.err")).unwrap();
+    assert!(err.contains("before its first checkpoint") && err.contains("run.checkpoint_every = 0"), "{err}");
+}

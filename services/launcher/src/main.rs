@@ -226,6 +226,9 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     let mut left: Vec<(String, Instant)> = Vec::new();
     let mut noticed: Vec<String> = Vec::new();
     let mut exits = BTreeMap::new();
+    // Restarts made, and those waiting for their backoff.
+    let mut restarts: BTreeMap<String, u32> = BTreeMap::new();
+    let mut due: Vec<(String, Instant)> = Vec::new();
     loop {
         tokio::select! {
             s = evals.recv_async() => {
@@ -252,9 +255,41 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
                 let done = sm.finished("learner");
                 let all_sent = sm.figure("learner", "received").unwrap_or(0.0).max(steps) >= cfg.run.total_env_steps as f64;
                 drop(sm);
-                if let Some(msg) = reap(&mut running, &mut exits, &mut left, &run_dir.join("logs")) {
-                    failure = Some(msg);
+                for died in reap(&mut running, &mut exits, &mut left, &run_dir.join("logs")) {
+                    match plan_restart(&died, &cfg, &run_dir, &mut restarts) {
+                        Ok(wait) => {
+                            println!("service {} exited with {}; starting it again in {} s (restart {} of {}); the end of its log:\n  {}",
+                                died.name, died.status, wait.as_secs(), restarts[&died.name], cfg.run.max_restarts, died.last_lines.join("\n  "));
+                            due.push((died.name.clone(), Instant::now() + wait));
+                            if died.name == "learner" {
+                                // The resumed learner starts at its checkpoint:
+                                // a new actor goes on from there.
+                                if let Some(i) = running.iter().position(|r| r.name == "actor") {
+                                    let mut actor = running.remove(i);
+                                    let _ = actor.child.start_kill();
+                                    due.push(("actor".into(), Instant::now() + wait));
+                                }
+                            }
+                        }
+                        Err(msg) => failure = Some(msg),
+                    }
+                }
+                if failure.is_some() {
                     break;
+                }
+                let (now, mut started_again) = (Instant::now(), Vec::new());
+                due.retain(|(name, at)| {
+                    let ready = *at <= now;
+                    if ready {
+                        started_again.push(name.clone());
+                    }
+                    !ready
+                });
+                for name in started_again {
+                    let p = services.iter().find(|p| p.name == name).expect("a service of this run");
+                    running.push(spawn(bin_dir, p, &config_path, &run_dir, name == "learner", &cfg)?);
+                    left.retain(|(n, _)| *n != name);
+                    noticed.retain(|n| *n != name);
                 }
                 // A service that exited 0 is done if the run is: the actor
                 // once everything it sent is received, the others once the
@@ -273,7 +308,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
                     failure = Some(format!("service {service} exited before the run's end (at step {steps} of {}); see {}", cfg.run.total_env_steps, run_dir.join(format!("logs/{service}.log")).display()));
                     break;
                 }
-                if done && !running.iter().any(|r| r.name == "actor") {
+                if done && due.is_empty() && !running.iter().any(|r| r.name == "actor") {
                     break;
                 }
             }
@@ -287,7 +322,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     tokio::time::sleep(Duration::from_millis(1500)).await; // last heartbeats
     let exits = stop_all(running, exits).await;
     let wall = started.elapsed().as_secs_f64();
-    let json = summary.lock().unwrap().to_json(wall, &exits);
+    let json = summary.lock().unwrap().to_json(wall, &exits, &restarts);
     std::fs::write(run_dir.join("summary.json"), serde_json::to_string_pretty(&json)?)?;
     let _ = session.close().await;
     let png = run_dir.join("success.png");
@@ -355,11 +390,18 @@ fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, 
 /// How long a service that exited 0 may precede the run's end.
 const LEFT_GRACE: Duration = Duration::from_secs(15);
 
+/// A service that exited with a failure.
+struct Died {
+    name: String,
+    status: std::process::ExitStatus,
+    /// The last error lines of its log.
+    last_lines: Vec<String>,
+}
+
 /// Removes services that exited, recording their exit codes, and those
-/// that exited 0 in `left`. A service that failed is an error message with
-/// the last error lines of its log.
-fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>, left: &mut Vec<(String, Instant)>, logs: &Path) -> Option<String> {
-    let mut failed = None;
+/// that exited 0 in `left`; returns those that failed.
+fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>, left: &mut Vec<(String, Instant)>, logs: &Path) -> Vec<Died> {
+    let mut died = Vec::new();
     running.retain_mut(|r| match r.child.try_wait() {
         Ok(Some(status)) => {
             exits.insert(r.name.clone(), status.code());
@@ -370,15 +412,34 @@ fn reap(running: &mut Vec<Running>, exits: &mut BTreeMap<String, Option<i32>>, l
             } else if status.success() {
                 left.push((r.name.clone(), Instant::now()));
             } else {
-                let log = logs.join(format!("{}.log", r.name));
-                let why = roved_launcher::preflight::last_errors(&std::fs::read_to_string(&log).unwrap_or_default(), 5);
-                failed = Some(format!("service {} exited with {status}; the end of {}:\n  {}", r.name, log.display(), why.join("\n  ")));
+                let log = std::fs::read_to_string(logs.join(format!("{}.log", r.name))).unwrap_or_default();
+                died.push(Died { name: r.name.clone(), status, last_lines: roved_launcher::preflight::last_errors(&log, 5) });
             }
             false
         }
         _ => true,
     });
-    failed
+    died
+}
+
+/// Whether and after how long a service that died is started again:
+/// `run.max_restarts` times at most, after 1, 2, 4, ... s; the learner only
+/// from a checkpoint (it resumes). Otherwise the message that ends the run.
+fn plan_restart(d: &Died, cfg: &RunConfig, run_dir: &Path, restarts: &mut BTreeMap<String, u32>) -> Result<Duration, String> {
+    let log = run_dir.join("logs").join(format!("{}.log", d.name));
+    let end = format!("the end of {}:\n  {}", log.display(), d.last_lines.join("\n  "));
+    let n = restarts.entry(d.name.clone()).or_insert(0);
+    if *n >= cfg.run.max_restarts {
+        return Err(format!("service {} exited with {} after {} restarts (run.max_restarts); {end}", d.name, d.status, *n));
+    }
+    if d.name == "learner" && !run_dir.join("checkpoints/latest/state.json").exists() {
+        return Err(format!(
+            "service learner exited with {} before its first checkpoint, so it cannot resume (run.checkpoint_every = {}); {end}",
+            d.status, cfg.run.checkpoint_every
+        ));
+    }
+    *n += 1;
+    Ok(Duration::from_secs(1 << (*n - 1).min(5)))
 }
 
 /// SIGTERM to every service, then wait up to 20 s each before SIGKILL.

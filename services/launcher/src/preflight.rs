@@ -33,10 +33,29 @@ pub fn last_errors(log: &str, n: usize) -> Vec<String> {
         let l = l.to_ascii_lowercase();
         l.contains("error") || l.contains("panic") || l.contains("exception")
     };
-    let lines: Vec<&str> = log.lines().filter(|l| !l.trim().is_empty()).collect();
+    let plain = strip_ansi(log);
+    let lines: Vec<&str> = plain.lines().filter(|l| !l.trim().is_empty()).collect();
     let errors: Vec<&str> = lines.iter().copied().filter(bad).collect();
     let pick = if errors.is_empty() { &lines } else { &errors };
     pick[pick.len().saturating_sub(n)..].iter().map(|l| l.to_string()).collect()
+}
+
+/// `text` without terminal colour codes (`ESC [ ... m`).
+fn strip_ansi(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\x1b' {
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -49,6 +68,7 @@ mod tests {
         assert_eq!(last_errors(log, 1), vec!["Error: Invalid MT env name"]);
         assert_eq!(last_errors(log, 5), vec!["ERROR bad thing", "Error: Invalid MT env name"]);
         assert_eq!(last_errors("a\nb\nc\n", 2), vec!["b", "c"], "no error: the last lines");
+        assert_eq!(last_errors("\x1b[2m12:00\x1b[0m \x1b[31mERROR\x1b[0m gone\n", 1), vec!["12:00 ERROR gone"], "colours stripped");
     }
 
     #[test]

@@ -131,14 +131,14 @@ impl Summary {
         self.latest.get(service).is_some_and(|h| h.finished)
     }
 
-    pub fn to_json(&self, wall_s: f64, exit: &BTreeMap<String, Option<i32>>) -> serde_json::Value {
+    pub fn to_json(&self, wall_s: f64, exit: &BTreeMap<String, Option<i32>>, restarts: &BTreeMap<String, u32>) -> serde_json::Value {
         let mut services = serde_json::Map::new();
         for (name, hb) in &self.latest {
             let figures: serde_json::Map<String, serde_json::Value> =
                 hb.figures.iter().map(|(k, v)| (k.clone(), if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null })).collect();
             services.insert(name.clone(), serde_json::json!({ "finished": hb.finished, "figures": figures }));
         }
-        serde_json::json!({ "wall_s": wall_s, "services": services, "exit_codes": exit })
+        serde_json::json!({ "wall_s": wall_s, "services": services, "exit_codes": exit, "restarts": restarts })
     }
 }
 

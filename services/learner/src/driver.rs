@@ -117,7 +117,6 @@ impl<'a> Driver<'a> {
     /// returns true earlier; on an early stop it writes a checkpoint (the
     /// outstanding round included) for `--resume`.
     pub fn run(mut self, inbox: &Inbox, out: &mut dyn Outbox, stop: &dyn Fn() -> bool) -> Result<(), LearnerError> {
-        let (start_seq, start_episode) = (self.learner.received(), self.learner.next_episode());
         if let Some(req) = self.learner.pending_request().cloned() {
             tracing::info!(request = req.request_id, pairs = req.pairs.len(), "asking again for the round outstanding at the checkpoint");
             self.ask(&req, out);
@@ -127,7 +126,7 @@ impl<'a> Driver<'a> {
             self.drain(inbox)?;
             self.clock.ingest += t.elapsed();
             self.handle_labels(inbox, out)?;
-            self.housekeeping(out, start_seq, start_episode)?;
+            self.housekeeping(out)?;
             if self.finished {
                 std::thread::sleep(Duration::from_millis(100));
                 continue;
@@ -242,10 +241,12 @@ impl<'a> Driver<'a> {
     }
 
     /// Run control and figures every 100 ms; unchanged weights again now
-    /// and then.
-    fn housekeeping(&mut self, out: &mut dyn Outbox, start_seq: u64, start_episode: u64) -> Result<(), LearnerError> {
+    /// and then. The control's start is the next step the learner expects,
+    /// so an actor started anew (after a crash, or a resume) goes on there.
+    fn housekeeping(&mut self, out: &mut dyn Outbox) -> Result<(), LearnerError> {
         let now = Instant::now();
         if self.last_control.is_none_or(|t| now.duration_since(t) > Duration::from_millis(100)) {
+            let (start_seq, start_episode) = (self.learner.received(), self.learner.next_episode());
             let control = RunControl { allowed_env_steps: self.learner.allowed_env_steps(), start_seq, start_episode, stop: self.finished };
             out.control(&control);
             self.clock.publish += now.elapsed();

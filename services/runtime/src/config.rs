@@ -229,11 +229,22 @@ pub struct RunSection {
     pub runs_dir: String,
     /// Learner checkpoint every this many env steps (0: only at the end).
     pub checkpoint_every: u64,
+    /// `roved train` starts a service that dies again up to this many
+    /// times (waiting 1, 2, 4, ... s), then stops the run.
+    pub max_restarts: u32,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { name: "roved".into(), method: Method::Pebble, seed: 1, total_env_steps: 1_000_000, runs_dir: "runs".into(), checkpoint_every: 50_000 }
+        RunSection {
+            name: "roved".into(),
+            method: Method::Pebble,
+            seed: 1,
+            total_env_steps: 1_000_000,
+            runs_dir: "runs".into(),
+            checkpoint_every: 50_000,
+            max_restarts: 3,
+        }
     }
 }
 
