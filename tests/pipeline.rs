@@ -254,9 +254,12 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_a_new_actor_or_the_run_says
     assert_eq!((s["restarts"]["learner"].as_u64(), s["restarts"]["actor"].as_u64()), (Some(1), None), "{s}");
     assert_eq!(fig(&s, "learner", "received"), 9000.0);
     let log = std::fs::read_to_string(dir.join("runs/relearn/logs/learner.log")).unwrap();
-    assert!(log.contains("resumed from"), "{log}");
+    assert!(log.contains("resumed from") && log.contains("label journal replayed"), "{log}");
     let ledger = std::fs::read_to_string(dir.join("runs/relearn/oracle-ledger.jsonl")).unwrap().lines().count() as f64;
     assert!(ledger <= 50.0 && fig(&s, "oracle", "oracle_used") == ledger, "{s}");
+    // Every label bought is trained on, but for at most the one round whose
+    // answer the SIGKILL cut off before it reached the journal.
+    assert!(fig(&s, "learner", "prefs") + 12.0 >= ledger, "labels lost across the restart: {s}");
 
     // Without a checkpoint it cannot resume: the run stops and says so.
     let (run, mut child) = start("nockpt");

@@ -12,6 +12,7 @@
 //! `feedback.train_while_waiting` (B-Pref waits).
 
 use crate::cadence::Cadence;
+use crate::journal::Journal;
 use crate::learner::{Learner, Work};
 use crate::LearnerError;
 use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, RunControl, TransitionBatch, WeightSnapshot};
@@ -81,6 +82,7 @@ pub struct Driver<'a> {
     started: Instant,
     last_control: Option<Instant>,
     finished: bool,
+    journal: Option<Journal>,
 }
 
 impl<'a> Driver<'a> {
@@ -100,7 +102,24 @@ impl<'a> Driver<'a> {
             started: Instant::now(),
             last_control: None,
             finished: false,
+            journal: None,
         }
+    }
+
+    /// Journals every answered round in `journal` before it is trained on,
+    /// and empties it after each checkpoint.
+    pub fn with_journal(mut self, journal: Journal) -> Self {
+        self.journal = Some(journal);
+        self
+    }
+
+    /// Writes `checkpoints/latest`, then empties the journal it now holds.
+    fn checkpoint(&mut self) -> Result<(), LearnerError> {
+        self.learner.save_checkpoint(&self.latest())?;
+        if let Some(j) = &mut self.journal {
+            j.clear().map_err(|e| LearnerError::io(j.path(), e))?;
+        }
+        Ok(())
     }
 
     /// Waits `d` (instead of [`RETRY_AFTER`]) before asking again.
@@ -154,7 +173,7 @@ impl<'a> Driver<'a> {
                 Work::Query(req) => self.ask(&req, out),
                 Work::Stepped { .. } => {
                     if self.cadence.checkpoint_due(self.learner.processed()) {
-                        self.learner.save_checkpoint(&self.latest())?;
+                        self.checkpoint()?;
                         tracing::info!(steps = self.learner.processed(), "checkpoint");
                     }
                 }
@@ -162,7 +181,7 @@ impl<'a> Driver<'a> {
             }
         }
         if !self.finished {
-            self.learner.save_checkpoint(&self.latest())?;
+            self.checkpoint()?;
             tracing::info!(
                 steps = self.learner.processed(),
                 labels_outstanding = self.learner.awaiting_labels(),
@@ -197,7 +216,7 @@ impl<'a> Driver<'a> {
     fn handle_labels(&mut self, inbox: &Inbox, out: &mut dyn Outbox) -> Result<(), LearnerError> {
         while let Ok(answer) = inbox.labels.try_recv() {
             match answer {
-                LabelAnswer::Labels(batch) => match self.learner.apply_labels(&batch)? {
+                LabelAnswer::Labels(batch) => match self.journal_then_apply(&batch)? {
                     Some(stats) => {
                         self.asking = None;
                         tracing::info!(
@@ -267,6 +286,14 @@ impl<'a> Driver<'a> {
         Ok(())
     }
 
+    /// Journals the round `batch` answers (synced), then trains on it.
+    fn journal_then_apply(&mut self, batch: &LabelBatch) -> Result<Option<crate::reward_model::RewardTrainStats>, LearnerError> {
+        if let (Some(j), Some(round)) = (&mut self.journal, self.learner.journal_round(batch)) {
+            j.append(&round).map_err(|e| LearnerError::io(j.path(), e))?;
+        }
+        self.learner.apply_labels(batch)
+    }
+
     /// The end of the run: the last embeddings, weights, checkpoint.
     fn finish(&mut self, inbox: &Inbox, out: &mut dyn Outbox) -> Result<(), LearnerError> {
         let (renders, drain_s) = (self.learner.config().renders_frames(), self.learner.config().vle.drain_timeout_s);
@@ -274,7 +301,7 @@ impl<'a> Driver<'a> {
             self.wait_for_embeddings(inbox, Duration::from_secs_f64(drain_s))?;
         }
         self.publish_weights(out)?;
-        self.learner.save_checkpoint(&self.latest())?;
+        self.checkpoint()?;
         self.learner.save_weights(&self.checkpoints.join("final"))?;
         tracing::info!(steps = self.learner.processed(), updates = self.learner.sac().updates(), "run finished");
         self.finished = true;

@@ -49,6 +49,26 @@ pub struct FeedbackState {
     pending: Option<(LabelRequest, bool)>,
 }
 
+/// A round as the label journal keeps it, so that a learner resumed from
+/// an older checkpoint can take its labels again instead of buying new
+/// ones: the schedule's counters while it was asked, the request with its
+/// pairs' segments (their rows, which the resumed replay buffer may not
+/// hold), and the answer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JournaledRound {
+    counts: Counts,
+    request: LabelRequest,
+    first: bool,
+    segments: Vec<(u64, Segment, Segment)>,
+    pub batch: LabelBatch,
+}
+
+impl JournaledRound {
+    pub fn request_id(&self) -> u64 {
+        self.request.request_id
+    }
+}
+
 impl Feedback {
     pub fn new(cfg: &FeedbackConfig, oracle_budget: u64) -> Self {
         Feedback { cfg: cfg.clone(), counts: Counts { oracle_budget, ..Counts::default() }, pending: None }
@@ -120,6 +140,29 @@ impl Feedback {
         self.counts.oracle_budget = batch.oracle_budget;
         self.counts.rounds += 1;
         self.pending.take()
+    }
+
+    /// The pending round with `batch`, its answer, as the journal keeps it;
+    /// `None` if `batch` answers no pending round.
+    pub fn journaled(&self, batch: &LabelBatch) -> Option<JournaledRound> {
+        let p = self.pending.as_ref().filter(|p| p.request.request_id == batch.request_id)?;
+        let mut segments: Vec<(u64, Segment, Segment)> = p.segments.iter().map(|(id, (l, r))| (*id, l.clone(), r.clone())).collect();
+        segments.sort_by_key(|s| s.0);
+        Some(JournaledRound { counts: self.counts.clone(), request: p.request.clone(), first: p.first, segments, batch: batch.clone() })
+    }
+
+    /// Makes a journaled round the pending one again, with the counters it
+    /// had, if it comes after what this holds (a round asked after the
+    /// checkpoint this was restored from); then its batch closes it.
+    pub fn reopen(&mut self, r: &JournaledRound) -> bool {
+        let next = self.pending.as_ref().map_or(self.counts.next_request_id, |p| p.request.request_id);
+        if r.request.request_id < next {
+            return false;
+        }
+        let segments = r.segments.iter().map(|(id, l, rr)| (*id, (l.clone(), rr.clone()))).collect();
+        self.counts = r.counts.clone();
+        self.pending = Some(Pending { request: r.request.clone(), segments, first: r.first });
+        true
     }
 
     /// Gives up on the pending round; the next is due `feedback.every`

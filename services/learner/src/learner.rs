@@ -439,6 +439,22 @@ impl Learner {
     /// trains the reward model, relabels the replay buffer, and after the
     /// first round resets the critic. Returns the reward-training stats, or
     /// `None` if the batch was not for the pending request.
+    /// The pending round `batch` answers, as the label journal keeps it.
+    pub fn journal_round(&self, batch: &LabelBatch) -> Option<crate::feedback::JournaledRound> {
+        self.feedback.journaled(batch)
+    }
+
+    /// Takes a journaled round again (a resumed learner, for a round
+    /// answered after its checkpoint): the round becomes the pending one,
+    /// with its segments as they were, and its labels are applied. False
+    /// for a round the checkpoint already holds.
+    pub fn replay_round(&mut self, r: &crate::feedback::JournaledRound) -> Result<bool> {
+        if !self.feedback.reopen(r) {
+            return Ok(false);
+        }
+        Ok(self.apply_labels(&r.batch)?.is_some())
+    }
+
     pub fn apply_labels(&mut self, batch: &LabelBatch) -> Result<Option<RewardTrainStats>> {
         let Some(pending) = self.feedback.close(batch) else { return Ok(None) };
         let keep_oracle_pairs = self.cfg.run.method.trains_adapters();
@@ -746,6 +762,99 @@ mod tests {
         l.add_embeddings(&e);
         assert_eq!((l.replay.emb_dim(), l.replay.embedded(), l.embeddings().counts().malformed), (0, 0, 1));
         assert!(l.expect_frame_embeddings(100_000).is_err(), "beyond any backbone's size");
+    }
+
+    /// Runs `l` until `until` steps are processed, answering every round
+    /// (all Left) and handing each answered round to `journal` first.
+    fn run_until(l: &mut Learner, until: u64, used: &mut u64, journal: &mut Vec<crate::feedback::JournaledRound>) {
+        while l.processed() < until {
+            match l.poll().unwrap() {
+                Work::Idle => {
+                    let (r, allowed) = (l.received(), l.allowed_env_steps());
+                    feed(l, r, (r + 37).min(allowed));
+                }
+                Work::Query(req) => {
+                    *used += req.pairs.len() as u64;
+                    let labels = req
+                        .pairs
+                        .iter()
+                        .map(|p| Label {
+                            pair_id: p.pair_id,
+                            preference: Some(Preference::Left),
+                            source: LabelSource::Oracle(OracleBackend::Scripted),
+                            outcome: OracleOutcome::Answered(Preference::Left),
+                        })
+                        .collect();
+                    let batch = LabelBatch { request_id: req.request_id, labels, oracle_used: *used, oracle_budget: 30 };
+                    journal.push(l.journal_round(&batch).expect("it answers the pending round"));
+                    l.apply_labels(&batch).unwrap();
+                }
+                _ => {}
+            }
+        }
+    }
+
+    #[test]
+    fn a_resumed_learner_takes_the_journaled_labels_after_its_checkpoint_and_buys_none_again() {
+        let c = cfg(Method::Pebble);
+        let mut l = Learner::new(&c, 3, 2).unwrap();
+        let (mut used, mut journal) = (0, Vec::new());
+        // The first round (step 200) is in the checkpoint ...
+        run_until(&mut l, 300, &mut used, &mut journal);
+        let root = std::env::temp_dir().join(format!("roved-journal-test-{}", std::process::id()));
+        l.save_checkpoint(&root.join("latest")).unwrap();
+        let in_checkpoint = journal.len();
+        // ... the round at 500 only in the journal, through its file.
+        run_until(&mut l, 650, &mut used, &mut journal);
+        assert_eq!((in_checkpoint, journal.len()), (1, 2));
+        let path = root.join("labels.journal");
+        {
+            let (mut j, old) = crate::journal::Journal::open(&path).unwrap();
+            assert!(old.is_empty());
+            for r in &journal {
+                j.append(r).unwrap();
+            }
+        }
+        let (_, rounds) = crate::journal::Journal::open(&path).unwrap();
+        assert_eq!(rounds, journal);
+
+        let mut back = Learner::new(&c, 3, 2).unwrap();
+        back.load_checkpoint(&root.join("latest")).unwrap();
+        assert_eq!(back.prefs.len(), 10, "the checkpoint's: the first round");
+        let taken: Vec<bool> = rounds.iter().map(|r| back.replay_round(r).unwrap()).collect();
+        assert_eq!(taken, vec![false, true], "the round the checkpoint holds is not taken twice");
+        assert_eq!((back.prefs.len(), back.feedback().oracle_used()), (l.prefs.len(), l.feedback().oracle_used()), "no paid label lost");
+        // Going on, the resumed learner asks only for rounds it never had.
+        let mut more = Vec::new();
+        run_until(&mut back, 1000, &mut used, &mut more);
+        assert!(more.iter().all(|r| r.request_id() > journal[1].request_id()), "no round asked again");
+        assert!(back.feedback().oracle_used() <= 30);
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn a_journal_record_cut_short_by_a_crash_is_dropped_and_the_rest_kept() {
+        let c = cfg(Method::Pebble);
+        let mut l = Learner::new(&c, 3, 2).unwrap();
+        let (mut used, mut journal) = (0, Vec::new());
+        run_until(&mut l, 650, &mut used, &mut journal);
+        let path = std::env::temp_dir().join(format!("roved-journal-torn-{}", std::process::id())).join("labels.journal");
+        let _ = std::fs::remove_file(&path);
+        {
+            let (mut j, _) = crate::journal::Journal::open(&path).unwrap();
+            j.append(&journal[0]).unwrap();
+            j.append(&journal[1]).unwrap();
+        }
+        let whole = std::fs::metadata(&path).unwrap().len();
+        let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        f.set_len(whole - 7).unwrap();
+        let (mut j, rounds) = crate::journal::Journal::open(&path).unwrap();
+        assert_eq!(rounds, vec![journal[0].clone()]);
+        j.append(&journal[1]).unwrap();
+        assert_eq!(crate::journal::Journal::open(&path).unwrap().1, journal, "a new record follows the last whole one");
+        j.clear().unwrap();
+        assert!(crate::journal::Journal::open(&path).unwrap().1.is_empty());
+        std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
     }
 
     #[test]

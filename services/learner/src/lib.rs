@@ -22,6 +22,7 @@ pub mod embeddings;
 pub mod entropy;
 pub mod error;
 pub mod feedback;
+pub mod journal;
 pub mod learner;
 pub mod pairs;
 pub mod replay;

@@ -6,6 +6,7 @@
 
 use anyhow::Context;
 use clap::Parser;
+use roved_learner::journal::Journal;
 use roved_learner::{Driver, Inbox, LabelAnswer, Learner, Outbox};
 use roved_proto::{
     encode, FrameEmbeddings, LabelBatch, LabelRequest, RunControl, TextEmbeddings, TextRequest, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
@@ -71,10 +72,21 @@ async fn main() -> anyhow::Result<()> {
         learner.set_instruction(text.data.0, &text.backbone).context("the task sentence's embedding")?;
     }
     let checkpoints = svc.run_dir.join("checkpoints");
+    let journal_path = checkpoints.join("labels.journal");
+    let (mut journal, rounds) = Journal::open(&journal_path).with_context(|| format!("label journal {}", journal_path.display()))?;
     if args.resume {
         let latest = checkpoints.join("latest");
         learner.load_checkpoint(&latest).with_context(|| format!("resuming from {}", latest.display()))?;
         tracing::info!(steps = learner.processed(), updates = learner.sac().updates(), prefs = learner.prefs().len(), "resumed from {}", latest.display());
+        // Rounds answered after that checkpoint: their labels are taken
+        // again, never bought again.
+        let mut taken = 0;
+        for r in &rounds {
+            taken += usize::from(learner.replay_round(r)?);
+        }
+        tracing::info!(rounds = taken, prefs = learner.prefs().len(), oracle_used = learner.feedback().oracle_used(), "label journal replayed");
+    } else {
+        journal.clear().with_context(|| format!("label journal {}", journal_path.display()))?;
     }
     let mut out = ZenohOutbox {
         session: svc.session.clone(),
@@ -88,7 +100,9 @@ async fn main() -> anyhow::Result<()> {
     };
     let inbox = Inbox { transitions, embeddings, labels };
     let shutdown = svc.shutdown.clone();
-    let result = tokio::task::spawn_blocking(move || Driver::new(&mut learner, &checkpoints).run(&inbox, &mut out, &|| shutdown.is_triggered())).await?;
+    let result =
+        tokio::task::spawn_blocking(move || Driver::new(&mut learner, &checkpoints).with_journal(journal).run(&inbox, &mut out, &|| shutdown.is_triggered()))
+            .await?;
     if let Err(e) = &result {
         tracing::error!(error = %e, "learner failed");
     }

@@ -74,7 +74,7 @@ pub struct Batch {
 
 /// A segment's `(s, a)` rows, `len x (obs_dim + act_dim)`, and where it
 /// came from.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Segment {
     pub rows: Vec<f32>,
     pub at: SegmentRef,
