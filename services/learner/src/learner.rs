@@ -211,8 +211,12 @@ impl Learner {
     /// Transitions out of order or of the wrong size are counted and dropped.
     pub fn add_transitions(&mut self, batch: &TransitionBatch) -> Result<()> {
         let mut accepted = Vec::with_capacity(batch.transitions.len());
+        let (o, a) = (self.replay.obs_dim(), self.replay.row_dim() - self.replay.obs_dim());
+        let fits = |t: &roved_proto::Transition| t.obs.0.len() == o && t.next_obs.0.len() == o && t.action.0.len() == a;
         for t in &batch.transitions {
-            if t.seq == self.received {
+            // Only the next step, whole, of one of the run's actors moves the
+            // stream on: a malformed one must not take the real one's place.
+            if t.seq == self.received && fits(t) && self.cfg.actor.known(batch.actor) {
                 self.received += 1;
                 accepted.push(t);
             } else {
@@ -730,6 +734,21 @@ mod tests {
         assert_eq!(l.embeddings().counts(), EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1, out_of_range: 0 });
         l.add_embeddings(&emb((0..8).collect()));
         assert_eq!(l.missing_embeddings(), 0);
+    }
+
+    #[test]
+    fn a_malformed_or_foreign_next_step_does_not_take_the_real_ones_place() {
+        let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
+        feed(&mut l, 0, 10);
+        let mut bad = steps(10, 11);
+        bad.transitions[0].obs = Floats(vec![0.0; 7]);
+        l.add_transitions(&bad).unwrap();
+        let foreign = TransitionBatch { actor: 5, ..steps(10, 11) };
+        l.add_transitions(&foreign).unwrap();
+        assert_eq!(l.received(), 10, "neither moved the stream on");
+        feed(&mut l, 10, 12);
+        assert_eq!(l.received(), 12);
+        assert_eq!(l.stats.rejected_transitions, 2);
     }
 
     #[test]

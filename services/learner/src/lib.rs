@@ -14,6 +14,7 @@
 //! - the maths: [`replay`], [`sac`], [`entropy`], [`reward_model`],
 //!   [`pairs`]; persistence: [`checkpoint`].
 
+pub mod admit;
 pub mod bench;
 pub mod cadence;
 pub mod checkpoint;

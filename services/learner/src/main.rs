@@ -6,6 +6,7 @@
 
 use anyhow::Context;
 use clap::Parser;
+use roved_learner::admit::Admission;
 use roved_learner::journal::Journal;
 use roved_learner::{Driver, Inbox, LabelAnswer, Learner, Outbox};
 use roved_proto::{
@@ -40,11 +41,44 @@ async fn main() -> anyhow::Result<()> {
     let svc = Service::start("learner", &args.service).await?;
     let keys = svc.keys.clone();
 
-    let (tx, transitions) = mpsc::channel::<TransitionBatch>();
-    let _sub = svc.subscribe(keys.transitions(), move |b: TransitionBatch| drop(tx.send(b))).await?;
+    let cfg = svc.config.clone();
+    // The frame embeddings' size is the configured backbone's.
+    let frame_dim = if cfg.run.method.needs_frames() || cfg.vle.replicas > 0 {
+        let spec =
+            roved_vle::BackboneSpec::named(cfg.vle.backbone.as_str(), Path::new(&cfg.vle.weights), Path::new(&cfg.python.venv)).context("vle.backbone")?;
+        roved_vle::backbone::embed_dim(&spec)?
+    } else {
+        0
+    };
+    // Messages are checked before they are queued, and the queues are
+    // bounded: a full one drops (and counts) what comes.
+    let admit = Arc::new(Admission::new(&cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM, frame_dim));
+    let (batches, jobs) = roved_learner::admit::queue_bounds(&cfg);
+    let (tx, transitions) = mpsc::sync_channel::<TransitionBatch>(batches);
+    let (a, rejected, topic) = (admit.clone(), svc.metrics.rejected.clone(), keys.transitions());
+    let _sub = svc
+        .subscribe(topic.clone(), move |b: TransitionBatch| match a.transitions(&b) {
+            Err(reason) => rejected.reject(&topic, reason, format_args!("transition batch of actor {} ({} steps)", b.actor, b.transitions.len())),
+            Ok(()) => {
+                if let Err(mpsc::TrySendError::Full(b)) = tx.try_send(b) {
+                    rejected.reject(&topic, "queue_full", format_args!("transition batch of actor {} ({} steps)", b.actor, b.transitions.len()));
+                }
+            }
+        })
+        .await?;
     // Frame embeddings are stored as they come; SAC never waits for them.
-    let (etx, embeddings) = mpsc::channel::<FrameEmbeddings>();
-    let _emb = svc.subscribe(keys.embeddings(), move |e: FrameEmbeddings| drop(etx.send(e))).await?;
+    let (etx, embeddings) = mpsc::sync_channel::<FrameEmbeddings>(jobs);
+    let (a, rejected, topic) = (admit.clone(), svc.metrics.rejected.clone(), keys.embeddings());
+    let _emb = svc
+        .subscribe(topic.clone(), move |e: FrameEmbeddings| match a.embeddings(&e) {
+            Err(reason) => rejected.reject(&topic, reason, format_args!("embeddings of {} frames, size {}", e.seqs.len(), e.dim)),
+            Ok(()) => {
+                if let Err(mpsc::TrySendError::Full(e)) = etx.try_send(e) {
+                    rejected.reject(&topic, "queue_full", format_args!("embeddings of {} frames", e.seqs.len()));
+                }
+            }
+        })
+        .await?;
     let (ltx, labels) = mpsc::channel::<LabelAnswer>();
 
     let figures: Figures = Arc::new(Mutex::new((vec![], false)));
@@ -55,14 +89,10 @@ async fn main() -> anyhow::Result<()> {
         svc.close().await;
         return Ok(());
     }
-    let cfg = svc.config.clone();
     roved_nn::set_threads(cfg.compute.threads);
     let mut learner = Learner::new(&cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?;
-    if cfg.run.method.needs_frames() || cfg.vle.replicas > 0 {
-        let spec =
-            roved_vle::BackboneSpec::named(cfg.vle.backbone.as_str(), Path::new(&cfg.vle.weights), Path::new(&cfg.python.venv)).context("vle.backbone")?;
-        let dim = roved_vle::backbone::embed_dim(&spec)?;
-        learner.expect_frame_embeddings(dim)?;
+    if frame_dim > 0 {
+        learner.expect_frame_embeddings(frame_dim)?;
     }
     if learner.needs_instruction() {
         let Some(text) = instruction(&svc).await? else {

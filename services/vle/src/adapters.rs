@@ -298,8 +298,19 @@ mod tests {
     #[test]
     fn the_gradients_of_both_losses_are_the_finite_differences() {
         let cfg = AdapterParams { invdyn_weight: 0.7, temperature: 0.5, ..AdapterParams::default() };
-        let a = Adapters::new(&cfg, shape()).unwrap();
+        let mut a = Adapters::new(&cfg, shape()).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        // Weights from a seeded generator (candle's own initialisation is
+        // not seeded), so that no run meets a ReLU kink within the step.
+        let sorted: std::collections::BTreeMap<String, Tensor> = a.tensors().unwrap().into_iter().collect();
+        let seeded: HashMap<String, Tensor> = sorted
+            .into_iter()
+            .map(|(k, t)| {
+                let v = random(&mut rng, t.elem_count());
+                (k, Tensor::from_vec(v, t.shape(), &Device::Cpu).unwrap())
+            })
+            .collect();
+        a.set_tensors(&seeded).unwrap();
         let text = random(&mut rng, 6);
         let frames = random(&mut rng, 3 * 2 * 4 * 5);
         let pairs = PairBatch { frames: &frames, right_mass: &[1.0, 0.0, 0.5], seg_len: 4 };
