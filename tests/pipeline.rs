@@ -35,6 +35,85 @@ fn send_garbage(session: &zenoh::Session, name: &str) -> Vec<String> {
     errors
 }
 
+/// Well-formed messages with hostile contents, on the topics they would
+/// steer: each receiver's (service index, topic, reason) it must count.
+fn send_hostile(session: &zenoh::Session, name: &str) -> Vec<(u16, &'static str, &'static str)> {
+    use roved_proto::{encode, Floats, FrameEmbeddings, ModelKind, OracleRequest, SegmentPair, SegmentRef, Transition, TransitionBatch, WeightSnapshot};
+    let keys = roved_proto::Keys::new(name).unwrap();
+    let far = TransitionBatch {
+        actor: 0,
+        transitions: vec![Transition {
+            seq: u64::MAX,
+            obs: Floats(vec![0.0; 39]),
+            next_obs: Floats(vec![0.0; 39]),
+            action: Floats(vec![0.0; 4]),
+            ..Default::default()
+        }],
+    };
+    let stranger = TransitionBatch { actor: 7, ..far.clone() };
+    session.put(keys.transitions(), encode(&far)).wait().unwrap();
+    session.put(keys.transitions(), encode(&stranger)).wait().unwrap();
+    let huge =
+        FrameEmbeddings { job_id: 0, actor: 0, seqs: vec![0], dim: 100_000, data: Floats(vec![0.0; 100_000]), replica: "x".into(), backbone: "x".into() };
+    session.put(keys.embeddings(), encode(&huge)).wait().unwrap();
+    let snapshot = WeightSnapshot { kind: ModelKind::Policy, version: u64::MAX, env_steps: 0, tensors: vec![] };
+    session.put(keys.policy_weights(), encode(&snapshot)).wait().unwrap();
+    // A pair of one-step segments, twice: never asked, never charged.
+    let short = SegmentPair { pair_id: 9_999, left: SegmentRef { actor: 0, start_seq: 0, len: 1 }, right: SegmentRef { actor: 0, start_seq: 5, len: 1 } };
+    let req = OracleRequest { request_id: 9_999, pairs: vec![short, short] };
+    let replies = session.get(keys.oracle_query()).payload(encode(&req)).timeout(Duration::from_secs(2)).wait().unwrap();
+    while replies.recv().is_ok() {}
+    vec![
+        (0, "transitions", "seq_beyond_horizon"),
+        (0, "transitions", "unknown_actor"),
+        (0, "oracle/query", "segment_length"),
+        (2, "transitions", "seq_beyond_horizon"),
+        (2, "transitions", "unknown_actor"),
+        (2, "embeddings", "wrong_size"),
+        (3, "weights/policy", "version_beyond_horizon"),
+    ]
+}
+
+#[test]
+fn hostile_contents_are_counted_and_dropped_and_the_run_finishes_within_its_budget() {
+    let name = "hostile";
+    let (run, child) = start(name);
+    let metrics = |i: u16| format!("127.0.0.1:{}", run.metrics_base + i);
+    assert!(wait_until(Duration::from_secs(60), || (0..4).all(|i| http_get(&metrics(i), "/healthz").is_some())), "services did not come up");
+    let session = garbage_session(&run);
+    let mut seen = std::collections::HashSet::new();
+    let mut expect = Vec::new();
+    let all = wait_until(Duration::from_secs(40), || {
+        expect = send_hostile(&session, name);
+        for (i, topic, reason) in &expect {
+            let counted = http_get(&metrics(*i), "/metrics").is_some_and(|t| {
+                t.lines().any(|l| {
+                    l.starts_with("roved_rejected_messages_total")
+                        && l.contains(&format!("topic=\"roved/{name}/{topic}\""))
+                        && l.contains(&format!("reason=\"{reason}\""))
+                })
+            });
+            if counted {
+                seen.insert((*i, *topic, *reason));
+            }
+        }
+        seen.len() == expect.len()
+    });
+    session.close().wait().unwrap();
+    let missing: Vec<_> = expect.iter().filter(|e| !seen.contains(e)).collect();
+    assert!(all, "not counted: {missing:?}");
+    // The run finishes as if nothing had been sent.
+    finish(&run, child);
+    let s = summary(&run, name);
+    assert_eq!(fig(&s, "learner", "received"), 3000.0);
+    assert_eq!(fig(&s, "oracle", "oracle_used"), 50.0, "the budget exact: no hostile query was charged");
+    let ledger = std::fs::read_to_string(run.dir.0.join("runs").join(name).join("oracle-ledger.jsonl")).unwrap();
+    assert_eq!(ledger.lines().count(), 50);
+    for (svc, code) in s["exit_codes"].as_object().unwrap() {
+        assert_eq!(code.as_i64(), Some(0), "{svc} exit code: no hostile message stopped a service");
+    }
+}
+
 #[test]
 fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
     let name = "e2e";
