@@ -194,7 +194,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     z.listen = vec![monitor[0].listen.clone()];
     z.connect = monitor[0].connect.clone();
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z)?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let summary = Arc::new(Mutex::new(Summary::default()));
+    let summary = Arc::new(Mutex::new(Summary::new(services.iter().map(|p| (p.name.clone(), p.service.clone())))));
     let s = summary.clone();
     let _hb = session
         .declare_subscriber(keys.status_all())

@@ -109,17 +109,32 @@ pub fn report_line(name: &str, rows: &[Row], threshold: f64) -> String {
 
 pub const REPORT_HEADER: &str = "| run | env steps | final success | best success | first >= threshold (steps / wall / labels) | oracle labels | wall s |\n| --- | --- | --- | --- | --- | --- | --- |";
 
-/// The latest heartbeat of each service, as written to `summary.json`.
+/// The latest heartbeat of each service the launcher started, as written
+/// to `summary.json`.
 #[derive(Default)]
 pub struct Summary {
     pub latest: BTreeMap<String, Heartbeat>,
+    /// Instance name to service of every process the launcher started.
+    known: BTreeMap<String, String>,
+    /// Heartbeats of instances the launcher did not start.
+    pub refused: u64,
 }
 
 impl Summary {
-    /// Keeps the latest heartbeat per instance. The launcher names each
-    /// singleton's instance after its service (`learner`, `actor`, ...) and
-    /// replicas `labeller-<i>`.
+    /// A summary of the (instance, service) pairs the launcher starts.
+    pub fn new(instances: impl IntoIterator<Item = (String, String)>) -> Self {
+        Summary { known: instances.into_iter().collect(), ..Default::default() }
+    }
+
+    /// Keeps the latest heartbeat per instance the launcher started (each
+    /// singleton's instance is named after its service, `learner`,
+    /// `actor`, ..., replicas `labeller-<i>`); any other is counted and
+    /// dropped, so foreign peers cannot grow the summary.
     pub fn observe(&mut self, hb: Heartbeat) {
+        if self.known.get(&hb.instance) != Some(&hb.service) {
+            self.refused += 1;
+            return;
+        }
         self.latest.insert(hb.instance.clone(), hb);
     }
 
@@ -138,13 +153,33 @@ impl Summary {
                 hb.figures.iter().map(|(k, v)| (k.clone(), if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null })).collect();
             services.insert(name.clone(), serde_json::json!({ "finished": hb.finished, "figures": figures }));
         }
-        serde_json::json!({ "wall_s": wall_s, "services": services, "exit_codes": exit, "restarts": restarts })
+        serde_json::json!({ "wall_s": wall_s, "services": services, "exit_codes": exit, "restarts": restarts, "refused_heartbeats": self.refused })
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn heartbeats_of_instances_the_launcher_did_not_start_are_refused() {
+        let mut s = Summary::new([("learner".to_string(), "learner".to_string()), ("labeller-0".into(), "labeller".into())]);
+        let hb = |service: &str, instance: &str| Heartbeat {
+            service: service.into(),
+            instance: instance.into(),
+            uptime_s: 1.0,
+            figures: vec![("x".into(), 1.0)],
+            finished: false,
+        };
+        s.observe(hb("learner", "learner"));
+        s.observe(hb("labeller", "labeller-0"));
+        for i in 0..2000 {
+            s.observe(hb("actor", &format!("fake-{i}")));
+        }
+        s.observe(hb("actor", "learner"));
+        assert_eq!((s.latest.len(), s.refused), (2, 2001));
+        assert_eq!(s.figure("learner", "x"), Some(1.0));
+    }
 
     #[test]
     fn metrics_round_trip() {

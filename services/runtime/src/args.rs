@@ -71,6 +71,10 @@ impl ServiceArgs {
     }
 }
 
+/// The largest message Zenoh reassembles: the wire format's payload limit
+/// and room for Zenoh's own headers.
+pub const MAX_ZENOH_MESSAGE: usize = roved_proto::MAX_MESSAGE_BYTES + 64 * 1024;
+
 /// Where a peer listens when neither `--listen`, `zenoh.listen` nor a
 /// Zenoh config file says: loopback only, a port the system picks.
 pub const LOOPBACK_LISTEN: &str = "tcp/127.0.0.1:0";
@@ -89,6 +93,10 @@ pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
     };
     config.insert_json5("mode", &serde_json::to_string(&z.mode).unwrap()).map_err(zerr)?;
     config.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
+    // Zenoh reassembles up to 1 GiB per message by default; nothing roved
+    // decodes is larger than the wire format's limit, so a larger message
+    // is dropped by Zenoh before it is buffered whole.
+    config.insert_json5("transport/link/rx/max_message_size", &MAX_ZENOH_MESSAGE.to_string()).map_err(zerr)?;
     if !z.listen.is_empty() {
         config.insert_json5("listen/endpoints", &serde_json::to_string(&z.listen).unwrap()).map_err(zerr)?;
     } else if z.config_file.is_none() && z.mode != "client" {
@@ -114,6 +122,7 @@ mod tests {
         assert!(text.contains("tcp/127.0.0.1:7601") && text.contains("tcp/127.0.0.1:7600"), "{text}");
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
         assert_eq!(c.get_json("mode").unwrap(), "\"peer\"");
+        assert_eq!(c.get_json("transport/link/rx/max_message_size").unwrap(), MAX_ZENOH_MESSAGE.to_string());
     }
 
     #[test]
