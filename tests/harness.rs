@@ -134,14 +134,19 @@ pub fn train(run: &Run, name: &str, extra: &[&str]) -> std::process::Child {
         .expect("start roved train")
 }
 
-/// Waits for `roved train` to end; returns its stdout.
-pub fn finish(run: &Run, mut child: std::process::Child) -> String {
+/// Waits up to `timeout` for `child` to exit.
+pub fn wait_exit(child: &mut std::process::Child, timeout: Duration) -> Option<std::process::ExitStatus> {
     let mut status = None;
-    wait_until(Duration::from_secs(300), || {
+    wait_until(timeout, || {
         status = child.try_wait().unwrap();
         status.is_some()
     });
-    let Some(status) = status else {
+    status
+}
+
+/// Waits for `roved train` to end; returns its stdout.
+pub fn finish(run: &Run, mut child: std::process::Child) -> String {
+    let Some(status) = wait_exit(&mut child, Duration::from_secs(300)) else {
         let _ = child.kill();
         panic!("run did not finish in 300 s; see {}", run.dir.0.display())
     };

@@ -273,12 +273,7 @@ fn a_service_that_leaves_early_is_reported_at_once_and_never_hangs_the_run() {
     let pid = pid_of(&dir, &["roved-router"]).expect("the router runs");
     // SAFETY: a signal to a process this test's launcher started.
     unsafe { libc::kill(pid, libc::SIGTERM) };
-    let mut status = None;
-    wait_until(Duration::from_secs(90), || {
-        status = child.try_wait().unwrap();
-        status.is_some()
-    });
-    let Some(status) = status else {
+    let Some(status) = wait_exit(&mut child, Duration::from_secs(90)) else {
         let _ = child.kill();
         panic!("the launcher waited on after the router left; see {}", dir.display())
     };
@@ -347,7 +342,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_a_new_actor_or_the_run_says
     std::thread::sleep(Duration::from_secs(3));
     // SAFETY: as above.
     unsafe { libc::kill(pid_of(&dir, &["roved-learner"]).unwrap(), libc::SIGKILL) };
-    assert!(wait_until(Duration::from_secs(60), || child.try_wait().unwrap().is_some()), "the launcher stops");
+    assert!(wait_exit(&mut child, Duration::from_secs(60)).is_some(), "the launcher stops");
     let err = std::fs::read_to_string(dir.join("launcher0.err")).unwrap();
     assert!(err.contains("before its first checkpoint") && err.contains("run.checkpoint_every = 0"), "{err}");
 }

@@ -37,17 +37,11 @@ impl Journal {
             }
             at += 4 + len;
         }
-        let file = OpenOptions::new().create(true).truncate(false).write(true).open(path)?;
+        // Appends always go to the end, also after `set_len`.
+        let file = OpenOptions::new().create(true).append(true).open(path)?;
         // Drop a torn tail, so that new records follow the last whole one.
         file.set_len(at as u64)?;
-        let mut j = Journal { path: path.to_path_buf(), file };
-        j.seek_end()?;
-        Ok((j, rounds))
-    }
-
-    fn seek_end(&mut self) -> std::io::Result<()> {
-        use std::io::Seek;
-        self.file.seek(std::io::SeekFrom::End(0)).map(|_| ())
+        Ok((Journal { path: path.to_path_buf(), file }, rounds))
     }
 
     pub fn path(&self) -> &Path {
@@ -68,7 +62,6 @@ impl Journal {
     /// Empties the journal (after a checkpoint holds what it held).
     pub fn clear(&mut self) -> std::io::Result<()> {
         self.file.set_len(0)?;
-        self.seek_end()?;
         self.file.sync_data()
     }
 }

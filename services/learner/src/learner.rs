@@ -642,6 +642,21 @@ mod tests {
 
     /// Drives the learner to the end, answering every query "right wins".
     /// Returns (step of each query, pairs asked).
+    /// The scripted oracle's answer to `req`: `pref` for every pair.
+    fn answer(req: &LabelRequest, pref: Preference, used: u64) -> LabelBatch {
+        let labels = req
+            .pairs
+            .iter()
+            .map(|p| Label {
+                pair_id: p.pair_id,
+                preference: Some(pref),
+                source: LabelSource::Oracle(OracleBackend::Scripted),
+                outcome: OracleOutcome::Answered(pref),
+            })
+            .collect();
+        LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 }
+    }
+
     fn drive(l: &mut Learner) -> Vec<(u64, usize)> {
         let mut queries = Vec::new();
         let mut used = 0;
@@ -657,17 +672,7 @@ mod tests {
                     queries.push((l.processed(), req.pairs.len()));
                     assert!(req.pairs.iter().all(|p| p.left.len == 5 && p.right.len == 5));
                     used += req.pairs.len() as u64;
-                    let labels = req
-                        .pairs
-                        .iter()
-                        .map(|p| Label {
-                            pair_id: p.pair_id,
-                            preference: Some(Preference::Right),
-                            source: LabelSource::Oracle(OracleBackend::Scripted),
-                            outcome: OracleOutcome::Answered(Preference::Right),
-                        })
-                        .collect();
-                    let batch = LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 };
+                    let batch = answer(&req, Preference::Right, used);
                     assert!(l.apply_labels(&batch).unwrap().is_some());
                     assert!(l.apply_labels(&batch).unwrap().is_none(), "a batch applies once");
                 }
@@ -794,17 +799,7 @@ mod tests {
                 }
                 Work::Query(req) => {
                     *used += req.pairs.len() as u64;
-                    let labels = req
-                        .pairs
-                        .iter()
-                        .map(|p| Label {
-                            pair_id: p.pair_id,
-                            preference: Some(Preference::Left),
-                            source: LabelSource::Oracle(OracleBackend::Scripted),
-                            outcome: OracleOutcome::Answered(Preference::Left),
-                        })
-                        .collect();
-                    let batch = LabelBatch { request_id: req.request_id, labels, oracle_used: *used, oracle_budget: 30 };
+                    let batch = answer(&req, Preference::Left, *used);
                     journal.push(l.journal_round(&batch).expect("it answers the pending round"));
                     l.apply_labels(&batch).unwrap();
                 }
@@ -881,30 +876,7 @@ mod tests {
         let c = cfg(Method::Pebble);
         let mut l = Learner::new(&c, 3, 2).unwrap();
         // Run to step 600 (past the first round at 200 and one at 500).
-        let mut used = 0u64;
-        while l.processed() < 600 {
-            match l.poll().unwrap() {
-                Work::Idle => {
-                    let (r, allowed) = (l.received(), l.allowed_env_steps());
-                    feed(&mut l, r, (r + 37).min(allowed));
-                }
-                Work::Query(req) => {
-                    used += req.pairs.len() as u64;
-                    let labels = req
-                        .pairs
-                        .iter()
-                        .map(|p| Label {
-                            pair_id: p.pair_id,
-                            preference: Some(Preference::Left),
-                            source: LabelSource::Oracle(OracleBackend::Scripted),
-                            outcome: OracleOutcome::Answered(Preference::Left),
-                        })
-                        .collect();
-                    l.apply_labels(&LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 }).unwrap();
-                }
-                _ => {}
-            }
-        }
+        run_until(&mut l, 600, &mut 0, &mut Vec::new());
         let root = std::env::temp_dir().join(format!("roved-ckpt-test-{}", std::process::id()));
         let dir = root.join("latest");
         l.save_checkpoint(&dir).unwrap();

@@ -46,12 +46,21 @@ fn toy() -> Toy {
     Toy { t: 0, actions: vec![], resets: 0 }
 }
 
+/// Controls that allow every step.
+fn unlimited() -> Controls {
+    let c = Controls::default();
+    c.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
+    c
+}
+
+fn never() -> bool {
+    false
+}
+
 #[test]
 fn streams_every_step_once_in_order_with_episodes_and_evals() {
     let cfg = cfg();
-    let controls = Controls::default();
-    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
-    let never = || false;
+    let controls = unlimited();
     let mut actor = Actor::new(&cfg, 0, 39, 4, &controls, &never).unwrap();
     let (mut env, mut eval) = (toy(), toy());
     let (mut seqs, mut episodes, mut evals) = (vec![], vec![], vec![]);
@@ -117,10 +126,8 @@ fn policy_is_hot_swapped_by_version() {
     assert_eq!(holder.version(), Some(3));
 
     // Offered weights are picked up by the running actor.
-    let controls = Controls::default();
-    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
+    let controls = unlimited();
     *controls.weights.lock().unwrap() = Some(snap(1));
-    let never = || false;
     let mut actor = Actor::new(&cfg, 0, 39, 4, &controls, &never).unwrap();
     let (mut env, mut eval) = (toy(), toy());
     actor.run(&mut env, &mut eval, &mut |_| {}).unwrap();
@@ -159,10 +166,8 @@ fn snapshots_of_another_shape_or_from_the_far_future_are_refused_before_the_acto
 #[test]
 fn a_snapshot_the_policy_cannot_load_is_dropped_and_the_actor_runs_on() {
     let cfg = cfg();
-    let controls = Controls::default();
-    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
+    let controls = unlimited();
     *controls.weights.lock().unwrap() = Some(WeightSnapshot { kind: roved_proto::ModelKind::Policy, version: 9, env_steps: 0, tensors: vec![] });
-    let never = || false;
     let mut actor = Actor::new(&cfg, 0, 39, 4, &controls, &never).unwrap();
     let (mut env, mut eval) = (toy(), toy());
     assert_eq!(actor.run(&mut env, &mut eval, &mut |_| {}).unwrap(), 23);
@@ -173,9 +178,7 @@ fn a_snapshot_the_policy_cannot_load_is_dropped_and_the_actor_runs_on() {
 fn with_frames_each_batch_is_followed_by_its_states_and_episode_scene() {
     let mut cfg = cfg();
     cfg.run.total_env_steps = 12;
-    let controls = Controls::default();
-    controls.allowed_env_steps.store(u64::MAX, Ordering::Relaxed);
-    let never = || false;
+    let controls = unlimited();
     let run = |cfg: &RunConfig| {
         let mut actor = Actor::new(cfg, 0, 39, 4, &controls, &never).unwrap();
         let mut sent = vec![];
