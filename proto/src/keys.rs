@@ -26,6 +26,10 @@ impl Keys {
         format!("{}/{rest}", self.prefix)
     }
 
+    /// Every key of the run.
+    pub fn all(&self) -> String {
+        self.key("**")
+    }
     /// actor -> learner, oracle, router: [`crate::TransitionBatch`].
     pub fn transitions(&self) -> String {
         self.key("transitions")
@@ -49,6 +53,11 @@ impl Keys {
     /// learner -> actor: [`crate::RunControl`].
     pub fn control(&self) -> String {
         self.key("control")
+    }
+    /// Queryable of one actor: [`crate::GtLogRequest`] -> [`crate::GtLogReply`]
+    /// (`actor` is the actor id, or `*`).
+    pub fn actor_gt_log(&self, actor: &str) -> String {
+        self.key(&format!("actor/{actor}/gt"))
     }
     /// Queryable of the router: [`crate::LabelRequest`] -> [`crate::LabelBatch`].
     pub fn router_label(&self) -> String {

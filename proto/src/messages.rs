@@ -386,6 +386,27 @@ pub struct TruthReply {
     pub returns: Vec<Option<[f32; 2]>>,
 }
 
+/// Oracle gateway -> actor: the ground-truth rewards of steps
+/// `from_seq..from_seq + len` of that actor, which the gateway missed (it
+/// was down when they were sent).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GtLogRequest {
+    pub from_seq: u64,
+    pub len: u32,
+}
+
+/// The most steps one [`GtLogRequest`] may ask for.
+pub const MAX_GT_LOG_STEPS: u32 = 10_000;
+
+/// Actor -> oracle gateway: the rewards of a [`GtLogRequest`]'s steps, in
+/// order; `None` for a step the actor does not hold.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GtLogReply {
+    pub actor: u32,
+    pub from_seq: u64,
+    pub rewards: Vec<Option<f32>>,
+}
+
 /// Learner -> labeller (any replica): embed these sentences with the
 /// frozen text tower F_L.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

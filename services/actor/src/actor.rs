@@ -7,7 +7,7 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roved_nn::{snapshot, GaussianPolicy};
-use roved_proto::{Doubles, EpisodeResult, EvalResult, Floats, FrameState, ModelKind, StateBatch, Transition, TransitionBatch, WeightSnapshot};
+use roved_proto::{Doubles, EpisodeResult, EvalResult, Floats, FrameState, ModelKind, RunControl, StateBatch, Transition, TransitionBatch, WeightSnapshot};
 use roved_runtime::config::RunConfig;
 use roved_sim::{Env, EnvError};
 use std::collections::HashMap;
@@ -89,6 +89,25 @@ impl SnapshotCheck {
             }
         }
         None
+    }
+}
+
+/// What a [`RunControl`] must be for the actor to obey it: no allowance,
+/// start step or start episode beyond the run's length (an episode is at
+/// least one step), so that no message can send the actor past the run.
+/// Who may send one at all is Zenoh's access control (`roved_runtime::access`).
+pub struct ControlCheck {
+    horizon: u64,
+}
+
+impl ControlCheck {
+    pub fn new(cfg: &RunConfig) -> Self {
+        ControlCheck { horizon: cfg.run.total_env_steps }
+    }
+
+    /// Why `c` is refused (a metric reason), if it is.
+    pub fn refusal(&self, c: &RunControl) -> Option<&'static str> {
+        (c.allowed_env_steps > self.horizon || c.start_seq > self.horizon || c.start_episode > self.horizon).then_some("beyond_horizon")
     }
 }
 

@@ -1,4 +1,6 @@
 //! The roved actor: the acting loop ([`actor`]), plain code tested without
-//! Zenoh on any [`roved_sim::Env`]; `main.rs` runs it on real Meta-World.
+//! Zenoh on any [`roved_sim::Env`], and the log of its ground-truth
+//! rewards ([`gt_log`]); `main.rs` runs it on real Meta-World.
 
 pub mod actor;
+pub mod gt_log;

@@ -6,13 +6,14 @@
 
 use anyhow::Context;
 use clap::Parser;
-use roved_actor::actor::{Actor, Controls, Outgoing, SnapshotCheck};
-use roved_proto::{encode, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
+use roved_actor::actor::{Actor, ControlCheck, Controls, Outgoing, SnapshotCheck};
+use roved_actor::gt_log::GtLog;
+use roved_proto::{encode, GtLogRequest, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
 use roved_runtime::{Service, ServiceArgs};
 use roved_sim::{init_python, Env, MetaWorld};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
@@ -55,9 +56,13 @@ async fn main() -> anyhow::Result<()> {
 
     let controls = Arc::new(Controls::default());
     let got_control = Arc::new(tokio::sync::Notify::new());
-    let (c, n) = (controls.clone(), got_control.clone());
+    let (c, n, check, rejected, topic) = (controls.clone(), got_control.clone(), ControlCheck::new(&cfg), svc.metrics.rejected.clone(), svc.keys.control());
     let _control = svc
-        .subscribe(svc.keys.control(), move |rc: RunControl| {
+        .subscribe(topic.clone(), move |rc: RunControl| {
+            if let Some(reason) = check.refusal(&rc) {
+                rejected.reject(&topic, reason, format_args!("run control allowing {} steps from step {}", rc.allowed_env_steps, rc.start_seq));
+                return;
+            }
             c.allowed_env_steps.fetch_max(rc.allowed_env_steps, Ordering::Relaxed);
             c.start_seq.store(rc.start_seq, Ordering::Relaxed);
             c.start_episode.store(rc.start_episode, Ordering::Relaxed);
@@ -79,6 +84,15 @@ async fn main() -> anyhow::Result<()> {
             if slot.as_ref().is_none_or(|cur| w.version > cur.version) {
                 *slot = Some(w);
             }
+        })
+        .await?;
+
+    // The ground truth of every step taken, for a gateway that missed some.
+    let gt_log = Arc::new(Mutex::new(GtLog::new(args.actor_id, cfg.run.total_env_steps)));
+    let log = gt_log.clone();
+    let _gt_served = svc
+        .serve_in_callback(&svc.keys.actor_gt_log(&args.actor_id.to_string()), move |req: GtLogRequest| {
+            log.lock().unwrap_or_else(std::sync::PoisonError::into_inner).answer(&req)
         })
         .await?;
 
@@ -110,6 +124,7 @@ async fn main() -> anyhow::Result<()> {
             let r = match &o {
                 Outgoing::Transitions(b) => {
                     steps.store(b.transitions.last().map(|t| t.seq + 1).unwrap_or(0), Ordering::Relaxed);
+                    gt_log.lock().unwrap_or_else(std::sync::PoisonError::into_inner).record(b);
                     p_tr.put(encode(b)).wait()
                 }
                 Outgoing::States(s) => p_st.put(encode(s)).wait(),

@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 use roved_launcher::plan::{loopback, Proc};
 use roved_launcher::rundir::{read_metrics, MetricsCsv, Summary};
 use roved_proto::{EvalResult, Heartbeat, Keys};
+use roved_runtime::access::Role;
 use roved_runtime::config::RunConfig;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -52,6 +53,24 @@ enum Cmd {
     Vle {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
+    },
+    /// Print the config of a zenohd router that admits only the run's
+    /// services (user/password from the users file) and gives each only
+    /// the keys it owns (access control); services then run with
+    /// `--zenoh-mode client --connect <router> --zenoh-auth true`.
+    ZenohdConfig {
+        /// The run id (the key prefix roved/<run>/).
+        #[arg(long)]
+        run: String,
+        /// The `user:password` file (users named after the services).
+        #[arg(long)]
+        users_file: PathBuf,
+        /// The users file's path as zenohd sees it (default: --users-file).
+        #[arg(long)]
+        users_path: Option<String>,
+        /// Endpoints zenohd listens on.
+        #[arg(long, default_value = "tcp/0.0.0.0:7447", value_delimiter = ',')]
+        listen: Vec<String>,
     },
     /// Plot eval success of one or more runs into one PNG.
     Report {
@@ -101,6 +120,13 @@ async fn main() -> anyhow::Result<()> {
                 .status()
                 .with_context(|| format!("running {} (build it: cargo build --release)", bin.display()))?;
             std::process::exit(status.code().unwrap_or(1));
+        }
+        Cmd::ZenohdConfig { run, users_file, users_path, listen } => {
+            let users = roved_runtime::access::UsersFile::read(&users_file)?;
+            let keys = Keys::new(&run)?;
+            let path = users_path.unwrap_or_else(|| users_file.display().to_string());
+            println!("{}", serde_json::to_string_pretty(&roved_runtime::access::zenohd_config(&keys, &users, &path, &listen))?);
+            Ok(())
         }
         Cmd::Report { runs, out, venv, threshold } => {
             let labelled: Vec<(String, PathBuf)> =
@@ -190,10 +216,11 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     let (services, monitor) = procs.split_at(procs.len() - 1);
 
     // The launcher's own session: eval results and heartbeats.
-    let mut z = cfg.zenoh.clone();
-    z.listen = vec![monitor[0].listen.clone()];
-    z.connect = monitor[0].connect.clone();
-    let session = zenoh::open(roved_runtime::args::zenoh_config(&z)?).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let mut own = cfg.clone();
+    own.zenoh.listen = vec![monitor[0].listen.clone()];
+    own.zenoh.connect = monitor[0].connect.clone();
+    let zconf = roved_runtime::args::session_config(&own, Role::Monitor.name(), &roved_runtime::args::process_env)?;
+    let session = zenoh::open(zconf).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let summary = Arc::new(Mutex::new(Summary::new(services.iter().map(|p| (p.name.clone(), p.service.clone())))));
     let s = summary.clone();
     let _hb = session

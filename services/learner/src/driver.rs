@@ -170,7 +170,10 @@ impl<'a> Driver<'a> {
                         self.clock.ingest += t.elapsed();
                     }
                 }
-                Work::Query(req) => self.ask(&req, out),
+                Work::Query(req) => {
+                    self.journal_asked()?;
+                    self.ask(&req, out)
+                }
                 Work::Stepped { .. } => {
                     if self.cadence.checkpoint_due(self.learner.processed()) {
                         self.checkpoint()?;
@@ -292,6 +295,16 @@ impl<'a> Driver<'a> {
             j.append(&round).map_err(|e| LearnerError::io(j.path(), e))?;
         }
         self.learner.apply_labels(batch)
+    }
+
+    /// Journals the round about to be asked (synced): a crash before its
+    /// answer arrives leaves the resumed learner the same pairs to ask
+    /// again, which the oracle answers from its ledger, unpaid.
+    fn journal_asked(&mut self) -> Result<(), LearnerError> {
+        if let (Some(j), Some(round)) = (&mut self.journal, self.learner.journal_asked()) {
+            j.append(&round).map_err(|e| LearnerError::io(j.path(), e))?;
+        }
+        Ok(())
     }
 
     /// The end of the run: the last embeddings, weights, checkpoint.

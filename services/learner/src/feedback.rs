@@ -16,6 +16,9 @@ pub struct Pending {
     pub segments: HashMap<u64, (Segment, Segment)>,
     /// The first round (after it the critic is reset).
     pub first: bool,
+    /// Taken from the label journal unanswered: asked before a crash, so
+    /// its pairs may be paid for already; asked again before anything else.
+    pub recovered: bool,
 }
 
 pub struct Feedback {
@@ -53,14 +56,16 @@ pub struct FeedbackState {
 /// an older checkpoint can take its labels again instead of buying new
 /// ones: the schedule's counters while it was asked, the request with its
 /// pairs' segments (their rows, which the resumed replay buffer may not
-/// hold), and the answer.
+/// hold), and the answer. A round is journaled twice: when it is asked
+/// (no answer yet) and when it is answered.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JournaledRound {
     counts: Counts,
     request: LabelRequest,
     first: bool,
     segments: Vec<(u64, Segment, Segment)>,
-    pub batch: LabelBatch,
+    /// `None`: asked, not answered (yet).
+    pub batch: Option<LabelBatch>,
 }
 
 impl JournaledRound {
@@ -121,7 +126,7 @@ impl Feedback {
         }
         let request = LabelRequest { request_id: self.counts.next_request_id, pairs, filter };
         self.counts.next_request_id += 1;
-        self.pending = Some(Pending { request: request.clone(), segments, first });
+        self.pending = Some(Pending { request: request.clone(), segments, first, recovered: false });
         Some(request)
     }
 
@@ -145,10 +150,21 @@ impl Feedback {
     /// The pending round with `batch`, its answer, as the journal keeps it;
     /// `None` if `batch` answers no pending round.
     pub fn journaled(&self, batch: &LabelBatch) -> Option<JournaledRound> {
-        let p = self.pending.as_ref().filter(|p| p.request.request_id == batch.request_id)?;
+        self.pending.as_ref().filter(|p| p.request.request_id == batch.request_id)?;
+        self.journaled_asked().map(|r| JournaledRound { batch: Some(batch.clone()), ..r })
+    }
+
+    /// The pending round as the journal keeps it before it is asked.
+    pub fn journaled_asked(&self) -> Option<JournaledRound> {
+        let p = self.pending.as_ref()?;
         let mut segments: Vec<(u64, Segment, Segment)> = p.segments.iter().map(|(id, (l, r))| (*id, l.clone(), r.clone())).collect();
         segments.sort_by_key(|s| s.0);
-        Some(JournaledRound { counts: self.counts.clone(), request: p.request.clone(), first: p.first, segments, batch: batch.clone() })
+        Some(JournaledRound { counts: self.counts.clone(), request: p.request.clone(), first: p.first, segments, batch: None })
+    }
+
+    /// Whether the pending round came from the journal unanswered.
+    pub fn recovered(&self) -> bool {
+        self.pending.as_ref().is_some_and(|p| p.recovered)
     }
 
     /// Makes a journaled round the pending one again, with the counters it
@@ -161,7 +177,7 @@ impl Feedback {
         }
         let segments = r.segments.iter().map(|(id, l, rr)| (*id, (l.clone(), rr.clone()))).collect();
         self.counts = r.counts.clone();
-        self.pending = Some(Pending { request: r.request.clone(), segments, first: r.first });
+        self.pending = Some(Pending { request: r.request.clone(), segments, first: r.first, recovered: r.batch.is_none() });
         true
     }
 
@@ -213,7 +229,7 @@ impl Feedback {
                 }
                 _ => false,
             });
-            Pending { request, segments, first }
+            Pending { request, segments, first, recovered: false }
         });
     }
 }

@@ -202,7 +202,14 @@ impl Learner {
     }
 
     /// The actor may step while its count is below this (flow control).
+    /// How far the actor may go. While a round recovered from the label
+    /// journal is asked again, not at all: its segments' steps are being
+    /// taken again by a new actor, and the oracle must answer it from the
+    /// steps it saw before the crash.
     pub fn allowed_env_steps(&self) -> u64 {
+        if self.feedback.recovered() {
+            return self.received.min(self.cfg.run.total_env_steps);
+        }
         (self.processed + self.cfg.actor.max_lead).min(self.cfg.run.total_env_steps)
     }
 
@@ -448,15 +455,25 @@ impl Learner {
         self.feedback.journaled(batch)
     }
 
+    /// The pending round as the journal keeps it before it is asked.
+    pub fn journal_asked(&self) -> Option<crate::feedback::JournaledRound> {
+        self.feedback.journaled_asked()
+    }
+
     /// Takes a journaled round again (a resumed learner, for a round
-    /// answered after its checkpoint): the round becomes the pending one,
-    /// with its segments as they were, and its labels are applied. False
-    /// for a round the checkpoint already holds.
+    /// asked after its checkpoint): the round becomes the pending one,
+    /// with its segments as they were, and its labels, if it was answered,
+    /// are applied. A round asked and never answered stays pending, to be
+    /// asked again (what the oracle charged for it then is answered from
+    /// its ledger). False for a round the checkpoint already holds.
     pub fn replay_round(&mut self, r: &crate::feedback::JournaledRound) -> Result<bool> {
         if !self.feedback.reopen(r) {
             return Ok(false);
         }
-        Ok(self.apply_labels(&r.batch)?.is_some())
+        match &r.batch {
+            Some(batch) => Ok(self.apply_labels(batch)?.is_some()),
+            None => Ok(true),
+        }
     }
 
     pub fn apply_labels(&mut self, batch: &LabelBatch) -> Result<Option<RewardTrainStats>> {
@@ -798,6 +815,7 @@ mod tests {
                     feed(l, r, (r + 37).min(allowed));
                 }
                 Work::Query(req) => {
+                    journal.push(l.journal_asked().expect("a round is pending"));
                     *used += req.pairs.len() as u64;
                     let batch = answer(&req, Preference::Left, *used);
                     journal.push(l.journal_round(&batch).expect("it answers the pending round"));
@@ -820,7 +838,7 @@ mod tests {
         let in_checkpoint = journal.len();
         // ... the round at 500 only in the journal, through its file.
         run_until(&mut l, 650, &mut used, &mut journal);
-        assert_eq!((in_checkpoint, journal.len()), (1, 2));
+        assert_eq!((in_checkpoint, journal.len()), (2, 4), "each round asked, then answered");
         let path = root.join("labels.journal");
         {
             let (mut j, old) = crate::journal::Journal::open(&path).unwrap();
@@ -836,13 +854,48 @@ mod tests {
         back.load_checkpoint(&root.join("latest")).unwrap();
         assert_eq!(back.prefs.len(), 10, "the checkpoint's: the first round");
         let taken: Vec<bool> = rounds.iter().map(|r| back.replay_round(r).unwrap()).collect();
-        assert_eq!(taken, vec![false, true], "the round the checkpoint holds is not taken twice");
+        assert_eq!(taken, vec![false, false, true, true], "the round the checkpoint holds is not taken twice");
         assert_eq!((back.prefs.len(), back.feedback().oracle_used()), (l.prefs.len(), l.feedback().oracle_used()), "no paid label lost");
         // Going on, the resumed learner asks only for rounds it never had.
         let mut more = Vec::new();
         run_until(&mut back, 1000, &mut used, &mut more);
-        assert!(more.iter().all(|r| r.request_id() > journal[1].request_id()), "no round asked again");
+        assert!(more.iter().all(|r| r.request_id() > journal[3].request_id()), "no round asked again");
         assert!(back.feedback().oracle_used() <= 30);
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn a_round_asked_but_unanswered_at_a_crash_is_asked_again_first_with_the_same_pairs_and_the_actor_held() {
+        let c = cfg(Method::Pebble);
+        let mut l = Learner::new(&c, 3, 2).unwrap();
+        let (mut used, mut journal) = (0, Vec::new());
+        run_until(&mut l, 300, &mut used, &mut journal);
+        let root = std::env::temp_dir().join(format!("roved-journal-asked-{}", std::process::id()));
+        l.save_checkpoint(&root.join("latest")).unwrap();
+        journal.clear();
+        // The next round is asked (and journaled), then the learner dies.
+        let asked = loop {
+            match l.poll().unwrap() {
+                Work::Query(req) => break req,
+                Work::Idle => {
+                    let (r, allowed) = (l.received(), l.allowed_env_steps());
+                    feed(&mut l, r, (r + 37).min(allowed));
+                }
+                _ => {}
+            }
+        };
+        journal.push(l.journal_asked().unwrap());
+
+        let mut back = Learner::new(&c, 3, 2).unwrap();
+        back.load_checkpoint(&root.join("latest")).unwrap();
+        let before = back.prefs.len();
+        assert_eq!(journal.iter().map(|r| back.replay_round(r).unwrap()).collect::<Vec<_>>(), vec![true]);
+        assert_eq!(back.pending_request(), Some(&asked), "the same request, pairs and ids");
+        assert_eq!(back.allowed_env_steps(), back.received(), "the new actor waits for the answer");
+        let batch = answer(&asked, Preference::Left, used + asked.pairs.len() as u64);
+        assert!(back.apply_labels(&batch).unwrap().is_some());
+        assert_eq!(back.prefs.len(), before + asked.pairs.len(), "every pair of the lost answer is kept");
+        assert!(back.allowed_env_steps() > back.received(), "then the actor goes on");
         std::fs::remove_dir_all(&root).unwrap();
     }
 
@@ -865,7 +918,7 @@ mod tests {
         let (mut j, rounds) = crate::journal::Journal::open(&path).unwrap();
         assert_eq!(rounds, vec![journal[0].clone()]);
         j.append(&journal[1]).unwrap();
-        assert_eq!(crate::journal::Journal::open(&path).unwrap().1, journal, "a new record follows the last whole one");
+        assert_eq!(crate::journal::Journal::open(&path).unwrap().1, journal[..2].to_vec(), "a new record follows the last whole one");
         j.clear().unwrap();
         assert!(crate::journal::Journal::open(&path).unwrap().1.is_empty());
         std::fs::remove_dir_all(path.parent().unwrap()).unwrap();

@@ -7,7 +7,10 @@ pub mod store;
 pub mod teacher;
 
 use ledger::{Ledger, LedgerKey};
-use roved_proto::{OracleAnswer, OracleBackend, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest};
+use roved_proto::{
+    GtLogReply, GtLogRequest, OracleAnswer, OracleBackend, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest,
+    MAX_GT_LOG_STEPS,
+};
 use std::collections::HashSet;
 use store::{GtStore, Refusal};
 use teacher::{ScriptedTeacher, TeacherLabel};
@@ -52,6 +55,38 @@ impl Gateway {
     /// Stores a transition batch's ground truth, or refuses all of it.
     pub fn observe(&mut self, batch: &TransitionBatch) -> Result<(), Refusal> {
         self.store.observe(batch)
+    }
+
+    /// What to fetch from the actors' logs before `req` can be answered:
+    /// the unknown steps of the segments of its pairs not yet in the
+    /// ledger, merged per actor, in requests of at most
+    /// [`MAX_GT_LOG_STEPS`] steps, and at most [`MAX_GT_FETCHES`] of them.
+    pub fn missing(&self, req: &OracleRequest) -> Vec<(u32, GtLogRequest)> {
+        let mut ranges: Vec<(u32, u64, u64)> = Vec::new();
+        for pair in req.pairs.iter().filter(|p| p.left.len == self.segment_len && p.right.len == self.segment_len) {
+            if self.ledger.recorded(&LedgerKey::of(pair)).is_some() {
+                continue;
+            }
+            for s in [&pair.left, &pair.right] {
+                if let Some((from, len)) = self.store.missing(s) {
+                    ranges.push((s.actor, from, from + u64::from(len)));
+                }
+            }
+        }
+        ranges.sort_unstable();
+        let mut merged: Vec<(u32, u64, u64)> = Vec::new();
+        for (actor, from, to) in ranges {
+            match merged.last_mut() {
+                Some(last) if last.0 == actor && from <= last.2 && to - last.1 <= u64::from(MAX_GT_LOG_STEPS) => last.2 = last.2.max(to),
+                _ => merged.push((actor, from, to)),
+            }
+        }
+        merged.into_iter().take(MAX_GT_FETCHES).map(|(actor, from, to)| (actor, GtLogRequest { from_seq: from, len: (to - from) as u32 })).collect()
+    }
+
+    /// Takes an actor's log reply to `asked` (see [`GtStore::fill`]).
+    pub fn fill(&mut self, actor: u32, asked: &GtLogRequest, reply: &GtLogReply) -> Result<usize, Refusal> {
+        self.store.fill(actor, asked, reply)
     }
 
     /// Answers each pair once: a comparison already in the ledger gets its
@@ -113,6 +148,9 @@ impl Gateway {
         TruthReply { returns: req.pairs.iter().take(MAX_TRUTH_PAIRS).map(|p| Some([ret(&p.left)?, ret(&p.right)?])).collect() }
     }
 }
+
+/// The most actor-log fetches one oracle request may cause.
+pub const MAX_GT_FETCHES: usize = 64;
 
 /// The most pairs one truth request is answered for.
 pub const MAX_TRUTH_PAIRS: usize = 4096;

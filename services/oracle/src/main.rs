@@ -4,6 +4,7 @@
 
 use anyhow::Context;
 use clap::Parser;
+use prometheus::IntCounterVec;
 use roved_oracle::{
     ledger::Ledger,
     outcome_label,
@@ -11,9 +12,13 @@ use roved_oracle::{
     teacher::{ScriptedTeacher, TeacherParams},
     Gateway,
 };
-use roved_proto::{OracleRequest, TransitionBatch, TruthRequest};
+use roved_proto::{GtLogReply, Keys, OracleReply, OracleRequest, TransitionBatch, TruthRequest};
+use roved_runtime::metrics::Rejections;
+use roved_runtime::service::Client;
 use roved_runtime::{Service, ServiceArgs};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 /// Meta-World episodes are 500 steps.
 const EPISODE_LEN: f64 = 500.0;
@@ -65,32 +70,78 @@ async fn main() -> anyhow::Result<()> {
     // The ground truth's labels for the router's decision log: free, and
     // never sent to the learner.
     let truth = svc.serve(&truth_key, |req: TruthRequest| std::future::ready(Ok::<_, String>(lock(&gateway).truth(&req))));
-    let rejected = svc.metrics.rejected.clone();
-    let queries_served = svc.serve(&query_key, |req: OracleRequest| {
-        let answered = lock(&gateway).answer(&req);
-        let result = match answered {
-            Ok(a) => {
-                for o in a.fresh {
-                    queries.with_label_values(&["scripted", outcome_label(o)]).inc();
-                }
-                for (pair, reason) in a.dropped {
-                    rejected.reject(&query_key, reason, format_args!("pair {pair} of request {}", req.request_id));
-                }
-                used_gauge.set(a.reply.used as f64);
-                Ok(a.reply)
-            }
-            Err(e) => {
-                tracing::error!(error = %e, ledger = %ledger_path.display(), "cannot write the ledger; refusing the request");
-                Err(format!("ledger write failed: {e}"))
-            }
-        };
-        std::future::ready(result)
+    let queries = Arc::new(Queries {
+        gateway: gateway.clone(),
+        client: svc.client(),
+        keys: svc.keys.clone(),
+        query_key: query_key.clone(),
+        ledger_path,
+        outcomes: queries,
+        used_gauge,
+        rejected: svc.metrics.rejected.clone(),
+        fetched: svc.metrics.counter_vec(
+            "oracle_gt_fetched_steps_total",
+            "Ground-truth steps fetched from an actor's log (sent while the gateway was down)",
+            &["actor"],
+        ),
     });
+    let queries_served = svc.serve(&query_key, |req: OracleRequest| queries.clone().handle(req));
     let (a, b) = tokio::join!(queries_served, truth);
     a?;
     b?;
     svc.close().await;
     Ok(())
+}
+
+/// How long the gateway waits for an actor's log.
+const GT_FETCH_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// What serving an oracle request needs.
+struct Queries {
+    gateway: Arc<Mutex<Gateway>>,
+    client: Client,
+    keys: Keys,
+    query_key: String,
+    ledger_path: PathBuf,
+    outcomes: IntCounterVec,
+    used_gauge: prometheus::Gauge,
+    rejected: Rejections,
+    fetched: IntCounterVec,
+}
+
+impl Queries {
+    /// Fetches the steps the gateway missed from the actors' own logs (the
+    /// lock is not held while asking), then answers within the budget.
+    async fn handle(self: Arc<Self>, req: OracleRequest) -> Result<OracleReply, String> {
+        let wanted = lock(&self.gateway).missing(&req);
+        for (actor, ask) in wanted {
+            let key = self.keys.actor_gt_log(&actor.to_string());
+            match self.client.ask::<_, GtLogReply>(&key, &ask, GT_FETCH_TIMEOUT).await {
+                Ok(reply) => match lock(&self.gateway).fill(actor, &ask, &reply) {
+                    Ok(n) => self.fetched.with_label_values(&[&actor.to_string()]).inc_by(n as u64),
+                    Err(r) => self.rejected.reject(&key, r.reason(), format_args!("log reply for steps {}+{}", ask.from_seq, ask.len)),
+                },
+                Err(e) => tracing::warn!(actor, from = ask.from_seq, len = ask.len, error = %e, "missed steps not fetched; their pairs are unavailable"),
+            }
+        }
+        let answered = lock(&self.gateway).answer(&req);
+        match answered {
+            Ok(a) => {
+                for o in a.fresh {
+                    self.outcomes.with_label_values(&["scripted", outcome_label(o)]).inc();
+                }
+                for (pair, reason) in a.dropped {
+                    self.rejected.reject(&self.query_key, reason, format_args!("pair {pair} of request {}", req.request_id));
+                }
+                self.used_gauge.set(a.reply.used as f64);
+                Ok(a.reply)
+            }
+            Err(e) => {
+                tracing::error!(error = %e, ledger = %self.ledger_path.display(), "cannot write the ledger; refusing the request");
+                Err(format!("ledger write failed: {e}"))
+            }
+        }
+    }
 }
 
 /// The gateway, also after a panic elsewhere poisoned its lock: its ledger

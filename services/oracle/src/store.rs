@@ -11,9 +11,11 @@
 //! as a 12-byte record (little-endian u64 step, f32 reward) and read back on
 //! start, so a restarted gateway (or a resumed run) still labels the old
 //! segments, and a step it never saw stays unknown: a query on it is
-//! answered `Unavailable`, never from a zero.
+//! answered `Unavailable`, never from a zero. Steps sent while the gateway
+//! was down are fetched from the actor's own log ([`GtStore::missing`],
+//! [`GtStore::fill`]) before a query on them is answered.
 
-use roved_proto::{SegmentRef, TransitionBatch};
+use roved_proto::{GtLogReply, GtLogRequest, SegmentRef, TransitionBatch};
 use std::collections::{HashMap, VecDeque};
 use std::fs::File;
 use std::io::Write;
@@ -36,6 +38,9 @@ pub struct StoreLimits {
 pub enum Refusal {
     UnknownActor,
     SeqBeyondHorizon,
+    /// An actor's log reply for other steps than were asked.
+    ReplyMismatch,
+    NonFiniteReward,
 }
 
 impl Refusal {
@@ -43,6 +48,8 @@ impl Refusal {
         match self {
             Refusal::UnknownActor => "unknown_actor",
             Refusal::SeqBeyondHorizon => "seq_beyond_horizon",
+            Refusal::ReplyMismatch => "reply_mismatch",
+            Refusal::NonFiniteReward => "non_finite_reward",
         }
     }
 }
@@ -150,6 +157,56 @@ impl GtStore {
             }
         }
         Ok(())
+    }
+
+    /// The steps of `s` this store does not know, as one range (from the
+    /// first unknown step to the last), if there are any; `None` also for a
+    /// segment outside the limits.
+    pub fn missing(&self, s: &SegmentRef) -> Option<(u64, u32)> {
+        let end = s.start_seq.checked_add(u64::from(s.len))?;
+        if s.actor >= self.limits.actors || end > self.limits.horizon {
+            return None;
+        }
+        let known = |seq: u64| self.actors.get(&s.actor).and_then(|l| l.rewards.get(seq as usize)).is_some_and(|r| !r.is_nan());
+        let first = (s.start_seq..end).find(|&q| !known(q))?;
+        let last = (first..end).rev().find(|&q| !known(q))?;
+        Some((first, (last - first + 1) as u32))
+    }
+
+    /// Takes the steps of an actor's log reply to `asked` that this store
+    /// does not know (persisted like observed steps); known steps are kept.
+    /// Refused whole if it answers other steps than were asked or holds a
+    /// non-finite reward. Returns how many steps it filled.
+    pub fn fill(&mut self, actor: u32, asked: &GtLogRequest, reply: &GtLogReply) -> Result<usize, Refusal> {
+        if actor >= self.limits.actors {
+            return Err(Refusal::UnknownActor);
+        }
+        if reply.actor != actor || reply.from_seq != asked.from_seq || reply.rewards.len() > asked.len as usize {
+            return Err(Refusal::ReplyMismatch);
+        }
+        if asked.from_seq.saturating_add(u64::from(asked.len)) > self.limits.horizon {
+            return Err(Refusal::SeqBeyondHorizon);
+        }
+        if reply.rewards.iter().flatten().any(|r| !r.is_finite()) {
+            return Err(Refusal::NonFiniteReward);
+        }
+        let log = self.log(actor);
+        let mut bytes = Vec::new();
+        for (seq, r) in (reply.from_seq..).zip(&reply.rewards) {
+            let Some(r) = *r else { continue };
+            if log.rewards.get(seq as usize).is_some_and(|x| !x.is_nan()) {
+                continue;
+            }
+            set(&mut log.rewards, seq as usize, r);
+            bytes.extend_from_slice(&seq.to_le_bytes());
+            bytes.extend_from_slice(&r.to_le_bytes());
+        }
+        if let Some(f) = &mut log.file {
+            if let Err(e) = f.write_all(&bytes) {
+                tracing::warn!(error = %e, "cannot persist ground-truth rewards");
+            }
+        }
+        Ok(bytes.len() / RECORD)
     }
 
     /// The per-step rewards of a segment, if every step is known.

@@ -279,3 +279,59 @@ fn after_a_restart_steps_never_seen_stay_unknown() {
     assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 18, len: 5 }), None, "steps 20..30 were never seen: not zeros");
     assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 30, len: 5 }), Some(vec![30.0, 31.0, 32.0, 33.0, 34.0]));
 }
+
+/// What an actor's log answers for `asked`: step `seq` earned `seq`, up
+/// to step `held` (exclusive).
+fn actor_log(asked: &GtLogRequest, held: u64) -> GtLogReply {
+    let rewards = (asked.from_seq..asked.from_seq + u64::from(asked.len)).map(|s| (s < held).then_some(s as f32)).collect();
+    GtLogReply { actor: 0, from_seq: asked.from_seq, rewards }
+}
+
+#[test]
+fn steps_missed_while_down_are_fetched_from_the_actors_log_and_then_answered() {
+    let path = tmp("fetch");
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&steps(0..20)).unwrap();
+    g.observe(&steps(40..60)).unwrap();
+    // Two pairs need steps 18..25 and 22..27 (merged), one is all known.
+    let req = OracleRequest { request_id: 0, pairs: vec![pair(0, 18, 0), pair(1, 22, 5), pair(2, 40, 50)] };
+    let wanted = g.missing(&req);
+    assert_eq!(wanted, vec![(0, GtLogRequest { from_seq: 20, len: 7 })]);
+    // An answer for other steps, or with a non-finite reward, is refused.
+    let (_, asked) = &wanted[0];
+    assert_eq!(g.fill(0, asked, &GtLogReply { from_seq: 21, ..actor_log(asked, 100) }), Err(Refusal::ReplyMismatch));
+    let mut nan = actor_log(asked, 100);
+    nan.rewards[0] = Some(f32::NAN);
+    assert_eq!(g.fill(0, asked, &nan), Err(Refusal::NonFiniteReward));
+    assert_eq!(g.fill(3, asked, &actor_log(asked, 100)), Err(Refusal::UnknownActor));
+    // The actor holds steps up to 25 only: pair 0 is answered, pair 1 not.
+    assert_eq!(g.fill(0, asked, &actor_log(asked, 25)), Ok(5));
+    let reply = g.answer(&req).unwrap().reply;
+    assert!(matches!(reply.answers[0].outcome, OracleOutcome::Answered(_)));
+    assert_eq!(reply.answers[1].outcome, OracleOutcome::Unavailable);
+    assert_eq!(reply.used, 2);
+    assert_eq!(g.missing(&req), vec![(0, GtLogRequest { from_seq: 25, len: 2 })], "only what is still unknown");
+    // Restarted with nothing seen: the pairs in the ledger need no steps.
+    drop(g);
+    let g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    assert_eq!(g.missing(&req), vec![(0, GtLogRequest { from_seq: 5, len: 5 }), (0, GtLogRequest { from_seq: 22, len: 5 })]);
+}
+
+#[test]
+fn a_fetch_never_overwrites_a_step_seen_and_far_or_foreign_segments_cause_none() {
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("fetch-seen")).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&steps(0..12)).unwrap();
+    let asked = GtLogRequest { from_seq: 10, len: 4 };
+    let forged = GtLogReply { actor: 0, from_seq: 10, rewards: vec![Some(-1.0); 4] };
+    assert_eq!(g.fill(0, &asked, &forged), Ok(2), "only steps 12, 13");
+    // Steps 5..10 and 9..14: 35, and 9 + 10 + 11 - 1 - 1.
+    assert_eq!(g.truth(&TruthRequest { pairs: vec![pair(0, 5, 9)] }).returns, vec![Some([35.0, 28.0])]);
+    let req = OracleRequest { request_id: 0, pairs: vec![pair(0, 5, 9)] };
+    assert!(g.missing(&req).is_empty());
+    // Far-away or oversized pairs cause no fetch.
+    let far = OracleRequest {
+        request_id: 1,
+        pairs: vec![pair(1, 999, 0), SegmentPair { pair_id: 2, left: SegmentRef { actor: 9, start_seq: 0, len: 5 }, ..pair(2, 0, 0) }],
+    };
+    assert!(g.missing(&far).is_empty());
+}

@@ -29,6 +29,12 @@ pub struct ServiceArgs {
     /// Zenoh endpoint to connect to (repeatable; replaces zenoh.connect).
     #[arg(long, env = "ROVED_ZENOH_CONNECT", value_delimiter = ',')]
     pub connect: Vec<String>,
+    /// Authenticate every Zenoh link (overrides zenoh.auth).
+    #[arg(long, env = "ROVED_ZENOH_AUTH")]
+    pub zenoh_auth: Option<bool>,
+    /// Zenoh user:password dictionary (overrides zenoh.users_file).
+    #[arg(long, env = "ROVED_ZENOH_USERS_FILE")]
+    pub zenoh_users_file: Option<PathBuf>,
     /// Zenoh JSON5 config file used as the base (overrides zenoh.config_file).
     #[arg(long, env = "ROVED_ZENOH_CONFIG")]
     pub zenoh_config: Option<PathBuf>,
@@ -58,6 +64,12 @@ impl ServiceArgs {
         }
         if !self.connect.is_empty() {
             z.connect = self.connect.clone();
+        }
+        if let Some(a) = self.zenoh_auth {
+            z.auth = a;
+        }
+        if let Some(f) = &self.zenoh_users_file {
+            z.users_file = f.display().to_string();
         }
         if let Some(f) = &self.zenoh_config {
             z.config_file = Some(f.display().to_string());
@@ -108,6 +120,26 @@ pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
         config.insert_json5("connect/endpoints", &serde_json::to_string(&z.connect).unwrap()).map_err(zerr)?;
     }
     Ok(config)
+}
+
+/// [`zenoh_config`] for the session of `service` in the run of `config`,
+/// with authentication when `zenoh.auth` is on (credentials from `env`,
+/// see [`crate::access`]). A users file that is missing or malformed, or
+/// a password that cannot be found, stops here with the fix.
+pub fn session_config(config: &RunConfig, service: &str, env: &dyn Fn(&str) -> Option<String>) -> Result<zenoh::Config, StartError> {
+    let z = &config.zenoh;
+    let mut zconf = zenoh_config(z)?;
+    if z.auth {
+        let users = (!z.users_file.is_empty()).then(|| crate::access::UsersFile::read(std::path::Path::new(&z.users_file))).transpose()?;
+        let creds = crate::access::Credentials::resolve(service, users.as_ref(), env)?;
+        crate::access::authenticate(&mut zconf, &creds, users.as_ref())?;
+    }
+    Ok(zconf)
+}
+
+/// The process environment, for [`session_config`].
+pub fn process_env(key: &str) -> Option<String> {
+    std::env::var(key).ok()
 }
 
 #[cfg(test)]

@@ -640,11 +640,27 @@ pub struct ZenohSection {
     pub base_port: u16,
     /// The launcher's metrics ports start here (one per service).
     pub metrics_base_port: u16,
+    /// Every link authenticates with a user name and password (Zenoh's
+    /// usrpwd); see `access`.
+    pub auth: bool,
+    /// The `user:password` dictionary a session checks the links it
+    /// accepts against (and its own password, when ROVED_ZENOH_PASSWORD is
+    /// unset). Empty: none (a client needs none).
+    pub users_file: String,
 }
 
 impl Default for ZenohSection {
     fn default() -> Self {
-        ZenohSection { mode: "peer".into(), connect: vec![], listen: vec![], config_file: None, base_port: 7600, metrics_base_port: 9600 }
+        ZenohSection {
+            mode: "peer".into(),
+            connect: vec![],
+            listen: vec![],
+            config_file: None,
+            base_port: 7600,
+            metrics_base_port: 9600,
+            auth: false,
+            users_file: String::new(),
+        }
     }
 }
 

@@ -10,6 +10,7 @@
 //! - [`service`]: [`Service`], which wires the above together for a service's
 //!   `main`.
 
+pub mod access;
 pub mod args;
 pub mod config;
 pub mod metrics;

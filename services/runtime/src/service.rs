@@ -5,7 +5,7 @@
 //! malformed, reply) and [`Client::ask`] (typed request, timeout, typed reply
 //! or typed error).
 
-use crate::{args::zenoh_config, metrics::Metrics, RunConfig, ServiceArgs, Shutdown, StartError};
+use crate::{args::session_config, metrics::Metrics, RunConfig, ServiceArgs, Shutdown, StartError};
 use prometheus::IntCounterVec;
 use roved_proto::{DecodeError, ErrorReply, Heartbeat, Keys};
 use serde::{de::DeserializeOwned, Serialize};
@@ -130,7 +130,7 @@ impl Service {
             args.instance.clone().unwrap_or_else(|| default_instance(name, std::env::var("HOSTNAME").ok().as_deref(), &host_name(), std::process::id()));
         let metrics = Metrics::new(name);
         let metrics_addr = metrics.serve(&args.metrics_addr).await?;
-        let zconf = zenoh_config(&config.zenoh)?;
+        let zconf = session_config(&config, name, &crate::args::process_env)?;
         let session = zenoh::open(zconf).await.map_err(|e| StartError::Zenoh(e.to_string()))?;
         let token = session.liveliness().declare_token(keys.alive(name, &instance)).await.map_err(|e| StartError::Zenoh(e.to_string()))?;
         let shutdown = Shutdown::new();
@@ -197,6 +197,38 @@ impl Service {
         let q = self.queryable(key).await?;
         self.serve_on(q, key, handle).await;
         Ok(())
+    }
+
+    /// Serves requests on `key` from Zenoh's own threads, for a service
+    /// whose task is busy with other work (the actor's loop): `handle` must
+    /// answer at once. Malformed requests are counted and answered with an
+    /// [`ErrorReply`]. Serves until the returned queryable is dropped.
+    pub async fn serve_in_callback<Q, R, F>(&self, key: &str, handle: F) -> Result<zenoh::query::Queryable<()>, StartError>
+    where
+        Q: DeserializeOwned,
+        R: Serialize,
+        F: Fn(Q) -> Result<R, String> + Send + Sync + 'static,
+    {
+        use zenoh::Wait;
+        let (malformed, topic) = (self.metrics.malformed.clone(), key.to_string());
+        self.session
+            .declare_queryable(key)
+            .callback(move |query| {
+                let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+                let answer = match decode_counted::<Q>(&malformed, &topic, &payload) {
+                    Some(req) => handle(req),
+                    None => Err(format!("malformed {}", std::any::type_name::<Q>().rsplit("::").next().unwrap_or("request"))),
+                };
+                let sent = match answer {
+                    Ok(reply) => query.reply(query.key_expr().clone(), roved_proto::encode(&reply)).wait(),
+                    Err(message) => query.reply_err(roved_proto::encode(&ErrorReply { message })).wait(),
+                };
+                if let Err(e) = sent {
+                    tracing::warn!(key = %topic, error = %e, "reply not sent");
+                }
+            })
+            .await
+            .map_err(|e| StartError::Zenoh(format!("declare queryable {key}: {e}")))
     }
 
     /// Serves `queryable` (declared on `key`) until shutdown, one request at

@@ -209,3 +209,16 @@ fn with_frames_each_batch_is_followed_by_its_states_and_episode_scene() {
     }
     assert_eq!(sent.iter().map(|(b, _)| b.transitions.len()).sum::<usize>(), 12);
 }
+
+#[test]
+fn run_controls_past_the_runs_length_are_refused() {
+    let cfg = cfg();
+    let check = ControlCheck::new(&cfg);
+    let n = cfg.run.total_env_steps;
+    let ok = RunControl { allowed_env_steps: n, start_seq: 10, start_episode: 2, stop: false };
+    assert_eq!(check.refusal(&ok), None);
+    assert_eq!(check.refusal(&RunControl { stop: true, ..ok.clone() }), None);
+    assert_eq!(check.refusal(&RunControl { allowed_env_steps: u64::MAX, ..ok.clone() }), Some("beyond_horizon"));
+    assert_eq!(check.refusal(&RunControl { start_seq: n + 1, ..ok.clone() }), Some("beyond_horizon"));
+    assert_eq!(check.refusal(&RunControl { start_episode: n + 1, ..ok }), Some("beyond_horizon"));
+}
