@@ -58,6 +58,9 @@ fn send_hostile(session: &zenoh::Session, name: &str) -> Vec<(u16, &'static str,
     session.put(keys.embeddings(), encode(&huge)).wait().unwrap();
     let snapshot = WeightSnapshot { kind: ModelKind::Policy, version: u64::MAX, env_steps: 0, tensors: vec![] };
     session.put(keys.policy_weights(), encode(&snapshot)).wait().unwrap();
+    // A run control letting the actor run past the run's length.
+    let control = roved_proto::RunControl { allowed_env_steps: u64::MAX, start_seq: 0, start_episode: 0, stop: false };
+    session.put(keys.control(), encode(&control)).wait().unwrap();
     // A pair of one-step segments, twice: never asked, never charged.
     let short = SegmentPair { pair_id: 9_999, left: SegmentRef { actor: 0, start_seq: 0, len: 1 }, right: SegmentRef { actor: 0, start_seq: 5, len: 1 } };
     let req = OracleRequest { request_id: 9_999, pairs: vec![short, short] };
@@ -71,6 +74,7 @@ fn send_hostile(session: &zenoh::Session, name: &str) -> Vec<(u16, &'static str,
         (2, "transitions", "unknown_actor"),
         (2, "embeddings", "wrong_size"),
         (3, "weights/policy", "version_beyond_horizon"),
+        (3, "control", "beyond_horizon"),
     ]
 }
 
@@ -309,6 +313,9 @@ fn a_killed_oracle_and_actor_are_started_again_and_the_run_completes_within_budg
     assert_eq!(fig(&s, "learner", "received"), 9000.0, "the new actor went on where the learner was");
     let ledger = std::fs::read_to_string(dir.join("runs/restart/oracle-ledger.jsonl")).unwrap().lines().count() as f64;
     assert!(ledger <= 50.0 && fig(&s, "oracle", "oracle_used") == ledger, "the budget holds across the restart: {s}");
+    // Steps sent while the gateway was down were fetched from the actor's
+    // log when a query needed them: no pair was unavailable.
+    assert_eq!(fig(&s, "oracle", "unavailable"), 0.0, "{s}");
 }
 
 #[test]
@@ -331,9 +338,10 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_a_new_actor_or_the_run_says
     assert!(log.contains("resumed from") && log.contains("label journal replayed"), "{log}");
     let ledger = std::fs::read_to_string(dir.join("runs/relearn/oracle-ledger.jsonl")).unwrap().lines().count() as f64;
     assert!(ledger <= 50.0 && fig(&s, "oracle", "oracle_used") == ledger, "{s}");
-    // Every label bought is trained on, but for at most the one round whose
-    // answer the SIGKILL cut off before it reached the journal.
-    assert!(fig(&s, "learner", "prefs") + 12.0 >= ledger, "labels lost across the restart: {s}");
+    // Every label bought is trained on: rounds answered after the
+    // checkpoint come from the journal, a round the SIGKILL cut off is
+    // asked again and answered from the ledger.
+    assert!(fig(&s, "learner", "prefs") >= ledger, "labels lost across the restart: {s}");
 
     // Without a checkpoint it cannot resume: the run stops and says so.
     let (run, mut child) = start("nockpt");

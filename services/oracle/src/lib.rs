@@ -23,6 +23,10 @@ pub struct Gateway {
     budget: u64,
     segment_len: u32,
     segment_scale: f64,
+    /// Pairs answered `Unavailable` since start, and steps fetched from
+    /// actors' logs (heartbeat figures).
+    unavailable: u64,
+    fetched_steps: u64,
 }
 
 /// A request's answer: the reply, the outcomes of the queries newly made
@@ -41,7 +45,7 @@ impl Gateway {
     /// used to turn the mean episode return into the teacher's margin
     /// (B-Pref).
     pub fn new(teacher: ScriptedTeacher, ledger: Ledger, store: GtStore, budget: u64, segment_len: u32, segment_scale: f64) -> Self {
-        Gateway { teacher, ledger, store, budget, segment_len, segment_scale }
+        Gateway { teacher, ledger, store, budget, segment_len, segment_scale, unavailable: 0, fetched_steps: 0 }
     }
 
     pub fn used(&self) -> u64 {
@@ -86,7 +90,19 @@ impl Gateway {
 
     /// Takes an actor's log reply to `asked` (see [`GtStore::fill`]).
     pub fn fill(&mut self, actor: u32, asked: &GtLogRequest, reply: &GtLogReply) -> Result<usize, Refusal> {
-        self.store.fill(actor, asked, reply)
+        let n = self.store.fill(actor, asked, reply)?;
+        self.fetched_steps += n as u64;
+        Ok(n)
+    }
+
+    /// The heartbeat's figures.
+    pub fn figures(&self) -> Vec<(String, f64)> {
+        vec![
+            ("oracle_used".into(), self.used() as f64),
+            ("oracle_budget".into(), self.budget as f64),
+            ("unavailable".into(), self.unavailable as f64),
+            ("gt_fetched_steps".into(), self.fetched_steps as f64),
+        ]
     }
 
     /// Answers each pair once: a comparison already in the ledger gets its
@@ -130,6 +146,7 @@ impl Gateway {
             if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {
                 records.push((key, outcome));
             }
+            self.unavailable += u64::from(outcome == OracleOutcome::Unavailable);
             fresh.push(outcome);
             answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
         }

@@ -61,10 +61,7 @@ async fn main() -> anyhow::Result<()> {
         .await?;
 
     let g = gateway.clone();
-    svc.spawn_heartbeat(move || {
-        let g = lock(&g);
-        (vec![("oracle_used".into(), g.used() as f64), ("oracle_budget".into(), g.budget() as f64)], false)
-    });
+    svc.spawn_heartbeat(move || (lock(&g).figures(), false));
 
     let (truth_key, query_key) = (svc.keys.oracle_truth(), svc.keys.oracle_query());
     // The ground truth's labels for the router's decision log: free, and
