@@ -4,7 +4,11 @@
 //! the ledger without being asked (and charged) again. A query is known
 //! by its two segments, in either order, whatever its pair id: a peer that
 //! asks the same comparison again, under a new id or with the sides
-//! swapped, is answered from the ledger for free.
+//! swapped, is answered from the ledger for free. Each record also keeps
+//! the two segments' true returns when it was made: a resumed learner's
+//! new actor takes the steps after the checkpoint again, with new contents
+//! under the same step numbers, and a comparison whose segments no longer
+//! hold what was judged is a new query, not a recorded one.
 //!
 //! The file is locked while a gateway holds it open: a second gateway on
 //! the same ledger refuses to start, so two processes can never spend one
@@ -37,7 +41,13 @@ struct Record {
     request_id: u64,
     key: LedgerKey,
     outcome: OracleOutcome,
+    /// The true returns of `key.left` and `key.right` when it was asked.
+    #[serde(default)]
+    returns: Option<[f32; 2]>,
 }
+
+/// A query to record: its key, what came of it, the segments' true returns.
+pub type Entry = (LedgerKey, OracleOutcome, Option<[f32; 2]>);
 
 #[derive(Debug, thiserror::Error)]
 pub enum LedgerError {
@@ -52,8 +62,8 @@ pub enum LedgerError {
 pub struct Ledger {
     path: PathBuf,
     file: File,
-    /// Outcomes by (left, right) segments.
-    answers: HashMap<(SegmentRef, SegmentRef), OracleOutcome>,
+    /// Outcomes and true returns by (left, right) segments.
+    answers: HashMap<(SegmentRef, SegmentRef), (OracleOutcome, Option<[f32; 2]>)>,
     used: u64,
 }
 
@@ -86,7 +96,7 @@ impl Ledger {
                 }
                 let rec: Record =
                     serde_json::from_str(&line).map_err(|e| LedgerError::Corrupt { path: path.to_path_buf(), line: i + 1, message: e.to_string() })?;
-                answers.insert((rec.key.left, rec.key.right), rec.outcome);
+                answers.insert((rec.key.left, rec.key.right), (rec.outcome, rec.returns));
                 used += 1;
             }
         }
@@ -107,25 +117,38 @@ impl Ledger {
         self.used
     }
 
-    /// The recorded outcome of this comparison, asked either way round.
-    pub fn recorded(&self, key: &LedgerKey) -> Option<OracleOutcome> {
-        self.answers.get(&(key.left, key.right)).copied().or_else(|| self.answers.get(&(key.right, key.left)).copied().map(swapped))
+    /// The recorded outcome of this comparison, asked either way round,
+    /// unless its segments' true returns are now known (`returns`) and
+    /// differ from those it was judged on.
+    pub fn recorded(&self, key: &LedgerKey, returns: Option<[f32; 2]>) -> Option<OracleOutcome> {
+        let same = |then: Option<[f32; 2]>, now: Option<[f32; 2]>| match (then, now) {
+            (Some(a), Some(b)) => a[0].to_bits() == b[0].to_bits() && a[1].to_bits() == b[1].to_bits(),
+            _ => true,
+        };
+        if let Some((o, then)) = self.answers.get(&(key.left, key.right)) {
+            return same(*then, returns).then_some(*o);
+        }
+        let (o, then) = self.answers.get(&(key.right, key.left))?;
+        same(*then, returns.map(|[l, r]| [r, l])).then_some(swapped(*o))
     }
 
     /// Appends the records and syncs them to disk before returning.
-    pub fn append(&mut self, request_id: u64, records: &[(LedgerKey, OracleOutcome)]) -> std::io::Result<()> {
+    pub fn append(&mut self, request_id: u64, records: &[Entry]) -> std::io::Result<()> {
         if records.is_empty() {
             return Ok(());
         }
         let mut text = String::new();
-        for (key, outcome) in records {
-            text.push_str(&serde_json::to_string(&Record { request_id, key: *key, outcome: *outcome }).expect("record serialises"));
+        for (key, outcome, returns) in records {
+            text.push_str(&serde_json::to_string(&Record { request_id, key: *key, outcome: *outcome, returns: *returns }).expect("record serialises"));
             text.push('\n');
         }
         self.file.write_all(text.as_bytes())?;
         self.file.sync_data()?;
-        for (key, outcome) in records {
-            self.answers.insert((key.left, key.right), *outcome);
+        for (key, outcome, returns) in records {
+            // A comparison asked again on new contents replaces its record
+            // either way round.
+            self.answers.remove(&(key.right, key.left));
+            self.answers.insert((key.left, key.right), (*outcome, *returns));
         }
         self.used += records.len() as u64;
         Ok(())

@@ -68,7 +68,7 @@ impl Gateway {
     pub fn missing(&self, req: &OracleRequest) -> Vec<(u32, GtLogRequest)> {
         let mut ranges: Vec<(u32, u64, u64)> = Vec::new();
         for pair in req.pairs.iter().filter(|p| p.left.len == self.segment_len && p.right.len == self.segment_len) {
-            if self.ledger.recorded(&LedgerKey::of(pair)).is_some() {
+            if self.ledger.recorded(&LedgerKey::of(pair), None).is_some() {
                 continue;
             }
             for s in [&pair.left, &pair.right] {
@@ -131,11 +131,13 @@ impl Gateway {
                 continue;
             }
             let key = LedgerKey::of(pair);
-            if let Some(outcome) = self.ledger.recorded(&key) {
+            let (left, right) = (self.store.segment(&pair.left), self.store.segment(&pair.right));
+            let returns = left.as_ref().zip(right.as_ref()).map(|(l, r)| [l.iter().sum::<f32>(), r.iter().sum::<f32>()]);
+            if let Some(outcome) = self.ledger.recorded(&key, returns) {
                 answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
                 continue;
             }
-            let outcome = match (self.store.segment(&pair.left), self.store.segment(&pair.right)) {
+            let outcome = match (left, right) {
                 _ if self.ledger.used() + records.len() as u64 >= self.budget => OracleOutcome::RefusedOverBudget,
                 (Some(l), Some(r)) => match self.teacher.label(pair.pair_id, &l, &r, margin) {
                     TeacherLabel::Skip => OracleOutcome::Skipped,
@@ -144,7 +146,7 @@ impl Gateway {
                 _ => OracleOutcome::Unavailable,
             };
             if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {
-                records.push((key, outcome));
+                records.push((key, outcome, returns));
             }
             self.unavailable += u64::from(outcome == OracleOutcome::Unavailable);
             fresh.push(outcome);

@@ -335,3 +335,39 @@ fn a_fetch_never_overwrites_a_step_seen_and_far_or_foreign_segments_cause_none()
     };
     assert!(g.missing(&far).is_empty());
 }
+
+#[test]
+fn a_comparison_whose_steps_now_hold_other_contents_is_a_new_query() {
+    // A resumed learner's new actor takes steps 0.. again with new rewards.
+    let path = tmp("contents");
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&steps(0..20)).unwrap();
+    let req = OracleRequest { request_id: 0, pairs: vec![pair(0, 0, 10)] };
+    assert_eq!(g.answer(&req).unwrap().reply.answers[0].outcome, OracleOutcome::Answered(Preference::Right));
+    let mut again = steps(0..10);
+    for t in &mut again.transitions {
+        t.gt_reward = 100.0;
+    }
+    g.observe(&again).unwrap();
+    let Answered { reply, fresh, .. } = g.answer(&OracleRequest { request_id: 1, ..req.clone() }).unwrap();
+    assert_eq!((reply.answers[0].outcome, reply.used, fresh.len()), (OracleOutcome::Answered(Preference::Left), 2, 1), "judged anew, charged once");
+    // Asked again, either way round, on the same contents: free.
+    let swapped = OracleRequest { request_id: 2, pairs: vec![pair(7, 10, 0)] };
+    let Answered { reply, fresh, .. } = g.answer(&swapped).unwrap();
+    assert_eq!((reply.answers[0].outcome, reply.used, fresh.len()), (OracleOutcome::Answered(Preference::Right), 2, 0));
+    drop(g);
+    // The ledger keeps the latest judgement across a restart.
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&again).unwrap();
+    g.observe(&steps(10..20)).unwrap();
+    assert_eq!(
+        g.answer(&OracleRequest { request_id: 3, ..req }).unwrap().reply,
+        OracleReply {
+            request_id: 3,
+            backend: OracleBackend::Scripted,
+            answers: vec![OracleAnswer { pair_id: 0, outcome: OracleOutcome::Answered(Preference::Left) }],
+            used: 2,
+            budget: 10
+        }
+    );
+}
