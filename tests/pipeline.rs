@@ -354,3 +354,50 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_a_new_actor_or_the_run_says
     let err = std::fs::read_to_string(dir.join("launcher0.err")).unwrap();
     assert!(err.contains("before its first checkpoint") && err.contains("run.checkpoint_every = 0"), "{err}");
 }
+
+#[test]
+fn a_run_with_authentication_on_trains_and_a_peer_without_credentials_cannot_stop_it() {
+    let run = Run::new("auth", 5);
+    let users = run.dir.0.join("zenoh-users");
+    let lines: String = ["actor", "learner", "router", "oracle", "labeller", "monitor"].iter().map(|u| format!("{u}:pw-{u}-7f3a\n")).collect();
+    std::fs::write(&users, lines).unwrap();
+    let users_set = format!("zenoh.users_file={:?}", users.display().to_string());
+    let child = train(&run, "auth", &["--set", "zenoh.auth=true", "--set", &users_set]);
+    let dir = run.dir.0.clone();
+    assert!(wait_until(Duration::from_secs(120), || std::fs::read_to_string(dir.join("runs/auth/logs/actor.log"))
+        .is_ok_and(|l| l.contains("learner's run control"))));
+    // A peer with no credentials connects to every service and says stop.
+    let session = garbage_session(&run);
+    let keys = roved_proto::Keys::new("auth").unwrap();
+    let stop = roved_proto::RunControl { allowed_env_steps: 3000, start_seq: 0, start_episode: 0, stop: true };
+    for _ in 0..20 {
+        session.put(keys.control(), roved_proto::encode(&stop)).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    session.close().wait().unwrap();
+    finish(&run, child);
+    let s = summary(&run, "auth");
+    assert_eq!(fig(&s, "learner", "received"), 3000.0, "the run went on to its end: {s}");
+    assert_eq!(fig(&s, "oracle", "oracle_used"), 50.0, "{s}");
+    // No password reached a file the run wrote.
+    let passwords: Vec<String> = ["actor", "learner", "router", "oracle", "labeller", "monitor"].iter().map(|u| format!("pw-{u}-7f3a")).collect();
+    for entry in walk(&dir.join("runs/auth")) {
+        let bytes = std::fs::read(&entry).unwrap();
+        for p in &passwords {
+            assert!(!bytes.windows(p.len()).any(|w| w == p.as_bytes()), "{p} in {}", entry.display());
+        }
+    }
+}
+
+/// Every file under `dir`.
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()) {
+        if e.is_dir() && !e.is_symlink() {
+            out.extend(walk(&e));
+        } else if e.is_file() {
+            out.push(e);
+        }
+    }
+    out
+}
