@@ -46,6 +46,9 @@ struct Record {
     returns: Option<[f32; 2]>,
 }
 
+/// What came of a query, and the true returns of its segments then.
+type Judged = (OracleOutcome, Option<[f32; 2]>);
+
 /// A query to record: its key, what came of it, the segments' true returns.
 pub type Entry = (LedgerKey, OracleOutcome, Option<[f32; 2]>);
 
@@ -63,7 +66,7 @@ pub struct Ledger {
     path: PathBuf,
     file: File,
     /// Outcomes and true returns by (left, right) segments.
-    answers: HashMap<(SegmentRef, SegmentRef), (OracleOutcome, Option<[f32; 2]>)>,
+    answers: HashMap<(SegmentRef, SegmentRef), Judged>,
     used: u64,
 }
 
