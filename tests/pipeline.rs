@@ -104,6 +104,12 @@ fn hostile_contents_are_counted_and_dropped_and_the_run_finishes_within_its_budg
         seen.len() == expect.len()
     });
     session.close().wait().unwrap();
+    // The counters as they stand (RELIABILITY.md quotes them).
+    for i in 0..4 {
+        for l in http_get(&metrics(i), "/metrics").unwrap_or_default().lines().filter(|l| l.starts_with("roved_rejected_messages_total")) {
+            eprintln!("service {i}: {l}");
+        }
+    }
     let missing: Vec<_> = expect.iter().filter(|e| !seen.contains(e)).collect();
     assert!(all, "not counted: {missing:?}");
     // The run finishes as if nothing had been sent.
@@ -153,6 +159,12 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
         seen.len() == expect.len()
     });
     session.close().wait().unwrap();
+    // The counters as they stand (RELIABILITY.md quotes them).
+    for i in 0..4 {
+        for l in http_get(&metrics(i), "/metrics").unwrap_or_default().lines().filter(|l| l.starts_with("roved_rejected_messages_total")) {
+            eprintln!("service {i}: {l}");
+        }
+    }
     let missing: Vec<_> = expect.iter().filter(|e| !seen.contains(e)).collect();
     assert!(all_counted, "garbage not counted on {missing:?}");
     assert!(errors.len() >= 2, "router and oracle answer a malformed query with an error: {errors:?}");
@@ -290,7 +302,7 @@ fn a_service_that_leaves_early_is_reported_at_once_and_never_hangs_the_run() {
 }
 
 #[test]
-fn a_killed_oracle_and_actor_are_started_again_and_the_run_completes_within_budget() {
+fn a_killed_oracle_router_and_actor_are_started_again_and_the_run_completes_within_budget() {
     let run = Run::new("restart", 5);
     let child = train(&run, "restart", &["--set", "run.total_env_steps=9000"]);
     let dir = run.dir.0.clone();
@@ -298,7 +310,7 @@ fn a_killed_oracle_and_actor_are_started_again_and_the_run_completes_within_budg
     assert!(wait_until(Duration::from_secs(120), || std::fs::read_to_string(dir.join("runs/restart/logs/actor.log"))
         .is_ok_and(|l| l.contains("learner's run control"))));
     std::thread::sleep(Duration::from_secs(2));
-    for service in ["roved-actor", "roved-oracle"] {
+    for service in ["roved-actor", "roved-oracle", "roved-router"] {
         let pid = pid_of(&dir, &[service]).unwrap_or_else(|| panic!("{service} runs"));
         // SAFETY: a signal to a process this test's launcher started.
         unsafe { libc::kill(pid, libc::SIGKILL) };
@@ -309,13 +321,14 @@ fn a_killed_oracle_and_actor_are_started_again_and_the_run_completes_within_budg
     }
     finish(&run, child);
     let s = summary(&run, "restart");
-    assert_eq!((s["restarts"]["oracle"].as_u64(), s["restarts"]["actor"].as_u64()), (Some(1), Some(1)), "{s}");
+    assert_eq!((s["restarts"]["oracle"].as_u64(), s["restarts"]["actor"].as_u64(), s["restarts"]["router"].as_u64()), (Some(1), Some(1), Some(1)), "{s}");
     assert_eq!(fig(&s, "learner", "received"), 9000.0, "the new actor went on where the learner was");
     let ledger = std::fs::read_to_string(dir.join("runs/restart/oracle-ledger.jsonl")).unwrap().lines().count() as f64;
     assert!(ledger <= 50.0 && fig(&s, "oracle", "oracle_used") == ledger, "the budget holds across the restart: {s}");
     // Steps sent while the gateway was down were fetched from the actor's
     // log when a query needed them: no pair was unavailable.
     assert_eq!(fig(&s, "oracle", "unavailable"), 0.0, "{s}");
+    assert!(fig(&s, "learner", "prefs") >= ledger, "every label bought is trained on: {s}");
 }
 
 #[test]
@@ -344,7 +357,8 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_a_new_actor_or_the_run_says
     assert!(fig(&s, "learner", "prefs") >= ledger, "labels lost across the restart: {s}");
 
     // Without a checkpoint it cannot resume: the run stops and says so.
-    let (run, mut child) = start("nockpt");
+    let run = Run::new("nockpt", 5);
+    let mut child = train(&run, "nockpt", &["--set", "run.checkpoint_every=0"]);
     let dir = run.dir.0.clone();
     assert!(wait_until(Duration::from_secs(120), || pid_of(&dir, &["roved-learner"]).is_some()));
     std::thread::sleep(Duration::from_secs(3));
