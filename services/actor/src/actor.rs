@@ -53,27 +53,35 @@ impl From<candle_core::Error> for ActorError {
 /// What a policy snapshot must be for the actor to take it: of the policy
 /// kind, with exactly the network's tensor names and shapes and the data
 /// they need, and a version (the learner's SAC update count) the run can
-/// reach, so that no snapshot can win for ever by a version from the far
-/// future.
+/// reach and the learner can have reached by now (it has taken at most
+/// the steps it allowed the actor), so that no snapshot can win for ever
+/// by a version from the future.
 pub struct SnapshotCheck {
     shapes: HashMap<String, Vec<usize>>,
+    updates_per_step: u64,
+    extra_updates: u64,
     max_version: u64,
 }
 
 impl SnapshotCheck {
     pub fn new(cfg: &RunConfig, obs_dim: usize, act_dim: usize) -> Result<Self, ActorError> {
         let shapes = PolicyHolder::new(cfg, obs_dim, act_dim)?.shapes();
-        let max_version = cfg.run.total_env_steps.saturating_mul(cfg.sac.updates_per_step).saturating_add(cfg.sac.reset_updates + 1);
-        Ok(SnapshotCheck { shapes, max_version })
+        let (updates_per_step, extra_updates) = (cfg.sac.updates_per_step, cfg.sac.reset_updates + 1);
+        let max_version = cfg.run.total_env_steps.saturating_mul(updates_per_step).saturating_add(extra_updates);
+        Ok(SnapshotCheck { shapes, updates_per_step, extra_updates, max_version })
     }
 
-    /// Why `s` is refused (a metric reason), if it is.
-    pub fn refusal(&self, s: &WeightSnapshot) -> Option<&'static str> {
+    /// Why `s` is refused (a metric reason), if it is, while the learner
+    /// has allowed the actor `allowed` steps.
+    pub fn refusal(&self, s: &WeightSnapshot, allowed: u64) -> Option<&'static str> {
         if s.kind != ModelKind::Policy {
             return Some("wrong_kind");
         }
         if s.version > self.max_version {
             return Some("version_beyond_horizon");
+        }
+        if s.version > allowed.saturating_mul(self.updates_per_step).saturating_add(self.extra_updates) {
+            return Some("version_ahead_of_run");
         }
         let names: std::collections::HashSet<&str> = s.tensors.iter().map(|t| t.name.as_str()).collect();
         if s.tensors.len() != self.shapes.len() || names.len() != s.tensors.len() {

@@ -76,7 +76,7 @@ async fn main() -> anyhow::Result<()> {
         (controls.clone(), SnapshotCheck::new(&cfg, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM)?, svc.metrics.rejected.clone(), svc.keys.policy_weights());
     let _weights = svc
         .subscribe(topic.clone(), move |w: WeightSnapshot| {
-            if let Some(reason) = check.refusal(&w) {
+            if let Some(reason) = check.refusal(&w, c.allowed_env_steps.load(Ordering::Relaxed)) {
                 rejected.reject(&topic, reason, format_args!("policy snapshot version {} ({} tensors)", w.version, w.tensors.len()));
                 return;
             }

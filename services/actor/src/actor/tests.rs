@@ -140,11 +140,12 @@ fn snapshots_of_another_shape_or_from_the_far_future_are_refused_before_the_acto
     let check = SnapshotCheck::new(&cfg, 39, 4).unwrap();
     let other = PolicyHolder::new(&cfg, 39, 4).unwrap();
     let good = WeightSnapshot { kind: roved_proto::ModelKind::Policy, version: 5, env_steps: 0, tensors: snapshot::export(&other.vars).unwrap() };
-    assert_eq!(check.refusal(&good), None);
+    let n = cfg.run.total_env_steps;
+    assert_eq!(check.refusal(&good, n), None);
     let with = |f: &dyn Fn(&mut WeightSnapshot)| {
         let mut s = good.clone();
         f(&mut s);
-        check.refusal(&s)
+        check.refusal(&s, n)
     };
     assert_eq!(with(&|s| s.tensors.clear()), Some("tensor_names"));
     assert_eq!(with(&|s| s.tensors[1] = s.tensors[0].clone()), Some("tensor_names"), "a name twice, another missing");
@@ -161,6 +162,10 @@ fn snapshots_of_another_shape_or_from_the_far_future_are_refused_before_the_acto
     assert_eq!(with(&|s| s.version = u64::MAX), Some("version_beyond_horizon"));
     // The run's last update (23 steps, one update each, plus the reset's) is fine.
     assert_eq!(with(&|s| s.version = 23 + cfg.sac.reset_updates), None);
+    // A version the learner cannot have reached in the steps it allowed.
+    let ahead = WeightSnapshot { version: 10 + cfg.sac.reset_updates + 2, ..good.clone() };
+    assert_eq!(check.refusal(&ahead, 10), Some("version_ahead_of_run"));
+    assert_eq!(check.refusal(&ahead, 11), None);
 }
 
 #[test]
