@@ -415,3 +415,16 @@ fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     }
     out
 }
+
+#[test]
+fn the_scripted_teacher_keeps_the_configured_pace_and_the_budget() {
+    // 30 queries a minute: the 50 labels of the run cannot all be answered
+    // within the first minute, however the rounds fall.
+    let run = Run::new("pace", 5);
+    let child = train(&run, "pace", &["--set", "oracle.requests_per_minute=30", "--set", "feedback.label_timeout_s=150.0"]);
+    finish(&run, child);
+    let s = summary(&run, "pace");
+    assert_eq!(fig(&s, "oracle", "oracle_used"), 50.0, "{s}");
+    assert!(fig(&s, "oracle", "limit_wait_s") > 0.0, "queries waited for the limit: {s}");
+    assert!(s["wall_s"].as_f64().unwrap() > 60.0, "50 labels at 30 a minute took more than a minute: {s}");
+}

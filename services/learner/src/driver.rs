@@ -137,7 +137,7 @@ impl<'a> Driver<'a> {
     /// outstanding round included) for `--resume`.
     pub fn run(mut self, inbox: &Inbox, out: &mut dyn Outbox, stop: &dyn Fn() -> bool) -> Result<(), LearnerError> {
         if let Some(req) = self.learner.pending_request().cloned() {
-            tracing::info!(request = req.request_id, pairs = req.pairs.len(), "asking again for the round outstanding at the checkpoint");
+            tracing::info!(request = req.request_id, pairs = req.pairs.len(), "asking again for the round outstanding at the checkpoint or cut off by a crash");
             self.ask(&req, out);
         }
         while !stop() {

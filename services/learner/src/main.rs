@@ -109,12 +109,14 @@ async fn main() -> anyhow::Result<()> {
         learner.load_checkpoint(&latest).with_context(|| format!("resuming from {}", latest.display()))?;
         tracing::info!(steps = learner.processed(), updates = learner.sac().updates(), prefs = learner.prefs().len(), "resumed from {}", latest.display());
         // Rounds answered after that checkpoint: their labels are taken
-        // again, never bought again.
+        // again, never bought again; a round asked and not answered is
+        // asked again first.
         let mut taken = 0;
         for r in &rounds {
-            taken += usize::from(learner.replay_round(r)?);
+            taken += usize::from(learner.replay_round(r)? && r.batch.is_some());
         }
-        tracing::info!(rounds = taken, prefs = learner.prefs().len(), oracle_used = learner.feedback().oracle_used(), "label journal replayed");
+        let ask_again = learner.feedback().recovered();
+        tracing::info!(rounds = taken, ask_again, prefs = learner.prefs().len(), oracle_used = learner.feedback().oracle_used(), "label journal replayed");
     } else {
         journal.clear().with_context(|| format!("label journal {}", journal_path.display()))?;
     }

@@ -1,23 +1,29 @@
-//! The oracle gateway's library: the scripted teacher ([`teacher`]), the
-//! ground-truth reward store it reads segment returns from ([`store`]) and
-//! the durable budget ledger ([`ledger`]). [`Gateway`] puts them together.
+//! The oracle gateway's library: the oracles it can ask ([`backend`]; the
+//! scripted teacher is [`teacher`]), the limits in front of them
+//! ([`limiter`]), the ground-truth reward store it reads segment returns
+//! from ([`store`]) and the durable budget ledger ([`ledger`]). [`Gateway`]
+//! puts them together: [`Gateway::plan`] decides under its lock what to
+//! ask, the backend judges without it, [`Gateway::commit`] records.
 
+pub mod backend;
 pub mod ledger;
+pub mod limiter;
 pub mod store;
 pub mod teacher;
 
+use backend::Backend;
 use ledger::{Ledger, LedgerKey};
 use roved_proto::{
-    GtLogReply, GtLogRequest, OracleAnswer, OracleBackend, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest,
-    MAX_GT_LOG_STEPS,
+    GtLogReply, GtLogRequest, OracleAnswer, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest, MAX_GT_LOG_STEPS,
 };
 use std::collections::HashSet;
+use std::sync::Arc;
 use store::{GtStore, Refusal};
-use teacher::{ScriptedTeacher, TeacherLabel};
+use teacher::ScriptedTeacher;
 
 /// Answers oracle requests within the budget, recording every query.
 pub struct Gateway {
-    teacher: ScriptedTeacher,
+    backend: Arc<Backend>,
     ledger: Ledger,
     store: GtStore,
     budget: u64,
@@ -39,13 +45,39 @@ pub struct Answered {
     pub dropped: Vec<(u64, &'static str)>,
 }
 
+/// One comparison the gateway has decided to pay for: the pair, its
+/// segments' per-step rewards and true returns, the teacher's margin.
+#[derive(Debug, Clone)]
+pub struct Ask {
+    pub pair_id: u64,
+    pub key: LedgerKey,
+    pub left: Vec<f32>,
+    pub right: Vec<f32>,
+    pub returns: [f32; 2],
+    pub margin: f64,
+    /// Where its answer goes in the reply.
+    index: usize,
+}
+
+/// A request as far as the gateway decides it without the oracle: the
+/// reply's answers in request order (those of [`Plan::asks`] still to
+/// come), the comparisons to ask (within the budget), the pairs dropped.
+#[derive(Debug)]
+pub struct Plan {
+    request_id: u64,
+    answers: Vec<OracleAnswer>,
+    pub asks: Vec<Ask>,
+    fresh: Vec<OracleOutcome>,
+    dropped: Vec<(u64, &'static str)>,
+}
+
 impl Gateway {
     /// `segment_len` is the run's segment length (a pair of other lengths
     /// is not asked); `segment_scale` is segment length / episode length,
     /// used to turn the mean episode return into the teacher's margin
     /// (B-Pref).
     pub fn new(teacher: ScriptedTeacher, ledger: Ledger, store: GtStore, budget: u64, segment_len: u32, segment_scale: f64) -> Self {
-        Gateway { teacher, ledger, store, budget, segment_len, segment_scale, unavailable: 0, fetched_steps: 0 }
+        Gateway { backend: Arc::new(Backend::Scripted(teacher)), ledger, store, budget, segment_len, segment_scale, unavailable: 0, fetched_steps: 0 }
     }
 
     pub fn used(&self) -> u64 {
@@ -105,20 +137,26 @@ impl Gateway {
         ]
     }
 
-    /// Answers each pair once: a comparison already in the ledger gets its
-    /// recorded answer (free); a new one is asked only while `used <
-    /// budget`, and is written to the ledger (and synced) before the reply
-    /// leaves. A pair whose id or segments appeared earlier in the same
-    /// request, or whose segments are not of the run's length, is dropped
-    /// from the reply, never charged.
-    pub fn answer(&mut self, req: &OracleRequest) -> std::io::Result<Answered> {
+    /// The oracle this gateway asks.
+    pub fn backend(&self) -> Arc<Backend> {
+        self.backend.clone()
+    }
+
+    /// Decides each pair of `req` once: a comparison already in the ledger
+    /// gets its recorded answer (free); a new one is to be asked only while
+    /// `used` and the asks so far stay below the budget, and only if both
+    /// segments' rewards are known (else `Unavailable`, free). A pair whose
+    /// id or segments appeared earlier in the same request, or whose
+    /// segments are not of the run's length, is dropped from the reply,
+    /// never charged.
+    pub fn plan(&mut self, req: &OracleRequest) -> Plan {
         let margin = self.store.mean_episode_return() * self.segment_scale;
-        let mut answers = Vec::with_capacity(req.pairs.len());
-        let (mut fresh, mut records, mut dropped) = (Vec::new(), Vec::new(), Vec::new());
+        let mut plan =
+            Plan { request_id: req.request_id, answers: Vec::with_capacity(req.pairs.len()), asks: Vec::new(), fresh: Vec::new(), dropped: Vec::new() };
         let (mut ids, mut comparisons) = (HashSet::new(), HashSet::new());
         for pair in &req.pairs {
             if pair.left.len != self.segment_len || pair.right.len != self.segment_len {
-                dropped.push((pair.pair_id, "segment_length"));
+                plan.dropped.push((pair.pair_id, "segment_length"));
                 continue;
             }
             let sides = if (pair.left.actor, pair.left.start_seq) <= (pair.right.actor, pair.right.start_seq) {
@@ -127,34 +165,60 @@ impl Gateway {
                 (pair.right, pair.left)
             };
             if !ids.insert(pair.pair_id) || !comparisons.insert(sides) {
-                dropped.push((pair.pair_id, "duplicate_pair"));
+                plan.dropped.push((pair.pair_id, "duplicate_pair"));
                 continue;
             }
             let key = LedgerKey::of(pair);
             let (left, right) = (self.store.segment(&pair.left), self.store.segment(&pair.right));
             let returns = left.as_ref().zip(right.as_ref()).map(|(l, r)| [l.iter().sum::<f32>(), r.iter().sum::<f32>()]);
-            if let Some(outcome) = self.ledger.recorded(&key, returns) {
-                answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
-                continue;
-            }
-            let outcome = match (left, right) {
-                _ if self.ledger.used() + records.len() as u64 >= self.budget => OracleOutcome::RefusedOverBudget,
-                (Some(l), Some(r)) => match self.teacher.label(pair.pair_id, &l, &r, margin) {
-                    TeacherLabel::Skip => OracleOutcome::Skipped,
-                    TeacherLabel::Prefer(p) => OracleOutcome::Answered(p),
-                },
-                _ => OracleOutcome::Unavailable,
+            let mut outcome = match self.ledger.recorded(&key, returns) {
+                Some(recorded) => {
+                    plan.answers.push(OracleAnswer { pair_id: pair.pair_id, outcome: recorded });
+                    continue;
+                }
+                None => OracleOutcome::Unavailable,
             };
+            if self.ledger.used() + plan.asks.len() as u64 >= self.budget {
+                outcome = OracleOutcome::RefusedOverBudget;
+            } else if let (Some(left), Some(right), Some(returns)) = (left, right, returns) {
+                let index = plan.answers.len();
+                plan.asks.push(Ask { pair_id: pair.pair_id, key, left, right, returns, margin, index });
+                outcome = OracleOutcome::NotAsked;
+            }
+            if outcome != OracleOutcome::NotAsked {
+                self.unavailable += u64::from(outcome == OracleOutcome::Unavailable);
+                plan.fresh.push(outcome);
+            }
+            plan.answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
+        }
+        plan
+    }
+
+    /// Records what the backend said of each of `plan`'s asks (in order)
+    /// in the ledger, synced before the reply is returned: answers and
+    /// skips are charged, an oracle that could not answer is not.
+    pub fn commit(&mut self, mut plan: Plan, judged: Vec<OracleOutcome>) -> std::io::Result<Answered> {
+        let mut records = Vec::with_capacity(plan.asks.len());
+        for (ask, outcome) in plan.asks.iter().zip(judged) {
             if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {
-                records.push((key, outcome, returns));
+                records.push((ask.key, outcome, Some(ask.returns)));
             }
             self.unavailable += u64::from(outcome == OracleOutcome::Unavailable);
-            fresh.push(outcome);
-            answers.push(OracleAnswer { pair_id: pair.pair_id, outcome });
+            plan.fresh.push(outcome);
+            plan.answers[ask.index].outcome = outcome;
         }
-        self.ledger.append(req.request_id, &records)?;
-        let reply = OracleReply { request_id: req.request_id, backend: OracleBackend::Scripted, answers, used: self.used(), budget: self.budget };
-        Ok(Answered { reply, fresh, dropped })
+        self.ledger.append(plan.request_id, &records)?;
+        let reply = OracleReply { request_id: plan.request_id, backend: self.backend.kind(), answers: plan.answers, used: self.used(), budget: self.budget };
+        Ok(Answered { reply, fresh: plan.fresh, dropped: plan.dropped })
+    }
+
+    /// [`Gateway::plan`], the scripted teacher's judgements, then
+    /// [`Gateway::commit`]: the whole answer at once, for tests.
+    #[cfg(test)]
+    pub fn answer(&mut self, req: &OracleRequest) -> std::io::Result<Answered> {
+        let plan = self.plan(req);
+        let judged = plan.asks.iter().map(|a| self.backend.judge_at_once(a).expect("a scripted gateway")).collect();
+        self.commit(plan, judged)
     }
 }
 

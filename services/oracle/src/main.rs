@@ -5,6 +5,7 @@
 use anyhow::Context;
 use clap::Parser;
 use prometheus::IntCounterVec;
+use roved_oracle::limiter::Limiter;
 use roved_oracle::{
     ledger::Ledger,
     outcome_label,
@@ -12,7 +13,7 @@ use roved_oracle::{
     teacher::{ScriptedTeacher, TeacherParams},
     Gateway,
 };
-use roved_proto::{GtLogReply, Keys, OracleReply, OracleRequest, TransitionBatch, TruthRequest};
+use roved_proto::{GtLogReply, Keys, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthRequest};
 use roved_runtime::metrics::Rejections;
 use roved_runtime::service::Client;
 use roved_runtime::{Service, ServiceArgs};
@@ -61,7 +62,13 @@ async fn main() -> anyhow::Result<()> {
         .await?;
 
     let g = gateway.clone();
-    svc.spawn_heartbeat(move || (lock(&g).figures(), false));
+    let limit_wait = svc.metrics.counter("oracle_limit_wait_seconds_total", "Time queries waited for the rate and concurrency limits");
+    let waited = limit_wait.clone();
+    svc.spawn_heartbeat(move || {
+        let mut figures = lock(&g).figures();
+        figures.push(("limit_wait_s".into(), waited.get()));
+        (figures, false)
+    });
 
     let (truth_key, query_key) = (svc.keys.oracle_truth(), svc.keys.oracle_query());
     // The ground truth's labels for the router's decision log: free, and
@@ -81,6 +88,14 @@ async fn main() -> anyhow::Result<()> {
             "Ground-truth steps fetched from an actor's log (sent while the gateway was down)",
             &["actor"],
         ),
+        limiter: Arc::new(Limiter::new(cfg.oracle.requests_per_minute, cfg.oracle.concurrency)),
+        latency: svc.metrics.histogram_vec(
+            "oracle_query_seconds",
+            "Time the oracle took to judge one comparison",
+            &["backend"],
+            vec![0.001, 0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0, 60.0],
+        ),
+        limit_wait,
     });
     let queries_served = svc.serve(&query_key, |req: OracleRequest| queries.clone().handle(req));
     let (a, b) = tokio::join!(queries_served, truth);
@@ -104,6 +119,9 @@ struct Queries {
     used_gauge: prometheus::Gauge,
     rejected: Rejections,
     fetched: IntCounterVec,
+    limiter: Arc<Limiter>,
+    latency: prometheus::HistogramVec,
+    limit_wait: prometheus::Counter,
 }
 
 impl Queries {
@@ -121,11 +139,35 @@ impl Queries {
                 Err(e) => tracing::warn!(actor, from = ask.from_seq, len = ask.len, error = %e, "missed steps not fetched; their pairs are unavailable"),
             }
         }
-        let answered = lock(&self.gateway).answer(&req);
+        let (plan, backend) = {
+            let mut g = lock(&self.gateway);
+            (g.plan(&req), g.backend())
+        };
+        // The oracle's calls, under the limits and without the lock.
+        let mut calls = tokio::task::JoinSet::new();
+        for (i, ask) in plan.asks.iter().cloned().enumerate() {
+            let (backend, limiter, latency, waited) = (backend.clone(), self.limiter.clone(), self.latency.clone(), self.limit_wait.clone());
+            calls.spawn(async move {
+                let admitted = limiter.admit().await;
+                waited.inc_by(admitted.waited.as_secs_f64());
+                let t = std::time::Instant::now();
+                let outcome = backend.judge(&ask).await;
+                latency.with_label_values(&[backend.label()]).observe(t.elapsed().as_secs_f64());
+                (i, outcome)
+            });
+        }
+        let mut judged = vec![OracleOutcome::Unavailable; plan.asks.len()];
+        while let Some(done) = calls.join_next().await {
+            match done {
+                Ok((i, outcome)) => judged[i] = outcome,
+                Err(e) => tracing::error!(error = %e, "an oracle call failed; its pair is unavailable (not charged)"),
+            }
+        }
+        let answered = lock(&self.gateway).commit(plan, judged);
         match answered {
             Ok(a) => {
                 for o in a.fresh {
-                    self.outcomes.with_label_values(&["scripted", outcome_label(o)]).inc();
+                    self.outcomes.with_label_values(&[backend.label(), outcome_label(o)]).inc();
                 }
                 for (pair, reason) in a.dropped {
                     self.rejected.reject(&self.query_key, reason, format_args!("pair {pair} of request {}", req.request_id));

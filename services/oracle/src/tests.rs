@@ -2,7 +2,7 @@ use super::*;
 use crate::ledger::Ledger;
 use crate::store::{GtStore, Refusal, StoreLimits};
 use crate::teacher::{ScriptedTeacher, TeacherLabel, TeacherParams};
-use roved_proto::{Preference, SegmentPair, SegmentRef, Transition};
+use roved_proto::{OracleBackend, Preference, SegmentPair, SegmentRef, Transition};
 
 fn teacher(preset: &str) -> ScriptedTeacher {
     ScriptedTeacher::new(TeacherParams::preset(preset).unwrap(), 7)

@@ -167,9 +167,9 @@ impl std::fmt::Debug for UsersFile {
 impl UsersFile {
     /// Reads and checks the file; every error names the file and the fix.
     pub fn read(path: &Path) -> Result<UsersFile, StartError> {
-        let bad = |message: String| StartError::Config { path: path.display().to_string(), message };
+        let bad = |message: String| StartError::Invalid(format!("Zenoh users file {}: {message}", path.display()));
         let text = std::fs::read_to_string(path)
-            .map_err(|e| bad(format!("cannot read the Zenoh users file ({e}); write one `user:password` line per service, readable by this user only")))?;
+            .map_err(|e| bad(format!("cannot read it ({e}); write one `user:password` line per service, readable by this user only")))?;
         let mut entries: Vec<(String, String)> = Vec::new();
         for (n, line) in text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())) {
             if line.is_empty() {

@@ -471,11 +471,16 @@ pub struct OracleConfig {
     /// Append-only ledger of every query answered (relative paths are
     /// inside the run directory). It survives a restart of the gateway.
     pub ledger: String,
+    /// Most queries started in any minute (0: no limit); the scripted
+    /// teacher too, to run at a real oracle's pace.
+    pub requests_per_minute: u32,
+    /// Most queries in flight at once.
+    pub concurrency: usize,
 }
 
 impl Default for OracleConfig {
     fn default() -> Self {
-        OracleConfig { backend: OracleKind::Scripted, budget: 2000, ledger: "oracle-ledger.jsonl".into() }
+        OracleConfig { backend: OracleKind::Scripted, budget: 2000, ledger: "oracle-ledger.jsonl".into(), requests_per_minute: 0, concurrency: 4 }
     }
 }
 
@@ -793,6 +798,9 @@ impl RunConfig {
         }
         if !(0.0..=1.0).contains(&f.oracle_fraction) {
             return Err(ConfigError::invalid("filter.oracle_fraction", "must be in [0, 1]"));
+        }
+        if self.oracle.concurrency == 0 {
+            return Err(ConfigError::invalid("oracle.concurrency", "must be at least 1".to_string()));
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
             return Err(ConfigError::invalid("zenoh.mode", format!("{:?} must be \"peer\" or \"client\"", self.zenoh.mode)));

@@ -78,6 +78,20 @@ impl Metrics {
         c
     }
 
+    /// Registers a counter of a real quantity (e.g. seconds) and returns it.
+    pub fn counter(&self, name: &str, help: &str) -> prometheus::Counter {
+        let c = prometheus::Counter::new(name, help).expect("valid metric");
+        self.registry.register(Box::new(c.clone())).expect("metric registered once");
+        c
+    }
+
+    /// Registers a histogram family with `buckets` and returns it.
+    pub fn histogram_vec(&self, name: &str, help: &str, labels: &[&str], buckets: Vec<f64>) -> prometheus::HistogramVec {
+        let h = prometheus::HistogramVec::new(prometheus::HistogramOpts::new(name, help).buckets(buckets), labels).expect("valid metric");
+        self.registry.register(Box::new(h.clone())).expect("metric registered once");
+        h
+    }
+
     /// Registers a gauge and returns it.
     pub fn gauge(&self, name: &str, help: &str) -> prometheus::Gauge {
         let g = prometheus::Gauge::new(name, help).expect("valid metric");
