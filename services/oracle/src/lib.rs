@@ -6,6 +6,7 @@
 //! ask, the backend judges without it, [`Gateway::commit`] records.
 
 pub mod backend;
+pub mod gemini;
 pub mod ledger;
 pub mod limiter;
 pub mod store;
