@@ -154,9 +154,232 @@ pub fn parse_delay(s: &str) -> Option<Duration> {
     (secs.is_finite() && (0.0..=86_400.0).contains(&secs)).then(|| Duration::from_secs_f64(secs))
 }
 
+/// The API key, read from the environment only; it never appears in a
+/// `Debug` print, an error message, a log or a file.
+#[derive(Clone)]
+pub struct ApiKey(String);
+
+impl std::fmt::Debug for ApiKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ApiKey(..)")
+    }
+}
+
+/// The environment variable the key is read from.
+pub const KEY_VAR: &str = "GEMINI_API_KEY";
+
+impl ApiKey {
+    /// The key in [`KEY_VAR`] of `env`.
+    pub fn from_env(env: &dyn Fn(&str) -> Option<String>) -> Result<ApiKey, String> {
+        match env(KEY_VAR).map(|k| k.trim().to_string()).filter(|k| !k.is_empty()) {
+            Some(k) => Ok(ApiKey(k)),
+            None => Err(format!("oracle.backend = \"gemini\" needs the API key in {KEY_VAR} (environment only, never in a config file)")),
+        }
+    }
+
+    /// A key given directly (tests against the stand-in server).
+    pub fn new(key: &str) -> ApiKey {
+        ApiKey(key.to_string())
+    }
+}
+
+/// How often and how long to retry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RetryPolicy {
+    /// Calls in all for one request, the first included.
+    pub attempts: u32,
+    /// Backoff before the second call after a transient failure; doubled
+    /// each time, up to `max_backoff`, times a jitter in [0.5, 1).
+    pub backoff: Duration,
+    pub max_backoff: Duration,
+}
+
+impl Default for RetryPolicy {
+    fn default() -> Self {
+        RetryPolicy { attempts: 5, backoff: Duration::from_secs(1), max_backoff: Duration::from_secs(32) }
+    }
+}
+
+/// Why a request got no reply.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CallError {
+    #[error("Gemini's per-day quota {quota} is spent")]
+    QuotaExhausted { quota: String },
+    #[error("Gemini refused the request (HTTP {status}): {message}")]
+    Fatal { status: u16, message: String },
+    #[error("no reply after {attempts} calls; last: {last}")]
+    GaveUp { attempts: u32, last: String },
+    #[error(transparent)]
+    Reply(#[from] ReplyError),
+}
+
+/// A `generateContent` client for one model: blocking calls (run them
+/// off the async threads), retried as Gemini's errors ask.
+pub struct Client {
+    url: String,
+    key: ApiKey,
+    agent: ureq::Agent,
+    retry: RetryPolicy,
+}
+
+impl Client {
+    /// `base` is e.g. `https://generativelanguage.googleapis.com`; each call
+    /// gives up after `timeout`.
+    pub fn new(base: &str, model: &str, key: ApiKey, timeout: Duration, retry: RetryPolicy) -> Client {
+        let tls = ureq::tls::TlsConfig::builder().provider(ureq::tls::TlsProvider::NativeTls).build();
+        let agent = ureq::Agent::config_builder().timeout_global(Some(timeout)).http_status_as_error(false).tls_config(tls).build().into();
+        Client { url: format!("{}/v1beta/models/{model}:generateContent", base.trim_end_matches('/')), key, agent, retry }
+    }
+
+    /// One call: the reply, or what went wrong (an API error, or a
+    /// transport failure such as a timeout, which is transient).
+    fn call_once(&self, body: &Value) -> Result<Reply, Failure> {
+        let sent = self.agent.post(&self.url).header("x-goog-api-key", &self.key.0).header("content-type", "application/json").send(body.to_string());
+        let mut response = sent.map_err(|e| Failure::Transport(e.to_string()))?;
+        let status = response.status().as_u16();
+        let text = response.body_mut().read_to_string().map_err(|e| Failure::Transport(e.to_string()))?;
+        if status == 200 {
+            read_reply(&text).map_err(Failure::Reply)
+        } else {
+            Err(Failure::Api(read_error(status, &text)))
+        }
+    }
+
+    /// Calls until a reply, a per-day quota, a fatal error, an unreadable
+    /// reply or the last attempt: a 429 waits its `retryDelay`, a 5xx or a
+    /// transport failure backs off with jitter. `sleep` does the waiting
+    /// and `jitter` gives numbers in [0, 1) (both injected for tests).
+    pub fn generate(&self, body: &Value, sleep: &mut dyn FnMut(Duration), jitter: &mut dyn FnMut() -> f64) -> Result<Reply, CallError> {
+        let mut backoff = self.retry.backoff;
+        let mut last = String::new();
+        for attempt in 1..=self.retry.attempts.max(1) {
+            let wait = match self.call_once(body) {
+                Ok(reply) => return Ok(reply),
+                Err(Failure::Reply(e)) => return Err(CallError::Reply(e)),
+                Err(Failure::Api(ApiError::QuotaExhausted { quota })) => return Err(CallError::QuotaExhausted { quota }),
+                Err(Failure::Api(ApiError::Fatal { status, message })) => return Err(CallError::Fatal { status, message }),
+                Err(Failure::Api(ApiError::RateLimited { retry_after })) => {
+                    last = format!("HTTP 429, retry after {retry_after:?}");
+                    retry_after
+                }
+                Err(Failure::Api(ApiError::Transient { status, message })) => {
+                    last = format!("HTTP {status}: {message}");
+                    backoff_with_jitter(&mut backoff, self.retry.max_backoff, jitter())
+                }
+                Err(Failure::Transport(e)) => {
+                    last = e;
+                    backoff_with_jitter(&mut backoff, self.retry.max_backoff, jitter())
+                }
+            };
+            if attempt < self.retry.attempts {
+                sleep(wait);
+            }
+        }
+        Err(CallError::GaveUp { attempts: self.retry.attempts, last })
+    }
+}
+
+enum Failure {
+    Api(ApiError),
+    Reply(ReplyError),
+    Transport(String),
+}
+
+/// This wait (`backoff` times a jitter in [0.5, 1)), and doubles `backoff`
+/// up to `max`.
+fn backoff_with_jitter(backoff: &mut Duration, max: Duration, unit: f64) -> Duration {
+    let wait = backoff.mul_f64(0.5 + 0.5 * unit.clamp(0.0, 1.0));
+    *backoff = (*backoff * 2).min(max);
+    wait
+}
+
+#[cfg(test)]
+pub mod standin;
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use standin::{Canned, StandIn};
+
+    fn client(base: &str, attempts: u32, timeout: Duration) -> Client {
+        Client::new(
+            base,
+            "gemini-test",
+            ApiKey::new("k-123-secret"),
+            timeout,
+            RetryPolicy { attempts, backoff: Duration::from_secs(1), max_backoff: Duration::from_secs(4) },
+        )
+    }
+
+    /// Calls `c` once with a label request, recording the waits.
+    fn generate(c: &Client) -> (Result<Reply, CallError>, Vec<Duration>) {
+        let mut waits = Vec::new();
+        let r = c.generate(&label_request("close the drawer", "image 2"), &mut |d| waits.push(d), &mut || 0.0);
+        (r, waits)
+    }
+
+    #[test]
+    fn a_call_goes_to_the_models_endpoint_with_the_key_in_a_header_only() {
+        let s = StandIn::start(vec![Canned::text("1")]);
+        let (r, waits) = generate(&client(&s.base, 3, Duration::from_secs(5)));
+        assert_eq!(r.unwrap().text, "1");
+        assert!(waits.is_empty());
+        let seen = s.seen.lock().unwrap();
+        assert_eq!(seen[0].request_line, "POST /v1beta/models/gemini-test:generateContent HTTP/1.1");
+        assert_eq!(seen[0].api_key.as_deref(), Some("k-123-secret"));
+        assert!(seen[0].body.contains("close the drawer") && !seen[0].body.contains("k-123"));
+    }
+
+    #[test]
+    fn a_429_waits_its_retry_delay_and_5xx_back_off_until_a_reply() {
+        let retry = r#"{"error":{"code":429,"status":"RESOURCE_EXHAUSTED","message":"slow down","details":[{"@type":"type.googleapis.com/google.rpc.RetryInfo","retryDelay":"7s"}]}}"#;
+        let s = StandIn::start(vec![Canned::new(429, retry), Canned::new(503, "{}"), Canned::new(500, "{}"), Canned::text("0")]);
+        let (r, waits) = generate(&client(&s.base, 5, Duration::from_secs(5)));
+        assert_eq!(read_label(&r.unwrap().text), Some(Preference::Left));
+        // 7 s as asked, then 1 s and 2 s of backoff (jitter 0: half of them).
+        assert_eq!(waits, vec![Duration::from_secs(7), Duration::from_millis(500), Duration::from_secs(1)]);
+        assert_eq!(s.seen.lock().unwrap().len(), 4);
+    }
+
+    #[test]
+    fn a_per_day_quota_or_a_fatal_error_stops_at_once_without_the_key_in_the_message() {
+        let day = r#"{"error":{"code":429,"status":"RESOURCE_EXHAUSTED","message":"quota","details":[{"@type":"type.googleapis.com/google.rpc.QuotaFailure","violations":[{"quotaId":"GenerateRequestsPerDayPerProjectPerModel"}]}]}}"#;
+        let s = StandIn::start(vec![Canned::new(429, day)]);
+        let (r, waits) = generate(&client(&s.base, 5, Duration::from_secs(5)));
+        assert_eq!(r, Err(CallError::QuotaExhausted { quota: "GenerateRequestsPerDayPerProjectPerModel".into() }));
+        assert!(waits.is_empty() && s.seen.lock().unwrap().len() == 1);
+
+        let s = StandIn::start(vec![Canned::new(
+            400,
+            r#"{"error":{"code":400,"message":"API key not valid. Please pass a valid API key.","status":"INVALID_ARGUMENT"}}"#,
+        )]);
+        let (r, _) = generate(&client(&s.base, 5, Duration::from_secs(5)));
+        let e = r.unwrap_err();
+        assert_eq!(e, CallError::Fatal { status: 400, message: "API key not valid. Please pass a valid API key.".into() });
+        assert!(!e.to_string().contains("k-123") && !format!("{:?}", ApiKey::new("k-123")).contains("k-123"));
+    }
+
+    #[test]
+    fn a_malformed_reply_is_not_retried_and_a_slow_one_times_out_until_the_attempts_are_spent() {
+        let s = StandIn::start(vec![Canned::new(200, "{not json")]);
+        let (r, _) = generate(&client(&s.base, 5, Duration::from_secs(5)));
+        assert!(matches!(r, Err(CallError::Reply(ReplyError::Malformed(_)))));
+        assert_eq!(s.seen.lock().unwrap().len(), 1);
+
+        let slow = Canned::text("1").slow(Duration::from_millis(1500));
+        let s = StandIn::start(vec![slow.clone(), slow]);
+        let (r, waits) = generate(&client(&s.base, 2, Duration::from_millis(300)));
+        assert!(matches!(r, Err(CallError::GaveUp { attempts: 2, .. })), "{r:?}");
+        assert_eq!(waits, vec![Duration::from_millis(500)]);
+    }
+
+    #[test]
+    fn the_key_comes_from_the_environment_only() {
+        assert!(ApiKey::from_env(&|_| None).unwrap_err().contains(KEY_VAR));
+        assert!(ApiKey::from_env(&|_| Some("  ".into())).is_err());
+        let k = ApiKey::from_env(&|v| (v == KEY_VAR).then(|| "abc".to_string())).unwrap();
+        assert_eq!(format!("{k:?}"), "ApiKey(..)");
+    }
 
     #[test]
     fn the_vision_request_holds_both_images_in_order_and_the_goal() {
