@@ -159,12 +159,6 @@ fn pebble_end_to_end_over_zenoh_with_garbage_on_every_input() {
         seen.len() == expect.len()
     });
     session.close().wait().unwrap();
-    // The counters as they stand (RELIABILITY.md quotes them).
-    for i in 0..4 {
-        for l in http_get(&metrics(i), "/metrics").unwrap_or_default().lines().filter(|l| l.starts_with("roved_rejected_messages_total")) {
-            eprintln!("service {i}: {l}");
-        }
-    }
     let missing: Vec<_> = expect.iter().filter(|e| !seen.contains(e)).collect();
     assert!(all_counted, "garbage not counted on {missing:?}");
     assert!(errors.len() >= 2, "router and oracle answer a malformed query with an error: {errors:?}");

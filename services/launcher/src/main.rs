@@ -227,7 +227,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         .declare_subscriber(keys.status_all())
         .callback(move |sample| {
             if let Ok(hb) = roved_proto::decode::<Heartbeat>(&sample.payload().to_bytes()) {
-                s.lock().unwrap().observe(hb);
+                lock(&s).observe(hb);
             }
         })
         .await
@@ -265,7 +265,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
                 }
             }
             _ = tick.tick() => {
-                let sm = summary.lock().unwrap();
+                let sm = lock(&summary);
                 let steps = sm.figure("actor", "env_steps").unwrap_or(0.0);
                 let rate = (steps - last_steps.0) / last_steps.1.elapsed().as_secs_f64().max(1e-9);
                 last_steps = (steps, Instant::now());
@@ -349,7 +349,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     tokio::time::sleep(Duration::from_millis(1500)).await; // last heartbeats
     let exits = stop_all(running, exits).await;
     let wall = started.elapsed().as_secs_f64();
-    let json = summary.lock().unwrap().to_json(wall, &exits, &restarts);
+    let json = lock(&summary).to_json(wall, &exits, &restarts);
     std::fs::write(run_dir.join("summary.json"), serde_json::to_string_pretty(&json)?)?;
     let _ = session.close().await;
     let png = run_dir.join("success.png");
@@ -368,7 +368,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
 /// labels used so far; an undecodable sample is skipped.
 fn record_eval(s: &zenoh::sample::Sample, csv: &mut MetricsCsv, summary: &Mutex<Summary>, started: Instant) -> anyhow::Result<Option<EvalResult>> {
     let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) else { return Ok(None) };
-    let sm = summary.lock().unwrap();
+    let sm = lock(summary);
     let used = sm.figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
     let vle: Vec<Option<f64>> = roved_launcher::rundir::VLE_FIGURES.iter().map(|(svc, f)| sm.figure(svc, f)).collect();
     drop(sm);
@@ -488,4 +488,10 @@ async fn stop_all(running: Vec<Running>, mut exits: BTreeMap<String, Option<i32>
         exits.insert(r.name, code);
     }
     exits
+}
+
+/// The run's summary, also after a panic elsewhere poisoned its lock (it
+/// holds plain figures, usable as they are).
+fn lock(summary: &Mutex<Summary>) -> std::sync::MutexGuard<'_, Summary> {
+    summary.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }

@@ -808,22 +808,29 @@ mod tests {
     /// Runs `l` until `until` steps are processed, answering every round
     /// (all Left) and handing each answered round to `journal` first.
     fn run_until(l: &mut Learner, until: u64, used: &mut u64, journal: &mut Vec<crate::feedback::JournaledRound>) {
+        while let Some(req) = next_round(l, until) {
+            journal.push(l.journal_asked().expect("a round is pending"));
+            *used += req.pairs.len() as u64;
+            let batch = answer(&req, Preference::Left, *used);
+            journal.push(l.journal_round(&batch).expect("it answers the pending round"));
+            l.apply_labels(&batch).unwrap();
+        }
+    }
+
+    /// Feeds `l` steps as it allows them until it asks for a round (that
+    /// round), or has processed `until` steps (`None`).
+    fn next_round(l: &mut Learner, until: u64) -> Option<LabelRequest> {
         while l.processed() < until {
             match l.poll().unwrap() {
                 Work::Idle => {
                     let (r, allowed) = (l.received(), l.allowed_env_steps());
                     feed(l, r, (r + 37).min(allowed));
                 }
-                Work::Query(req) => {
-                    journal.push(l.journal_asked().expect("a round is pending"));
-                    *used += req.pairs.len() as u64;
-                    let batch = answer(&req, Preference::Left, *used);
-                    journal.push(l.journal_round(&batch).expect("it answers the pending round"));
-                    l.apply_labels(&batch).unwrap();
-                }
+                Work::Query(req) => return Some(req),
                 _ => {}
             }
         }
+        None
     }
 
     #[test]
@@ -874,16 +881,7 @@ mod tests {
         l.save_checkpoint(&root.join("latest")).unwrap();
         journal.clear();
         // The next round is asked (and journaled), then the learner dies.
-        let asked = loop {
-            match l.poll().unwrap() {
-                Work::Query(req) => break req,
-                Work::Idle => {
-                    let (r, allowed) = (l.received(), l.allowed_env_steps());
-                    feed(&mut l, r, (r + 37).min(allowed));
-                }
-                _ => {}
-            }
-        };
+        let asked = next_round(&mut l, u64::MAX).expect("another round");
         journal.push(l.journal_asked().unwrap());
 
         let mut back = Learner::new(&c, 3, 2).unwrap();

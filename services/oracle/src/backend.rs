@@ -38,6 +38,7 @@ impl Backend {
 
     /// The judgement of a backend that needs no waiting (the scripted
     /// teacher); `None` for one that does.
+    #[cfg(test)]
     pub fn judge_at_once(&self, ask: &Ask) -> Option<OracleOutcome> {
         match self {
             Backend::Scripted(t) => Some(scripted(t, ask)),

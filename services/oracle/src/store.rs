@@ -62,6 +62,24 @@ struct ActorLog {
     file: Option<File>,
 }
 
+impl ActorLog {
+    /// Appends encoded records to the actor's file, if it has one; a write
+    /// that fails is logged (those steps are then unknown after a restart).
+    fn persist(&mut self, bytes: &[u8]) {
+        if let Some(f) = &mut self.file {
+            if let Err(e) = f.write_all(bytes) {
+                tracing::warn!(error = %e, "cannot persist ground-truth rewards");
+            }
+        }
+    }
+}
+
+/// One persisted step: little-endian u64 step, f32 reward.
+fn push_record(bytes: &mut Vec<u8>, seq: u64, reward: f32) {
+    bytes.extend_from_slice(&seq.to_le_bytes());
+    bytes.extend_from_slice(&reward.to_le_bytes());
+}
+
 pub struct GtStore {
     limits: StoreLimits,
     actors: HashMap<u32, ActorLog>,
@@ -137,19 +155,14 @@ impl GtStore {
         let mut bytes = Vec::with_capacity(batch.transitions.len() * RECORD);
         for t in &batch.transitions {
             set(&mut log.rewards, t.seq as usize, t.gt_reward);
-            bytes.extend_from_slice(&t.seq.to_le_bytes());
-            bytes.extend_from_slice(&t.gt_reward.to_le_bytes());
+            push_record(&mut bytes, t.seq, t.gt_reward);
             log.episode_return += t.gt_reward as f64;
             if t.truncated || t.terminated {
                 finished.push(log.episode_return);
                 log.episode_return = 0.0;
             }
         }
-        if let Some(f) = &mut log.file {
-            if let Err(e) = f.write_all(&bytes) {
-                tracing::warn!(error = %e, "cannot persist ground-truth rewards");
-            }
-        }
+        log.persist(&bytes);
         for r in finished {
             self.recent_returns.push_back(r);
             if self.recent_returns.len() > 10 {
@@ -198,14 +211,9 @@ impl GtStore {
                 continue;
             }
             set(&mut log.rewards, seq as usize, r);
-            bytes.extend_from_slice(&seq.to_le_bytes());
-            bytes.extend_from_slice(&r.to_le_bytes());
+            push_record(&mut bytes, seq, r);
         }
-        if let Some(f) = &mut log.file {
-            if let Err(e) = f.write_all(&bytes) {
-                tracing::warn!(error = %e, "cannot persist ground-truth rewards");
-            }
-        }
+        log.persist(&bytes);
         Ok(bytes.len() / RECORD)
     }
 

@@ -55,6 +55,11 @@ fn log_dropped(topic: &str, len: usize, e: &DecodeError) {
     tracing::warn!(topic, bytes = len, error = %e, "dropped a malformed message");
 }
 
+/// The error reply to a request that does not decode as a `Q`.
+fn malformed_request<Q>() -> String {
+    format!("malformed {}", std::any::type_name::<Q>().rsplit("::").next().unwrap_or("request"))
+}
+
 /// The instance name when none is given: `$HOSTNAME` when set (a
 /// container's hostname is its replica's name, and every replica is pid 1),
 /// else service, host and pid.
@@ -217,7 +222,7 @@ impl Service {
                 let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
                 let answer = match decode_counted::<Q>(&malformed, &topic, &payload) {
                     Some(req) => handle(req),
-                    None => Err(format!("malformed {}", std::any::type_name::<Q>().rsplit("::").next().unwrap_or("request"))),
+                    None => Err(malformed_request::<Q>()),
                 };
                 let sent = match answer {
                     Ok(reply) => query.reply(query.key_expr().clone(), roved_proto::encode(&reply)).wait(),
@@ -253,10 +258,7 @@ impl Service {
                     Ok(reply) => query.reply(query.key_expr().clone(), roved_proto::encode(&reply)).await,
                     Err(message) => query.reply_err(roved_proto::encode(&ErrorReply { message })).await,
                 },
-                None => {
-                    let message = format!("malformed {}", std::any::type_name::<Q>().rsplit("::").next().unwrap_or("request"));
-                    query.reply_err(roved_proto::encode(&ErrorReply { message })).await
-                }
+                None => query.reply_err(roved_proto::encode(&ErrorReply { message: malformed_request::<Q>() })).await,
             };
             if let Err(e) = sent {
                 tracing::warn!(key, error = %e, "reply not sent");
