@@ -112,6 +112,12 @@ pub fn start(name: &str) -> (Run, std::process::Child) {
 
 /// `roved train` of the tiny config in the run's directory, on its ports.
 pub fn train(run: &Run, name: &str, extra: &[&str]) -> std::process::Child {
+    train_with_env(run, name, extra, &[])
+}
+
+/// The same, with these environment variables set for the launcher (and
+/// so for every service it starts).
+pub fn train_with_env(run: &Run, name: &str, extra: &[&str], env: &[(&str, &str)]) -> std::process::Child {
     let (dir, base, metrics_base) = (&run.dir, run.base, run.metrics_base);
     let n = std::fs::read_dir(&dir.0).map(|d| d.count()).unwrap_or(0);
     Command::new(bin_dir().join("roved"))
@@ -127,6 +133,7 @@ pub fn train(run: &Run, name: &str, extra: &[&str]) -> std::process::Child {
         .arg(format!("zenoh.base_port={base}"))
         .arg("--set")
         .arg(format!("zenoh.metrics_base_port={metrics_base}"))
+        .envs(env.iter().copied())
         .stdin(Stdio::null())
         .stdout(std::fs::File::create(dir.0.join(format!("launcher{n}.out"))).unwrap())
         .stderr(std::fs::File::create(dir.0.join(format!("launcher{n}.err"))).unwrap())
@@ -181,4 +188,17 @@ pub fn pid_of(cwd: &std::path::Path, parts: &[&str]) -> Option<i32> {
         let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
         parts.iter().all(|p| args.iter().any(|a| a.contains(p))).then_some(pid)
     })
+}
+
+/// Every file under `dir`.
+pub fn files_under(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()) {
+        if e.is_dir() && !e.is_symlink() {
+            out.extend(files_under(&e));
+        } else if e.is_file() {
+            out.push(e);
+        }
+    }
+    out
 }

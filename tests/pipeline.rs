@@ -389,25 +389,12 @@ fn a_run_with_authentication_on_trains_and_a_peer_without_credentials_cannot_sto
     assert_eq!(fig(&s, "oracle", "oracle_used"), 50.0, "{s}");
     // No password reached a file the run wrote.
     let passwords: Vec<String> = ["actor", "learner", "router", "oracle", "labeller", "monitor"].iter().map(|u| format!("pw-{u}-7f3a")).collect();
-    for entry in walk(&dir.join("runs/auth")) {
+    for entry in files_under(&dir.join("runs/auth")) {
         let bytes = std::fs::read(&entry).unwrap();
         for p in &passwords {
             assert!(!bytes.windows(p.len()).any(|w| w == p.as_bytes()), "{p} in {}", entry.display());
         }
     }
-}
-
-/// Every file under `dir`.
-fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()) {
-        if e.is_dir() && !e.is_symlink() {
-            out.extend(walk(&e));
-        } else if e.is_file() {
-            out.push(e);
-        }
-    }
-    out
 }
 
 #[test]

@@ -346,6 +346,10 @@ pub struct LabelBatch {
     pub labels: Vec<Label>,
     pub oracle_used: u64,
     pub oracle_budget: u64,
+    /// The oracle can answer nothing more for now (a per-day quota spent):
+    /// no more oracle rounds; the run goes on with what it has, or stops
+    /// (`oracle.on_exhausted`).
+    pub oracle_exhausted: bool,
 }
 
 /// Router -> oracle gateway.
@@ -369,6 +373,9 @@ pub struct OracleReply {
     pub answers: Vec<OracleAnswer>,
     pub used: u64,
     pub budget: u64,
+    /// The backend can answer no new query (a per-day quota spent);
+    /// answers it recorded before still come.
+    pub exhausted: bool,
 }
 
 /// Router -> oracle gateway, free of charge and never shown to the

@@ -110,6 +110,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
             ],
             oracle_used: 250,
             oracle_budget: 2000,
+            oracle_exhausted: true,
         },
         &mut f,
     );
@@ -124,6 +125,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
             ],
             used: 1,
             budget: 10,
+            exhausted: false,
         },
         &mut f,
     );

@@ -146,6 +146,7 @@ fn valid_messages() -> Vec<Vec<u8>> {
             }],
             oracle_used: 1,
             oracle_budget: 10,
+            oracle_exhausted: false,
         }),
         encode(&OracleRequest { request_id: 1, pairs: vec![pair(3)] }),
         encode(&OracleReply {
@@ -154,6 +155,7 @@ fn valid_messages() -> Vec<Vec<u8>> {
             answers: vec![OracleAnswer { pair_id: 3, outcome: OracleOutcome::Skipped }],
             used: 1,
             budget: 2,
+            exhausted: false,
         }),
         encode(&ErrorReply { message: "no".into() }),
         encode(&RunControl { allowed_env_steps: 10, start_seq: 0, start_episode: 0, stop: false }),

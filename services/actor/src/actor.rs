@@ -227,7 +227,7 @@ impl<'a> Actor<'a> {
         let mut batch = Batch { actor: self.actor_id, transitions: Vec::with_capacity(cfg.actor.transition_batch), states: Vec::new(), scene: None };
         // With frames to render, the state of each transition's obs goes out
         // too, with its episode's scene (batches end at episode ends).
-        let states = cfg.renders_frames();
+        let states = cfg.sends_states();
         if states {
             batch.scene = Some(env.snapshot()?.scene);
         }

@@ -203,6 +203,7 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         .display()
         .to_string();
     roved_launcher::preflight::check_task(&Path::new(&cfg.python.venv).join("bin/python"), &cfg.env.task).map_err(anyhow::Error::msg)?;
+    roved_launcher::preflight::check_oracle_key(&cfg, &|v| std::env::var(v).ok()).map_err(anyhow::Error::msg)?;
     if cfg.renders_frames() {
         cfg.vle.weights = std::fs::canonicalize(&cfg.vle.weights)
             .with_context(|| format!("vle.weights {:?} does not exist: the own VLE's weights ship in services/vle/weights/ (run from the repository root, or `roved vle pretrain`); CLIP/LIV weights are converted with services/vle/convert_checkpoint.py", cfg.vle.weights))?

@@ -5,6 +5,15 @@
 use std::path::Path;
 use std::process::Command;
 
+/// Whether the oracle's secret is where it must be: with
+/// `oracle.backend = "gemini"`, the API key in the environment.
+pub fn check_oracle_key(cfg: &roved_runtime::config::RunConfig, env: &dyn Fn(&str) -> Option<String>) -> Result<(), String> {
+    match cfg.oracle.backend {
+        roved_runtime::config::OracleKind::Gemini => roved_runtime::config::gemini_key(env).map(drop),
+        roved_runtime::config::OracleKind::Scripted => Ok(()),
+    }
+}
+
 /// Whether Meta-World (in the venv's `python`) has `task`; else an error
 /// that names the setting and lists the tasks there are.
 pub fn check_task(python: &Path, task: &str) -> Result<(), String> {

@@ -428,7 +428,7 @@ mod tests {
                 outcome: OracleOutcome::Answered(Preference::Right),
             })
             .collect();
-        LabelBatch { request_id: r.request_id, labels, oracle_used: r.pairs.len() as u64, oracle_budget: 30 }
+        LabelBatch { request_id: r.request_id, labels, oracle_used: r.pairs.len() as u64, oracle_budget: 30, oracle_exhausted: false }
     }
 
     /// A driver on its own thread: the senders of its inbox, what it sent,

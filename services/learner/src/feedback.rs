@@ -39,6 +39,9 @@ struct Counts {
     next_request_id: u64,
     oracle_used: u64,
     oracle_budget: u64,
+    /// The oracle said it can answer no more (a per-day quota spent).
+    #[serde(default)]
+    oracle_exhausted: bool,
     rounds: u64,
     abandoned: u64,
 }
@@ -143,6 +146,7 @@ impl Feedback {
         }
         self.counts.oracle_used = batch.oracle_used;
         self.counts.oracle_budget = batch.oracle_budget;
+        self.counts.oracle_exhausted = batch.oracle_exhausted;
         self.counts.rounds += 1;
         self.pending.take()
     }
@@ -194,8 +198,17 @@ impl Feedback {
         self.counts.interact += 1;
     }
 
+    /// Oracle queries left: none once the oracle is exhausted.
     pub fn budget_left(&self) -> u64 {
+        if self.counts.oracle_exhausted {
+            return 0;
+        }
         self.counts.oracle_budget.saturating_sub(self.counts.oracle_used)
+    }
+
+    /// Whether the oracle said it can answer no more.
+    pub fn exhausted(&self) -> bool {
+        self.counts.oracle_exhausted
     }
 
     pub fn oracle_used(&self) -> u64 {
@@ -271,7 +284,18 @@ mod tests {
     }
 
     fn batch(req: &LabelRequest, used: u64) -> LabelBatch {
-        LabelBatch { request_id: req.request_id, labels: vec![], oracle_used: used, oracle_budget: 8 }
+        LabelBatch { request_id: req.request_id, labels: vec![], oracle_used: used, oracle_budget: 8, oracle_exhausted: false }
+    }
+
+    #[test]
+    fn an_exhausted_oracle_ends_the_rounds_with_budget_left() {
+        let r = replay(40);
+        let mut f = Feedback::new(&cfg(), 8);
+        let req = f.open(6, true, pairs(&r, f.wanted(true)), None).unwrap();
+        f.close(&LabelBatch { oracle_exhausted: true, ..batch(&req, 2) });
+        (0..10).for_each(|_| f.step());
+        assert!(f.exhausted());
+        assert_eq!((f.budget_left(), f.due(16, 6), f.wanted(false)), (0, None, 0), "6 of 8 left, none asked");
     }
 
     #[test]

@@ -34,7 +34,7 @@ use crate::LearnerError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roved_proto::{FilterEvidence, FrameEmbeddings, LabelBatch, LabelRequest, LabelSource, ModelKind, SegmentPair, TransitionBatch, WeightSnapshot};
-use roved_runtime::config::{Method, PairSampling, RunConfig};
+use roved_runtime::config::{Method, OnExhausted, PairSampling, RunConfig};
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -278,6 +278,10 @@ impl Learner {
             return Ok(Work::Idle);
         }
         if self.processed >= self.cfg.run.total_env_steps {
+            return Ok(Work::Finished);
+        }
+        if self.feedback.exhausted() && self.cfg.oracle.on_exhausted == OnExhausted::Stop {
+            tracing::warn!(steps = self.processed, "the oracle is exhausted and oracle.on_exhausted = \"stop\": the run ends here (resume it later)");
             return Ok(Work::Finished);
         }
         if self.processed >= self.received {
@@ -671,7 +675,7 @@ mod tests {
                 outcome: OracleOutcome::Answered(pref),
             })
             .collect();
-        LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30 }
+        LabelBatch { request_id: req.request_id, labels, oracle_used: used, oracle_budget: 30, oracle_exhausted: false }
     }
 
     fn drive(l: &mut Learner) -> Vec<(u64, usize)> {

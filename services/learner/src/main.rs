@@ -149,13 +149,8 @@ async fn main() -> anyhow::Result<()> {
 /// answers; `None` if the service is shut down first.
 async fn instruction(svc: &Service) -> anyhow::Result<Option<TextEmbeddings>> {
     let cfg = &svc.config;
-    let sentence = if cfg.vle.instruction.is_empty() {
-        roved_vle::tasks::sentence(&cfg.env.task)
-            .with_context(|| format!("env.task = {:?} has no task sentence; set vle.instruction", cfg.env.task))?
-            .to_string()
-    } else {
-        cfg.vle.instruction.clone()
-    };
+    let sentence = roved_vle::tasks::goal(&cfg.vle.instruction, &cfg.env.task)
+        .with_context(|| format!("env.task = {:?} has no task sentence; set vle.instruction", cfg.env.task))?;
     let req = TextRequest { sentences: vec![sentence.clone()] };
     let mut tries = 0u32;
     loop {

@@ -6,7 +6,7 @@ use crate::learner::{Learner, Work};
 use crate::testing::{steps, tiny_config};
 use rand::SeedableRng;
 use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, OracleAnswer, OracleBackend, OracleOutcome, OracleReply, Preference};
-use roved_router::{Plan, Rule};
+use roved_router::{OracleState, Plan, Rule};
 use roved_runtime::config::{Method, RunConfig, Selection};
 
 fn cfg(method: Method) -> RunConfig {
@@ -39,7 +39,7 @@ fn oracle(req: &roved_proto::OracleRequest, used: u64) -> OracleReply {
             OracleAnswer { pair_id: p.pair_id, outcome: OracleOutcome::Answered(pref) }
         })
         .collect();
-    OracleReply { request_id: req.request_id, backend: OracleBackend::Scripted, answers, used: used + req.pairs.len() as u64, budget: 30 }
+    OracleReply { request_id: req.request_id, backend: OracleBackend::Scripted, answers, used: used + req.pairs.len() as u64, budget: 30, exhausted: false }
 }
 
 struct Run {
@@ -63,7 +63,7 @@ fn drive(l: &mut Learner, rule: &Rule) -> Run {
                 let oreq = plan.oracle_request();
                 let reply = (!oreq.pairs.is_empty()).then(|| oracle(&oreq, used));
                 used = reply.as_ref().map_or(used, |r| r.used);
-                let batch = plan.labels(reply.as_ref(), (used, 30));
+                let batch = plan.labels(reply.as_ref(), OracleState { used, budget: 30, exhausted: false });
                 assert!(l.apply_labels(&batch).unwrap().is_some());
                 rounds.push((req, plan, batch));
             }
@@ -129,7 +129,7 @@ fn a_label_contradicting_the_evidence_is_rejected() {
                 let oreq = plan.oracle_request();
                 let reply = (!oreq.pairs.is_empty()).then(|| oracle(&oreq, used));
                 used = reply.as_ref().map_or(used, |r| r.used);
-                let mut batch = plan.labels(reply.as_ref(), (used, 30));
+                let mut batch = plan.labels(reply.as_ref(), OracleState { used, budget: 30, exhausted: false });
                 if let Some(f) = &req.filter {
                     // A hostile router: a "trusted" label that is not the VLE's, and a pair twice.
                     let e = f.pairs[0];

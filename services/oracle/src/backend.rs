@@ -2,15 +2,23 @@
 //! takes one comparison the gateway has decided to pay for and returns
 //! what came of it. The call is asynchronous and the gateway holds no lock
 //! while it runs, so several can be in flight (up to the limiter's
-//! concurrency).
+//! concurrency); each backend takes its requests' places under the
+//! [`Limiter`] itself (the scripted teacher one per query, Gemini one per
+//! HTTP call).
 
+use crate::gemini::oracle::GeminiOracle;
+use crate::limiter::Limiter;
+use crate::render::Renderer;
 use crate::teacher::{ScriptedTeacher, TeacherLabel};
 use crate::Ask;
 use roved_proto::{OracleBackend, OracleOutcome};
+use std::time::Duration;
 
 pub enum Backend {
     /// B-Pref's scripted teacher on the ground-truth rewards.
     Scripted(ScriptedTeacher),
+    /// Gemini on the segments' frames, rendered here (RL-VLM-F).
+    Gemini(Box<GeminiOracle>, Renderer),
 }
 
 impl Backend {
@@ -18,21 +26,49 @@ impl Backend {
     pub fn kind(&self) -> OracleBackend {
         match self {
             Backend::Scripted(_) => OracleBackend::Scripted,
+            Backend::Gemini(..) => OracleBackend::Gemini,
         }
     }
 
     /// The metric label of this backend.
     pub fn label(&self) -> &'static str {
+        self.kind().as_str()
+    }
+
+    /// Whether the backend judges images (the gateway then keeps the
+    /// simulator states its queries need).
+    pub fn needs_frames(&self) -> bool {
+        matches!(self, Backend::Gemini(..))
+    }
+
+    /// Whether the backend can answer no more new queries (a per-day
+    /// quota spent).
+    pub fn exhausted(&self) -> bool {
         match self {
-            Backend::Scripted(_) => "scripted",
+            Backend::Scripted(_) => false,
+            Backend::Gemini(g, _) => g.exhausted(),
         }
     }
 
     /// Judges one comparison: `Answered` or `Skipped` (both charged), or
-    /// `Unavailable` when the oracle could not answer (not charged).
-    pub async fn judge(&self, ask: &Ask) -> OracleOutcome {
+    /// `Unavailable` when the oracle could not answer (not charged); and
+    /// the time it waited on the limits.
+    pub async fn judge(&self, ask: &Ask, limiter: &Limiter) -> (OracleOutcome, Duration) {
         match self {
-            Backend::Scripted(t) => scripted(t, ask),
+            Backend::Scripted(t) => {
+                let admitted = limiter.admit().await;
+                (scripted(t, ask), admitted.waited)
+            }
+            Backend::Gemini(g, renderer) => {
+                let Some(frames) = &ask.frames else { return (OracleOutcome::Unavailable, Duration::ZERO) };
+                match renderer.pngs(frames.to_vec()).await {
+                    Ok(images) if images.len() == 2 => g.judge([&images[0], &images[1]], limiter).await,
+                    Ok(_) | Err(_) => {
+                        tracing::error!(pair = ask.pair_id, "cannot render the frames of a comparison; its pair is unavailable (not charged)");
+                        (OracleOutcome::Unavailable, Duration::ZERO)
+                    }
+                }
+            }
         }
     }
 
@@ -42,6 +78,7 @@ impl Backend {
     pub fn judge_at_once(&self, ask: &Ask) -> Option<OracleOutcome> {
         match self {
             Backend::Scripted(t) => Some(scripted(t, ask)),
+            Backend::Gemini(..) => None,
         }
     }
 }

@@ -12,51 +12,56 @@
 use base64::Engine as _;
 use roved_proto::Preference;
 use serde_json::{json, Value};
+use std::sync::Arc;
 use std::time::Duration;
 
-/// The version of the prompts below; part of every cached answer's key,
-/// so that changing a prompt never reuses answers to the old one.
-pub const PROMPT_VERSION: &str = "roved-compare-1";
-
-/// The first step: what the two images show, against the goal.
-pub fn compare_prompt(goal: &str) -> String {
-    format!(
-        "You see two images of a robot arm at work. Image 1 comes first, image 2 second.\n\
-         The robot's goal is: {goal}\n\
-         Describe what each image shows about progress towards that goal, then say which image \
-         shows more progress, or that you cannot tell."
-    )
+/// The prompts of a comparison, as the config gives them: `{goal}` in
+/// either stands for the task's sentence, `{comparison}` in the second for
+/// the first step's answer. `version` names them; it is part of every
+/// cached answer's key (with the prompts' text), so that a changed prompt
+/// never reuses answers to the old one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prompts {
+    pub version: String,
+    pub compare: String,
+    pub label: String,
 }
 
-/// The second step: the comparison's conclusion as one token.
-pub fn label_prompt(goal: &str, comparison: &str) -> String {
-    format!(
-        "The robot's goal is: {goal}\n\
-         Here is a comparison of two images of the robot:\n{comparison}\n\
-         Based on it, which image shows more progress towards the goal? \
-         Reply with exactly one of: 0 (image 1), 1 (image 2), -1 (cannot tell)."
-    )
+impl From<&roved_runtime::config::GeminiConfig> for Prompts {
+    fn from(g: &roved_runtime::config::GeminiConfig) -> Self {
+        Prompts { version: g.prompt_version.clone(), compare: g.compare_prompt.clone(), label: g.label_prompt.clone() }
+    }
 }
 
-/// The vision request: the prompt and the two PNG images.
-pub fn vision_request(goal: &str, image_1_png: &[u8], image_2_png: &[u8]) -> Value {
-    let image = |png: &[u8]| json!({"inline_data": {"mime_type": "image/png", "data": base64::engine::general_purpose::STANDARD.encode(png)}});
-    json!({
-        "contents": [{"role": "user", "parts": [
-            {"text": "Image 1:"}, image(image_1_png),
-            {"text": "Image 2:"}, image(image_2_png),
-            {"text": compare_prompt(goal)},
-        ]}],
-        "generationConfig": {"temperature": 0.0},
-    })
-}
+impl Prompts {
+    pub fn compare(&self, goal: &str) -> String {
+        self.compare.replace("{goal}", goal)
+    }
 
-/// The text request of the second step.
-pub fn label_request(goal: &str, comparison: &str) -> Value {
-    json!({
-        "contents": [{"role": "user", "parts": [{"text": label_prompt(goal, comparison)}]}],
-        "generationConfig": {"temperature": 0.0, "maxOutputTokens": 8},
-    })
+    pub fn label(&self, goal: &str, comparison: &str) -> String {
+        self.label.replace("{goal}", goal).replace("{comparison}", comparison)
+    }
+
+    /// The vision request: the first prompt and the two PNG images.
+    pub fn vision_request(&self, goal: &str, image_1_png: &[u8], image_2_png: &[u8]) -> Value {
+        let image = |png: &[u8]| json!({"inline_data": {"mime_type": "image/png", "data": base64::engine::general_purpose::STANDARD.encode(png)}});
+        json!({
+            "contents": [{"role": "user", "parts": [
+                {"text": "Image 1:"}, image(image_1_png),
+                {"text": "Image 2:"}, image(image_2_png),
+                {"text": self.compare(goal)},
+            ]}],
+            "generationConfig": {"temperature": 0.0},
+        })
+    }
+
+    /// The text request of the second step.
+    pub fn label_request(&self, goal: &str, comparison: &str) -> Value {
+        json!({
+            "contents": [{"role": "user", "parts": [{"text": self.label(goal, comparison)}]}],
+            "generationConfig": {"temperature": 0.0, "maxOutputTokens": 8},
+        })
+    }
 }
 
 /// A successful reply, read.
@@ -166,15 +171,12 @@ impl std::fmt::Debug for ApiKey {
 }
 
 /// The environment variable the key is read from.
-pub const KEY_VAR: &str = "GEMINI_API_KEY";
+pub use roved_runtime::config::GEMINI_KEY_VAR as KEY_VAR;
 
 impl ApiKey {
     /// The key in [`KEY_VAR`] of `env`.
     pub fn from_env(env: &dyn Fn(&str) -> Option<String>) -> Result<ApiKey, String> {
-        match env(KEY_VAR).map(|k| k.trim().to_string()).filter(|k| !k.is_empty()) {
-            Some(k) => Ok(ApiKey(k)),
-            None => Err(format!("oracle.backend = \"gemini\" needs the API key in {KEY_VAR} (environment only, never in a config file)")),
-        }
+        roved_runtime::config::gemini_key(env).map(ApiKey)
     }
 
     /// A key given directly (tests against the stand-in server).
@@ -213,8 +215,9 @@ pub enum CallError {
     Reply(#[from] ReplyError),
 }
 
-/// A `generateContent` client for one model: blocking calls (run them
-/// off the async threads), retried as Gemini's errors ask.
+/// A `generateContent` client for one model: each HTTP call runs on a
+/// blocking thread; [`Client::generate`] retries as Gemini's errors ask.
+#[derive(Clone)]
 pub struct Client {
     url: String,
     key: ApiKey,
@@ -232,28 +235,45 @@ impl Client {
     }
 
     /// One call: the reply, or what went wrong (an API error, or a
-    /// transport failure such as a timeout, which is transient).
-    fn call_once(&self, body: &Value) -> Result<Reply, Failure> {
-        let sent = self.agent.post(&self.url).header("x-goog-api-key", &self.key.0).header("content-type", "application/json").send(body.to_string());
-        let mut response = sent.map_err(|e| Failure::Transport(e.to_string()))?;
+    /// transport failure such as a timeout, which is transient), and the
+    /// HTTP status (none on a transport failure).
+    fn call_once(&self, body: &str) -> (Option<u16>, Result<Reply, Failure>) {
+        let sent = self.agent.post(&self.url).header("x-goog-api-key", &self.key.0).header("content-type", "application/json").send(body);
+        let mut response = match sent {
+            Ok(r) => r,
+            Err(e) => return (None, Err(Failure::Transport(e.to_string()))),
+        };
         let status = response.status().as_u16();
-        let text = response.body_mut().read_to_string().map_err(|e| Failure::Transport(e.to_string()))?;
-        if status == 200 {
-            read_reply(&text).map_err(Failure::Reply)
-        } else {
-            Err(Failure::Api(read_error(status, &text)))
-        }
+        let text = match response.body_mut().read_to_string() {
+            Ok(t) => t,
+            Err(e) => return (Some(status), Err(Failure::Transport(e.to_string()))),
+        };
+        let r = if status == 200 { read_reply(&text).map_err(Failure::Reply) } else { Err(Failure::Api(read_error(status, &text))) };
+        (Some(status), r)
     }
 
     /// Calls until a reply, a per-day quota, a fatal error, an unreadable
     /// reply or the last attempt: a 429 waits its `retryDelay`, a 5xx or a
-    /// transport failure backs off with jitter. `sleep` does the waiting
-    /// and `jitter` gives numbers in [0, 1) (both injected for tests).
-    pub fn generate(&self, body: &Value, sleep: &mut dyn FnMut(Duration), jitter: &mut dyn FnMut() -> f64) -> Result<Reply, CallError> {
+    /// transport failure backs off with jitter. Every call, retries
+    /// included, first waits for `pace`'s limits.
+    pub async fn generate(&self, body: &Value, pace: &mut impl Pace) -> Result<Reply, CallError> {
+        let body = Arc::new(body.to_string());
         let mut backoff = self.retry.backoff;
         let mut last = String::new();
         for attempt in 1..=self.retry.attempts.max(1) {
-            let wait = match self.call_once(body) {
+            pace.before_call().await;
+            let (client, body) = (self.clone(), body.clone());
+            let t0 = std::time::Instant::now();
+            let (status, result) = tokio::task::spawn_blocking(move || client.call_once(&body))
+                .await
+                .unwrap_or_else(|e| (None, Err(Failure::Transport(format!("the call's thread failed: {e}")))));
+            pace.called(&Attempt {
+                status,
+                outcome: outcome_of(&result),
+                seconds: t0.elapsed().as_secs_f64(),
+                tokens: result.as_ref().map_or(0, |r| r.tokens),
+            });
+            let wait = match result {
                 Ok(reply) => return Ok(reply),
                 Err(Failure::Reply(e)) => return Err(CallError::Reply(e)),
                 Err(Failure::Api(ApiError::QuotaExhausted { quota })) => return Err(CallError::QuotaExhausted { quota }),
@@ -264,18 +284,52 @@ impl Client {
                 }
                 Err(Failure::Api(ApiError::Transient { status, message })) => {
                     last = format!("HTTP {status}: {message}");
-                    backoff_with_jitter(&mut backoff, self.retry.max_backoff, jitter())
+                    backoff_with_jitter(&mut backoff, self.retry.max_backoff, pace.jitter())
                 }
                 Err(Failure::Transport(e)) => {
                     last = e;
-                    backoff_with_jitter(&mut backoff, self.retry.max_backoff, jitter())
+                    backoff_with_jitter(&mut backoff, self.retry.max_backoff, pace.jitter())
                 }
             };
             if attempt < self.retry.attempts {
-                sleep(wait);
+                pace.sleep(wait).await;
             }
         }
         Err(CallError::GaveUp { attempts: self.retry.attempts, last })
+    }
+}
+
+/// What [`Client::generate`] needs from its caller: the limits to wait for
+/// before each call, the waiting itself, a jitter in [0, 1), and a record
+/// of each call (for metrics). Tests record instead of sleeping.
+pub trait Pace {
+    fn before_call(&mut self) -> impl std::future::Future<Output = ()> + Send;
+    fn sleep(&mut self, d: Duration) -> impl std::future::Future<Output = ()> + Send;
+    fn jitter(&mut self) -> f64;
+    fn called(&mut self, attempt: &Attempt);
+}
+
+/// One HTTP call, as metrics count it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Attempt {
+    /// The HTTP status; none when no reply came (timeout, refused).
+    pub status: Option<u16>,
+    /// ok, rate_limited, quota_exhausted, transient, fatal, unreadable,
+    /// transport.
+    pub outcome: &'static str,
+    pub seconds: f64,
+    pub tokens: u64,
+}
+
+fn outcome_of(r: &Result<Reply, Failure>) -> &'static str {
+    match r {
+        Ok(_) => "ok",
+        Err(Failure::Reply(_)) => "unreadable",
+        Err(Failure::Api(ApiError::RateLimited { .. })) => "rate_limited",
+        Err(Failure::Api(ApiError::QuotaExhausted { .. })) => "quota_exhausted",
+        Err(Failure::Api(ApiError::Transient { .. })) => "transient",
+        Err(Failure::Api(ApiError::Fatal { .. })) => "fatal",
+        Err(Failure::Transport(_)) => "transport",
     }
 }
 
@@ -293,13 +347,12 @@ fn backoff_with_jitter(backoff: &mut Duration, max: Duration, unit: f64) -> Dura
     wait
 }
 
-#[cfg(test)]
-pub mod standin;
+pub mod oracle;
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use standin::{Canned, StandIn};
+    use roved_gemini_standin::{Canned, StandIn};
 
     fn client(base: &str, attempts: u32, timeout: Duration) -> Client {
         Client::new(
@@ -312,10 +365,36 @@ mod tests {
     }
 
     /// Calls `c` once with a label request, recording the waits.
+    /// Records the waits instead of sleeping; jitter 0.
+    #[derive(Default)]
+    struct Recorded {
+        waits: Vec<Duration>,
+        calls: Vec<Attempt>,
+    }
+
+    impl Pace for Recorded {
+        async fn before_call(&mut self) {}
+        async fn sleep(&mut self, d: Duration) {
+            self.waits.push(d);
+        }
+        fn jitter(&mut self) -> f64 {
+            0.0
+        }
+        fn called(&mut self, attempt: &Attempt) {
+            self.calls.push(attempt.clone());
+        }
+    }
+
     fn generate(c: &Client) -> (Result<Reply, CallError>, Vec<Duration>) {
-        let mut waits = Vec::new();
-        let r = c.generate(&label_request("close the drawer", "image 2"), &mut |d| waits.push(d), &mut || 0.0);
-        (r, waits)
+        let (r, rec) = generate_recorded(c);
+        (r, rec.waits)
+    }
+
+    fn generate_recorded(c: &Client) -> (Result<Reply, CallError>, Recorded) {
+        let mut rec = Recorded::default();
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let r = rt.block_on(c.generate(&Prompts::from(&roved_runtime::config::GeminiConfig::default()).label_request("close the drawer", "image 2"), &mut rec));
+        (r, rec)
     }
 
     #[test]
@@ -334,8 +413,12 @@ mod tests {
     fn a_429_waits_its_retry_delay_and_5xx_back_off_until_a_reply() {
         let retry = r#"{"error":{"code":429,"status":"RESOURCE_EXHAUSTED","message":"slow down","details":[{"@type":"type.googleapis.com/google.rpc.RetryInfo","retryDelay":"7s"}]}}"#;
         let s = StandIn::start(vec![Canned::new(429, retry), Canned::new(503, "{}"), Canned::new(500, "{}"), Canned::text("0")]);
-        let (r, waits) = generate(&client(&s.base, 5, Duration::from_secs(5)));
+        let (r, rec) = generate_recorded(&client(&s.base, 5, Duration::from_secs(5)));
+        let waits = rec.waits;
         assert_eq!(read_label(&r.unwrap().text), Some(Preference::Left));
+        let outcomes: Vec<_> = rec.calls.iter().map(|a| (a.status, a.outcome)).collect();
+        assert_eq!(outcomes, vec![(Some(429), "rate_limited"), (Some(503), "transient"), (Some(500), "transient"), (Some(200), "ok")]);
+        assert_eq!(rec.calls[3].tokens, 12);
         // 7 s as asked, then 1 s and 2 s of backoff (jitter 0: half of them).
         assert_eq!(waits, vec![Duration::from_secs(7), Duration::from_millis(500), Duration::from_secs(1)]);
         assert_eq!(s.seen.lock().unwrap().len(), 4);
@@ -383,14 +466,15 @@ mod tests {
 
     #[test]
     fn the_vision_request_holds_both_images_in_order_and_the_goal() {
-        let r = vision_request("close the drawer", b"\x89PNG one", b"\x89PNG two");
+        let p = Prompts::from(&roved_runtime::config::GeminiConfig::default());
+        let r = p.vision_request("close the drawer", b"\x89PNG one", b"\x89PNG two");
         let parts = r["contents"][0]["parts"].as_array().unwrap();
         assert_eq!(parts.len(), 5);
         assert_eq!(parts[1]["inline_data"]["mime_type"], "image/png");
         assert_eq!(parts[1]["inline_data"]["data"], base64::engine::general_purpose::STANDARD.encode(b"\x89PNG one"));
         assert_eq!(parts[3]["inline_data"]["data"], base64::engine::general_purpose::STANDARD.encode(b"\x89PNG two"));
         assert!(parts[4]["text"].as_str().unwrap().contains("close the drawer"));
-        let l = label_request("close the drawer", "image 2 is closer");
+        let l = p.label_request("close the drawer", "image 2 is closer");
         let text = l["contents"][0]["parts"][0]["text"].as_str().unwrap();
         assert!(text.contains("image 2 is closer") && text.contains("-1"), "{text}");
     }

@@ -1,22 +1,30 @@
 //! The oracle gateway's library: the oracles it can ask ([`backend`]; the
-//! scripted teacher is [`teacher`]), the limits in front of them
-//! ([`limiter`]), the ground-truth reward store it reads segment returns
-//! from ([`store`]) and the durable budget ledger ([`ledger`]). [`Gateway`]
-//! puts them together: [`Gateway::plan`] decides under its lock what to
-//! ask, the backend judges without it, [`Gateway::commit`] records.
+//! scripted teacher is [`teacher`], Gemini [`gemini`]), the limits in
+//! front of them ([`limiter`]), the ground-truth reward store it reads
+//! segment returns from ([`store`]), the simulator states an image oracle's
+//! frames are rendered from ([`frames`], [`render`]), the answer cache
+//! ([`cache`]) and the durable budget ledger ([`ledger`]). [`Gateway`] puts
+//! them together: [`Gateway::plan`] decides under its lock what to ask, the
+//! backend judges without it, [`Gateway::commit`] records.
 
 pub mod backend;
+pub mod cache;
+pub mod frames;
 pub mod gemini;
 pub mod ledger;
 pub mod limiter;
+pub mod render;
 pub mod store;
 pub mod teacher;
 
 use backend::Backend;
+use frames::{FrameStore, StateRefusal};
 use ledger::{Ledger, LedgerKey};
+use roved_proto::StateBatch;
 use roved_proto::{
     GtLogReply, GtLogRequest, OracleAnswer, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest, MAX_GT_LOG_STEPS,
 };
+use roved_sim::SimSnapshot;
 use std::collections::HashSet;
 use std::sync::Arc;
 use store::{GtStore, Refusal};
@@ -27,6 +35,9 @@ pub struct Gateway {
     backend: Arc<Backend>,
     ledger: Ledger,
     store: GtStore,
+    /// The states an image oracle's frames come from (none for the
+    /// scripted teacher).
+    frames: Option<FrameStore>,
     budget: u64,
     segment_len: u32,
     segment_scale: f64,
@@ -56,6 +67,8 @@ pub struct Ask {
     pub right: Vec<f32>,
     pub returns: [f32; 2],
     pub margin: f64,
+    /// The frames that show the two segments (image oracles only).
+    pub frames: Option<[SimSnapshot; 2]>,
     /// Where its answer goes in the reply.
     index: usize,
 }
@@ -78,7 +91,34 @@ impl Gateway {
     /// used to turn the mean episode return into the teacher's margin
     /// (B-Pref).
     pub fn new(teacher: ScriptedTeacher, ledger: Ledger, store: GtStore, budget: u64, segment_len: u32, segment_scale: f64) -> Self {
-        Gateway { backend: Arc::new(Backend::Scripted(teacher)), ledger, store, budget, segment_len, segment_scale, unavailable: 0, fetched_steps: 0 }
+        Gateway {
+            backend: Arc::new(Backend::Scripted(teacher)),
+            ledger,
+            store,
+            frames: None,
+            budget,
+            segment_len,
+            segment_scale,
+            unavailable: 0,
+            fetched_steps: 0,
+        }
+    }
+
+    /// The gateway asking `backend`, an oracle that judges frames rendered
+    /// from the states `frames` keeps.
+    pub fn with_image_oracle(mut self, backend: Backend, frames: FrameStore) -> Self {
+        self.backend = Arc::new(backend);
+        self.frames = Some(frames);
+        self
+    }
+
+    /// Keeps a state batch's simulator states for an image oracle (none
+    /// are kept for the scripted teacher), or refuses all of it.
+    pub fn observe_states(&mut self, batch: &StateBatch) -> Result<(), StateRefusal> {
+        match &mut self.frames {
+            Some(f) => f.observe(batch),
+            None => Ok(()),
+        }
     }
 
     pub fn used(&self) -> u64 {
@@ -135,6 +175,8 @@ impl Gateway {
             ("oracle_budget".into(), self.budget as f64),
             ("unavailable".into(), self.unavailable as f64),
             ("gt_fetched_steps".into(), self.fetched_steps as f64),
+            ("frames_held".into(), self.frames.as_ref().map_or(0, |f| f.held()) as f64),
+            ("exhausted".into(), f64::from(u8::from(self.backend.exhausted()))),
         ]
     }
 
@@ -182,9 +224,17 @@ impl Gateway {
             if self.ledger.used() + plan.asks.len() as u64 >= self.budget {
                 outcome = OracleOutcome::RefusedOverBudget;
             } else if let (Some(left), Some(right), Some(returns)) = (left, right, returns) {
-                let index = plan.answers.len();
-                plan.asks.push(Ask { pair_id: pair.pair_id, key, left, right, returns, margin, index });
-                outcome = OracleOutcome::NotAsked;
+                // An image oracle needs both segments' frames; without them
+                // the pair is unavailable, unpaid.
+                let frames = match &self.frames {
+                    None => Some(None),
+                    Some(f) => f.segment_frame(&pair.left).zip(f.segment_frame(&pair.right)).map(|(l, r)| Some([l, r])),
+                };
+                if let Some(frames) = frames {
+                    let index = plan.answers.len();
+                    plan.asks.push(Ask { pair_id: pair.pair_id, key, left, right, returns, margin, frames, index });
+                    outcome = OracleOutcome::NotAsked;
+                }
             }
             if outcome != OracleOutcome::NotAsked {
                 self.unavailable += u64::from(outcome == OracleOutcome::Unavailable);
@@ -209,7 +259,14 @@ impl Gateway {
             plan.answers[ask.index].outcome = outcome;
         }
         self.ledger.append(plan.request_id, &records)?;
-        let reply = OracleReply { request_id: plan.request_id, backend: self.backend.kind(), answers: plan.answers, used: self.used(), budget: self.budget };
+        let reply = OracleReply {
+            request_id: plan.request_id,
+            backend: self.backend.kind(),
+            answers: plan.answers,
+            used: self.used(),
+            budget: self.budget,
+            exhausted: self.backend.exhausted(),
+        };
         Ok(Answered { reply, fresh: plan.fresh, dropped: plan.dropped })
     }
 

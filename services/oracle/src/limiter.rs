@@ -1,8 +1,10 @@
 //! The client-side limits in front of every oracle backend: at most
-//! `concurrency` queries in flight and at most `requests_per_minute`
-//! started in any 60 s window. The scripted teacher goes through them too,
-//! so a scripted run can take a real oracle's pace (a person's 10 labels a
-//! minute) and show what that costs in wall time.
+//! `concurrency` queries in flight, at most `requests_per_minute` requests
+//! started and at most `tokens_per_minute` tokens spent in any 60 s
+//! window. The scripted teacher goes through them too (one request a
+//! query), so a scripted run can take a real oracle's pace (a person's 10
+//! labels a minute) and show what that costs in wall time; Gemini's two
+//! requests per comparison, and every retry, each take a request's slot.
 
 use std::collections::VecDeque;
 use std::sync::Mutex;
@@ -11,41 +13,68 @@ use tokio::sync::{Semaphore, SemaphorePermit};
 
 const MINUTE: Duration = Duration::from_secs(60);
 
-/// The start times of the requests of the last minute, and the arithmetic
-/// of when the next may start: a sliding window, exact for any burst.
+/// Amounts spent in the last minute (one per request, or a reply's
+/// tokens) and the arithmetic of when the next may start: a sliding
+/// window, exact for any burst.
 #[derive(Debug)]
 pub struct Window {
-    per_minute: usize,
-    started: VecDeque<Instant>,
+    per_minute: u64,
+    spent: VecDeque<(Instant, u64)>,
+    total: u64,
 }
 
 impl Window {
     /// `per_minute` = 0: no limit.
-    pub fn new(per_minute: u32) -> Self {
-        Window { per_minute: per_minute as usize, started: VecDeque::new() }
+    pub fn new(per_minute: u64) -> Self {
+        Window { per_minute, spent: VecDeque::new(), total: 0 }
     }
 
-    /// Takes a slot at `now` if one is free (`Ok`), else says how long
-    /// until the oldest start of the window leaves it (`Err`).
-    pub fn try_start(&mut self, now: Instant) -> Result<(), Duration> {
+    fn forget_before(&mut self, now: Instant) {
+        while let Some(&(t, n)) = self.spent.front() {
+            if now.saturating_duration_since(t) < MINUTE {
+                break;
+            }
+            self.total -= n;
+            self.spent.pop_front();
+        }
+    }
+
+    /// Whether something may start at `now`: `Ok` while the minute's
+    /// total is below the limit, else how long until the oldest amount
+    /// leaves the window.
+    pub fn room(&mut self, now: Instant) -> Result<(), Duration> {
         if self.per_minute == 0 {
             return Ok(());
         }
-        while self.started.front().is_some_and(|&t| now.saturating_duration_since(t) >= MINUTE) {
-            self.started.pop_front();
-        }
-        if self.started.len() < self.per_minute {
-            self.started.push_back(now);
+        self.forget_before(now);
+        if self.total < self.per_minute {
             return Ok(());
         }
-        let oldest = *self.started.front().expect("the window is full");
+        let oldest = self.spent.front().map_or(now, |&(t, _)| t);
         Err(MINUTE - now.saturating_duration_since(oldest))
+    }
+
+    /// Counts `amount` spent at `now`.
+    pub fn spend(&mut self, now: Instant, amount: u64) {
+        if self.per_minute > 0 && amount > 0 {
+            self.spent.push_back((now, amount));
+            self.total += amount;
+        }
+    }
+
+    /// Takes one unit at `now` if there is room (`Ok`), else says how long
+    /// to wait (a request's slot).
+    pub fn try_start(&mut self, now: Instant) -> Result<(), Duration> {
+        self.room(now)?;
+        self.spend(now, 1);
+        Ok(())
     }
 }
 
-/// Both limits, shared by every query of the gateway.
+/// The limits, shared by every query of the gateway.
 pub struct Limiter {
-    window: Mutex<Window>,
+    requests: Mutex<Window>,
+    tokens: Mutex<Window>,
     slots: Semaphore,
 }
 
@@ -56,23 +85,50 @@ pub struct Admitted<'a> {
     pub waited: Duration,
 }
 
+fn locked(w: &Mutex<Window>) -> std::sync::MutexGuard<'_, Window> {
+    w.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 impl Limiter {
-    /// `concurrency` is at least 1; `requests_per_minute` = 0: no limit.
-    pub fn new(requests_per_minute: u32, concurrency: usize) -> Self {
-        Limiter { window: Mutex::new(Window::new(requests_per_minute)), slots: Semaphore::new(concurrency.max(1)) }
+    /// `concurrency` is at least 1; a per-minute limit of 0: no limit.
+    pub fn new(requests_per_minute: u32, tokens_per_minute: u64, concurrency: usize) -> Self {
+        Limiter {
+            requests: Mutex::new(Window::new(u64::from(requests_per_minute))),
+            tokens: Mutex::new(Window::new(tokens_per_minute)),
+            slots: Semaphore::new(concurrency.max(1)),
+        }
     }
 
-    /// Waits for a concurrency slot, then for a slot in the minute's window.
-    pub async fn admit(&self) -> Admitted<'_> {
+    /// Waits for a concurrency slot (held by a query for all its requests).
+    pub async fn slot(&self) -> Admitted<'_> {
         let t0 = Instant::now();
         let slot = self.slots.acquire().await.expect("the semaphore is never closed");
+        Admitted { _slot: slot, waited: t0.elapsed() }
+    }
+
+    /// Waits until the minute's tokens are below their limit and a
+    /// request's slot in the minute is free, and takes it; returns the wait.
+    pub async fn request(&self) -> Duration {
+        let t0 = Instant::now();
         loop {
-            let wait = self.window.lock().unwrap_or_else(std::sync::PoisonError::into_inner).try_start(Instant::now());
+            let wait = locked(&self.tokens).room(Instant::now()).and_then(|()| locked(&self.requests).try_start(Instant::now()));
             match wait {
-                Ok(()) => return Admitted { _slot: slot, waited: t0.elapsed() },
+                Ok(()) => return t0.elapsed(),
                 Err(d) => tokio::time::sleep(d).await,
             }
         }
+    }
+
+    /// Counts the tokens a reply says it used.
+    pub fn spent_tokens(&self, tokens: u64) {
+        locked(&self.tokens).spend(Instant::now(), tokens);
+    }
+
+    /// A query of one request: its slot, then its request.
+    pub async fn admit(&self) -> Admitted<'_> {
+        let mut a = self.slot().await;
+        a.waited += self.request().await;
+        a
     }
 }
 
@@ -113,9 +169,27 @@ mod tests {
         assert_eq!(Window::new(0).try_start(t0), Ok(()), "0: no limit");
     }
 
+    #[test]
+    fn tokens_hold_back_the_next_request_until_the_minute_spent_is_below_the_limit() {
+        let mut w = Window::new(1000);
+        let t0 = Instant::now();
+        assert_eq!(w.room(t0), Ok(()));
+        w.spend(t0, 600);
+        assert_eq!(w.room(t0), Ok(()), "600 of 1000");
+        w.spend(t0 + Duration::from_secs(10), 600);
+        assert_eq!(w.room(t0 + Duration::from_secs(15)), Err(Duration::from_secs(45)), "1200: until the first 600 leave");
+        assert_eq!(w.room(t0 + MINUTE), Ok(()), "600 left in the window");
+        w.spend(t0 + MINUTE, 500);
+        assert_eq!(w.room(t0 + MINUTE), Err(Duration::from_secs(10)));
+        let mut none = Window::new(0);
+        none.spend(t0, 1 << 40);
+        assert_eq!(none.room(t0), Ok(()), "0: no limit, nothing kept");
+        assert!(none.spent.is_empty());
+    }
+
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn no_more_queries_are_in_flight_than_the_concurrency_allows() {
-        let limiter = std::sync::Arc::new(Limiter::new(0, 3));
+        let limiter = std::sync::Arc::new(Limiter::new(0, 0, 3));
         let (now, most) = (std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0)), std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0)));
         let tasks: Vec<_> = (0..12)
             .map(|_| {

@@ -1,11 +1,19 @@
 //! roved-oracle: the oracle gateway. Serves [`roved_proto::OracleRequest`]s
-//! on its queryable with the scripted teacher, within the budget recorded
-//! in its ledger; reads ground-truth rewards from the transition stream.
+//! on its queryable with the configured oracle (the scripted teacher, or
+//! Gemini on frames it renders from the actor's simulator states), within
+//! the budget recorded in its ledger; reads ground-truth rewards from the
+//! transition stream.
 
 use anyhow::Context;
 use clap::Parser;
 use prometheus::IntCounterVec;
+use roved_oracle::backend::Backend;
+use roved_oracle::cache::AnswerCache;
+use roved_oracle::frames::{FrameLimits, FrameStore};
+use roved_oracle::gemini::oracle::{GeminiMetrics, GeminiOracle, Question};
+use roved_oracle::gemini::{self, ApiKey, RetryPolicy};
 use roved_oracle::limiter::Limiter;
+use roved_oracle::render::Renderer;
 use roved_oracle::{
     ledger::Ledger,
     outcome_label,
@@ -13,7 +21,8 @@ use roved_oracle::{
     teacher::{ScriptedTeacher, TeacherParams},
     Gateway,
 };
-use roved_proto::{GtLogReply, Keys, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthRequest};
+use roved_proto::{GtLogReply, Keys, OracleOutcome, OracleReply, OracleRequest, StateBatch, TransitionBatch, TruthRequest};
+use roved_runtime::config::OracleKind;
 use roved_runtime::metrics::Rejections;
 use roved_runtime::service::Client;
 use roved_runtime::{Service, ServiceArgs};
@@ -44,7 +53,12 @@ async fn main() -> anyhow::Result<()> {
     let limits = StoreLimits { actors: cfg.actor.count, horizon: cfg.run.total_env_steps };
     let store = GtStore::open(&svc.run_dir.join("oracle-gt"), limits).with_context(|| format!("ground-truth store in {}", svc.run_dir.display()))?;
     let teacher = ScriptedTeacher::new(params, cfg.run.seed);
-    let gateway = Arc::new(Mutex::new(Gateway::new(teacher, ledger, store, cfg.oracle.budget, cfg.reward.segment_len, scale)));
+    let mut gateway = Gateway::new(teacher, ledger, store, cfg.oracle.budget, cfg.reward.segment_len, scale);
+    if cfg.oracle.backend == OracleKind::Gemini {
+        let (gemini, frames) = gemini(&svc)?;
+        gateway = gateway.with_image_oracle(gemini, frames);
+    }
+    let gateway = Arc::new(Mutex::new(gateway));
 
     let queries = svc.metrics.counter_vec("oracle_queries_total", "Oracle queries by backend and outcome", &["backend", "outcome"]);
     let used_gauge = svc.metrics.gauge("oracle_budget_used", "Oracle queries spent");
@@ -60,6 +74,21 @@ async fn main() -> anyhow::Result<()> {
             }
         })
         .await?;
+
+    // An image oracle's frames are rendered from the actor's states.
+    let _states = if cfg.oracle.backend.needs_frames() {
+        let (g, rejected, topic) = (gateway.clone(), svc.metrics.rejected.clone(), svc.keys.states());
+        Some(
+            svc.subscribe(topic.clone(), move |b: StateBatch| {
+                if let Err(r) = lock(&g).observe_states(&b) {
+                    rejected.reject(&topic, r.reason(), format_args!("state batch of actor {} ({} steps)", b.actor, b.frames.len()));
+                }
+            })
+            .await?,
+        )
+    } else {
+        None
+    };
 
     let g = gateway.clone();
     let limit_wait = svc.metrics.counter("oracle_limit_wait_seconds_total", "Time queries waited for the rate and concurrency limits");
@@ -88,7 +117,7 @@ async fn main() -> anyhow::Result<()> {
             "Ground-truth steps fetched from an actor's log (sent while the gateway was down)",
             &["actor"],
         ),
-        limiter: Arc::new(Limiter::new(cfg.oracle.requests_per_minute, cfg.oracle.concurrency)),
+        limiter: Arc::new(Limiter::new(cfg.oracle.requests_per_minute, cfg.oracle.tokens_per_minute, cfg.oracle.concurrency)),
         latency: svc.metrics.histogram_vec(
             "oracle_query_seconds",
             "Time the oracle took to judge one comparison",
@@ -103,6 +132,36 @@ async fn main() -> anyhow::Result<()> {
     b?;
     svc.close().await;
     Ok(())
+}
+
+/// The Gemini backend and the state store its frames come from; stops at
+/// start-up, naming the setting, without a key, a task sentence, Meta-World
+/// or a writable cache.
+fn gemini(svc: &Service) -> anyhow::Result<(Backend, FrameStore)> {
+    let cfg = &svc.config;
+    let key = ApiKey::from_env(&|v| std::env::var(v).ok()).map_err(anyhow::Error::msg)?;
+    let goal = roved_vle::tasks::goal(&cfg.vle.instruction, &cfg.env.task)
+        .with_context(|| format!("env.task = {:?} has no task sentence for Gemini's prompts; set vle.instruction", cfg.env.task))?;
+    let size = cfg.gemini.image_size;
+    let camera = roved_sim::Camera { name: cfg.vle.camera.clone(), width: size, height: size };
+    let renderer = Renderer::start(&cfg.env.task, camera, std::path::Path::new(&cfg.python.venv), &cfg.python.mujoco_gl)
+        .with_context(|| format!("rendering frames of env.task = {:?}, vle.camera = {:?}", cfg.env.task, cfg.vle.camera))?;
+    let cache_path = svc.run_dir.join(&cfg.oracle.cache);
+    let cache = AnswerCache::open(&cache_path).with_context(|| format!("oracle.cache = {}", cache_path.display()))?;
+    tracing::info!(model = cfg.gemini.model, cached = cache.len(), skipped_lines = cache.skipped, cache = %cache_path.display(), "Gemini is the oracle");
+    let g = &cfg.gemini;
+    let retry = RetryPolicy { attempts: g.attempts, ..RetryPolicy::default() };
+    let client = gemini::Client::new(&g.endpoint, &g.model, key, Duration::from_secs_f64(g.timeout_s), retry);
+    let question = Question { model: g.model.clone(), prompts: (&cfg.gemini).into(), goal };
+    let limits = FrameLimits {
+        actors: cfg.actor.count,
+        horizon: cfg.run.total_env_steps,
+        state_len: renderer.state_len,
+        scene_len: renderer.scene_len,
+        window: cfg.oracle.frame_window,
+    };
+    let oracle = GeminiOracle::new(client, question, cache, GeminiMetrics::register(&svc.metrics));
+    Ok((Backend::Gemini(Box::new(oracle), renderer), FrameStore::new(limits)))
 }
 
 /// How long the gateway waits for an actor's log.
@@ -148,11 +207,10 @@ impl Queries {
         for (i, ask) in plan.asks.iter().cloned().enumerate() {
             let (backend, limiter, latency, waited) = (backend.clone(), self.limiter.clone(), self.latency.clone(), self.limit_wait.clone());
             calls.spawn(async move {
-                let admitted = limiter.admit().await;
-                waited.inc_by(admitted.waited.as_secs_f64());
                 let t = std::time::Instant::now();
-                let outcome = backend.judge(&ask).await;
-                latency.with_label_values(&[backend.label()]).observe(t.elapsed().as_secs_f64());
+                let (outcome, limits) = backend.judge(&ask, &limiter).await;
+                waited.inc_by(limits.as_secs_f64());
+                latency.with_label_values(&[backend.label()]).observe((t.elapsed() - limits).as_secs_f64());
                 (i, outcome)
             });
         }

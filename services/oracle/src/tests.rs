@@ -367,7 +367,37 @@ fn a_comparison_whose_steps_now_hold_other_contents_is_a_new_query() {
             backend: OracleBackend::Scripted,
             answers: vec![OracleAnswer { pair_id: 0, outcome: OracleOutcome::Answered(Preference::Left) }],
             used: 2,
-            budget: 10
+            budget: 10,
+            exhausted: false,
         }
     );
+}
+
+#[test]
+fn an_image_oracle_is_asked_with_each_segments_last_frame_and_a_pair_without_frames_is_unavailable_unpaid() {
+    use crate::frames::{FrameLimits, FrameStore};
+    use roved_proto::{Doubles, FrameState, StateBatch};
+    let frames = FrameStore::new(FrameLimits { actors: 1, horizon: 1000, state_len: 1, scene_len: 1, window: 1000 });
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("frames")).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1)
+        .with_image_oracle(Backend::Scripted(teacher("oracle")), frames);
+    g.observe(&stream(50)).unwrap();
+    // States of steps 0..30 only.
+    let states = StateBatch {
+        actor: 0,
+        episode: 0,
+        scene: Doubles(vec![9.0]),
+        frames: (0..30).map(|s| FrameState { seq: s, state: Doubles(vec![s as f64]) }).collect(),
+    };
+    g.observe_states(&states).unwrap();
+    let seen = SegmentPair { pair_id: 0, left: SegmentRef { actor: 0, start_seq: 20, len: 5 }, right: SegmentRef { actor: 0, start_seq: 3, len: 5 } };
+    let unseen = SegmentPair { pair_id: 1, left: SegmentRef { actor: 0, start_seq: 10, len: 5 }, right: SegmentRef { actor: 0, start_seq: 40, len: 5 } };
+    let plan = g.plan(&OracleRequest { request_id: 0, pairs: vec![seen, unseen] });
+    assert_eq!(plan.asks.len(), 1);
+    let f = plan.asks[0].frames.as_ref().unwrap();
+    assert_eq!((f[0].state.as_slice(), f[1].state.as_slice(), f[0].scene.as_slice()), (&[24.0][..], &[7.0][..], &[9.0][..]), "the last step of each side");
+    let a = g.commit(plan, vec![OracleOutcome::Answered(Preference::Left)]).unwrap();
+    assert_eq!(a.reply.answers.iter().map(|a| a.outcome).collect::<Vec<_>>(), vec![OracleOutcome::Answered(Preference::Left), OracleOutcome::Unavailable]);
+    assert_eq!(a.reply.used, 1, "the pair without frames is free");
+    let bad = StateBatch { scene: Doubles(vec![1.0, 2.0]), ..states };
+    assert_eq!(g.observe_states(&bad), Err(crate::frames::StateRefusal::WrongSceneSize));
 }

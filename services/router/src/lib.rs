@@ -102,6 +102,30 @@ fn preference_of(right_mass: f32) -> Preference {
     }
 }
 
+/// What the gateway last said of its budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OracleState {
+    pub used: u64,
+    pub budget: u64,
+    /// The backend answers no new query (a per-day quota spent).
+    pub exhausted: bool,
+}
+
+impl OracleState {
+    pub fn of(r: &OracleReply) -> Self {
+        OracleState { used: r.used, budget: r.budget, exhausted: r.exhausted }
+    }
+
+    /// Queries the gateway can still answer: none once it is exhausted.
+    pub fn left(&self) -> u64 {
+        if self.exhausted {
+            0
+        } else {
+            self.budget.saturating_sub(self.used)
+        }
+    }
+}
+
 impl Plan {
     /// PEBBLE: every pair to the oracle.
     pub fn oracle_only(req: &LabelRequest) -> Result<Self, PlanError> {
@@ -179,9 +203,9 @@ impl Plan {
 
     /// Merges the oracle's reply (none when no pair went to it) into labels
     /// for every pair of the request. An oracle pair the reply does not
-    /// mention is `Unavailable`; `oracle_used`/`oracle_budget` are the
-    /// reply's, or `last` (used, budget) without one.
-    pub fn labels(&self, reply: Option<&OracleReply>, last: (u64, u64)) -> LabelBatch {
+    /// mention is `Unavailable`; the budget figures are the reply's, or
+    /// `last` without one.
+    pub fn labels(&self, reply: Option<&OracleReply>, last: OracleState) -> LabelBatch {
         let answers: HashMap<u64, OracleOutcome> = reply.map(|r| r.answers.iter().map(|a| (a.pair_id, a.outcome)).collect()).unwrap_or_default();
         let backend = reply.map_or(roved_proto::OracleBackend::Scripted, |r| r.backend);
         let labels = self
@@ -205,8 +229,8 @@ impl Plan {
                 Label { pair_id: p.pair_id, preference, source, outcome }
             })
             .collect();
-        let (used, budget) = reply.map_or(last, |r| (r.used, r.budget));
-        LabelBatch { request_id: self.request_id, labels, oracle_used: used, oracle_budget: budget }
+        let state = reply.map_or(last, OracleState::of);
+        LabelBatch { request_id: self.request_id, labels, oracle_used: state.used, oracle_budget: state.budget, oracle_exhausted: state.exhausted }
     }
 
     /// The decision log of the round: one record per pair, with the

@@ -8,7 +8,7 @@ use clap::Parser;
 use rand::SeedableRng;
 use roved_proto::{LabelRequest, OracleReply, TruthReply, TruthRequest};
 use roved_router::frames::{self, FrameFigures};
-use roved_router::{Agreement, Decision, Plan, Rule};
+use roved_router::{Agreement, Decision, OracleState, Plan, Rule};
 use roved_runtime::config::{Method, OracleKind};
 use roved_runtime::{Service, ServiceArgs};
 use std::collections::VecDeque;
@@ -30,8 +30,8 @@ const PLANS_KEPT: usize = 8;
 /// What the router remembers between requests.
 struct Routing {
     rng: rand_chacha::ChaCha8Rng,
-    /// (used, budget) the gateway last reported.
-    budget: Option<(u64, u64)>,
+    /// What the gateway last reported of its budget.
+    budget: Option<OracleState>,
     plans: VecDeque<(roved_proto::LabelRequest, Plan)>,
     agreement: Agreement,
     /// The newest round's pairs per decision.
@@ -46,7 +46,7 @@ impl Routing {
         if let Some((_, p)) = self.plans.iter().find(|(r, _)| r == req) {
             return Ok((p.clone(), false));
         }
-        let left = self.budget.map(|(used, budget)| budget.saturating_sub(used));
+        let left = self.budget.map(|b| b.left());
         let plan = Plan::decide(req, rule, left, &mut self.rng)?;
         if self.plans.len() == PLANS_KEPT {
             self.plans.pop_front();
@@ -140,9 +140,12 @@ async fn main() -> anyhow::Result<()> {
             let last = {
                 let mut r = routing.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
                 if let Some(reply) = &reply {
-                    r.budget = Some((reply.used, reply.budget));
+                    if reply.exhausted && !r.budget.is_some_and(|b| b.exhausted) {
+                        tracing::error!(used = reply.used, budget = reply.budget, "the oracle is exhausted: no more pairs go to it");
+                    }
+                    r.budget = Some(OracleState::of(reply));
                 }
-                r.budget.unwrap_or((0, cfg.oracle.budget))
+                r.budget.unwrap_or(OracleState { used: 0, budget: cfg.oracle.budget, exhausted: false })
             };
             let batch = plan.labels(reply.as_ref(), last);
             if fresh {

@@ -43,8 +43,9 @@ fn oracle_only_routes_every_pair_and_merges_answers() {
         ],
         used: 10,
         budget: 12,
+        exhausted: false,
     };
-    let b = plan.labels(Some(&reply), (0, 0));
+    let b = plan.labels(Some(&reply), OracleState { used: 0, budget: 0, exhausted: false });
     assert_eq!(b.labels.iter().map(|l| l.preference).collect::<Vec<_>>(), vec![Some(Preference::Left), None, None]);
     assert_eq!(b.labels[2].outcome, OracleOutcome::Unavailable);
     assert_eq!((b.oracle_used, b.oracle_budget, b.request_id), (10, 12, 4));
@@ -58,7 +59,7 @@ fn the_filter_trusts_flips_and_sends_the_largest_uncertain_losses_up_to_a_quarte
     // 12 pairs: at most 3 to the oracle, the uncertain ones of largest loss (4, 3, 2.5).
     assert_eq!(decisions(&plan), ["vle", "vle-flipped", "uncertain", "oracle", "oracle", "vle", "uncertain", "vle", "oracle", "vle-flipped", "vle", "vle"]);
     assert_eq!(plan.oracle_request().pairs.iter().map(|p| p.pair_id).collect::<Vec<_>>(), [3, 4, 8]);
-    let b = plan.labels(None, (5, 9));
+    let b = plan.labels(None, OracleState { used: 5, budget: 9, exhausted: false });
     assert_eq!(b.labels[0].preference, Some(Preference::Right), "trusted: the VLE's label");
     assert_eq!((b.labels[0].source, b.labels[0].outcome), (LabelSource::Vle, OracleOutcome::NotAsked));
     assert_eq!(b.labels[1].preference, Some(Preference::Left), "flipped: 1 - y");
@@ -135,8 +136,9 @@ fn the_decision_log_has_one_record_per_pair_matching_the_labels_and_scores_again
         answers: plan.oracle_request().pairs.iter().map(|p| OracleAnswer { pair_id: p.pair_id, outcome: OracleOutcome::Answered(Preference::Left) }).collect(),
         used: 2,
         budget: 10,
+        exhausted: false,
     };
-    let batch = plan.labels(Some(&reply), (0, 0));
+    let batch = plan.labels(Some(&reply), OracleState { used: 0, budget: 0, exhausted: false });
     // Truth: right wins on every pair but the second; the last is a tie.
     let truth = TruthReply {
         returns: (0..8)

@@ -90,6 +90,7 @@ pub struct RunConfig {
     pub feedback: FeedbackConfig,
     pub teacher: TeacherConfig,
     pub oracle: OracleConfig,
+    pub gemini: GeminiConfig,
     pub python: PythonSection,
     pub zenoh: ZenohSection,
     pub compute: ComputeSection,
@@ -459,7 +460,43 @@ impl Default for TeacherConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum OracleKind {
+    /// B-Pref's scripted teacher on the ground-truth rewards.
     Scripted,
+    /// Gemini on the segments' rendered frames (RL-VLM-F's prompting);
+    /// the API key comes from `GEMINI_API_KEY` only.
+    Gemini,
+}
+
+impl OracleKind {
+    /// Whether the oracle judges rendered frames (the actor then sends the
+    /// simulator states, and the gateway keeps them).
+    pub fn needs_frames(self) -> bool {
+        matches!(self, OracleKind::Gemini)
+    }
+}
+
+/// The environment variable that holds the Gemini API key: the only place
+/// the key is read from (never a config file).
+pub const GEMINI_KEY_VAR: &str = "GEMINI_API_KEY";
+
+/// The Gemini API key in `env`, or the error that says where it goes.
+pub fn gemini_key(env: &dyn Fn(&str) -> Option<String>) -> Result<String, String> {
+    match env(GEMINI_KEY_VAR).map(|k| k.trim().to_string()).filter(|k| !k.is_empty()) {
+        Some(k) => Ok(k),
+        None => Err(format!("oracle.backend = \"gemini\" needs the API key in {GEMINI_KEY_VAR} (environment only, never in a config file)")),
+    }
+}
+
+/// What the run does when the oracle says it can answer no more (a
+/// per-day quota spent).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnExhausted {
+    /// No more oracle rounds; training goes on with the labels it has.
+    Continue,
+    /// The learner ends the run (checkpointed: resume it once the quota
+    /// is back).
+    Stop,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -476,11 +513,76 @@ pub struct OracleConfig {
     pub requests_per_minute: u32,
     /// Most queries in flight at once.
     pub concurrency: usize,
+    /// Most tokens (as replies report them) spent in any minute (0: no
+    /// limit); Gemini only.
+    pub tokens_per_minute: u64,
+    pub on_exhausted: OnExhausted,
+    /// An image oracle's answers, keyed by what was asked (relative paths
+    /// are inside the run directory): never paid twice.
+    pub cache: String,
+    /// Steps per actor whose simulator states an image oracle's gateway
+    /// keeps (the newest); a pair on older steps is unavailable, unpaid.
+    pub frame_window: u64,
 }
 
 impl Default for OracleConfig {
     fn default() -> Self {
-        OracleConfig { backend: OracleKind::Scripted, budget: 2000, ledger: "oracle-ledger.jsonl".into(), requests_per_minute: 0, concurrency: 4 }
+        OracleConfig {
+            backend: OracleKind::Scripted,
+            budget: 2000,
+            ledger: "oracle-ledger.jsonl".into(),
+            requests_per_minute: 0,
+            concurrency: 4,
+            tokens_per_minute: 0,
+            on_exhausted: OnExhausted::Continue,
+            cache: "oracle-cache.jsonl".into(),
+            frame_window: 100_000,
+        }
+    }
+}
+
+/// Gemini as the oracle (`oracle.backend = "gemini"`): RL-VLM-F's two
+/// steps, a vision request with the two segments' frames and the goal,
+/// then a text request for "0", "1" or "-1".
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GeminiConfig {
+    pub model: String,
+    /// The API's base URL (the key goes in a header, never in the URL).
+    pub endpoint: String,
+    /// Side of the rendered frames sent, in pixels.
+    pub image_size: usize,
+    /// Seconds one HTTP call may take.
+    pub timeout_s: f64,
+    /// Calls per request in all, retries of 429 / 5xx / timeouts included.
+    pub attempts: u32,
+    /// Names the prompts below; part of each cached answer's key. Change
+    /// it with them.
+    pub prompt_version: String,
+    /// The first step; `{goal}` is the task's sentence.
+    pub compare_prompt: String,
+    /// The second step; `{comparison}` is the first step's answer.
+    pub label_prompt: String,
+}
+
+impl Default for GeminiConfig {
+    fn default() -> Self {
+        GeminiConfig {
+            model: "gemini-2.0-flash".into(),
+            endpoint: "https://generativelanguage.googleapis.com".into(),
+            image_size: 224,
+            timeout_s: 60.0,
+            attempts: 5,
+            prompt_version: "roved-compare-1".into(),
+            compare_prompt: "You see two images of a robot arm at work. Image 1 comes first, image 2 second.\n\
+                The robot's goal is: {goal}\n\
+                Describe what each image shows about progress towards that goal, then say which image shows more progress, or that you cannot tell."
+                .into(),
+            label_prompt: "The robot's goal is: {goal}\n\
+                Here is a comparison of two images of the robot:\n{comparison}\n\
+                Based on it, which image shows more progress towards the goal? Reply with exactly one of: 0 (image 1), 1 (image 2), -1 (cannot tell)."
+                .into(),
+        }
     }
 }
 
@@ -696,6 +798,40 @@ impl RunConfig {
         self.vle.replicas > 0
     }
 
+    /// Whether the actor sends its steps' simulator states: for the
+    /// labellers, or for an oracle that judges frames.
+    pub fn sends_states(&self) -> bool {
+        self.renders_frames() || self.oracle.backend.needs_frames()
+    }
+
+    fn validate_gemini(&self) -> Result<(), ConfigError> {
+        let g = &self.gemini;
+        if !(16..=1024).contains(&g.image_size) {
+            return Err(ConfigError::invalid("gemini.image_size", "must be 16 to 1024 pixels"));
+        }
+        if !(g.timeout_s.is_finite() && g.timeout_s > 0.0) {
+            return Err(ConfigError::invalid("gemini.timeout_s", "must be a positive number"));
+        }
+        if g.attempts == 0 {
+            return Err(ConfigError::invalid("gemini.attempts", "must be at least 1"));
+        }
+        for (name, v) in [("gemini.model", &g.model), ("gemini.endpoint", &g.endpoint), ("gemini.prompt_version", &g.prompt_version)] {
+            if v.trim().is_empty() {
+                return Err(ConfigError::invalid(name, "must not be empty"));
+            }
+        }
+        if !g.compare_prompt.contains("{goal}") {
+            return Err(ConfigError::invalid("gemini.compare_prompt", "must hold {goal} (the task's sentence)"));
+        }
+        if !g.label_prompt.contains("{comparison}") {
+            return Err(ConfigError::invalid("gemini.label_prompt", "must hold {comparison} (the first step's answer)"));
+        }
+        if self.oracle.frame_window == 0 {
+            return Err(ConfigError::invalid("oracle.frame_window", "must be positive"));
+        }
+        Ok(())
+    }
+
     /// `runs_dir/name`: where the run's files go.
     pub fn run_dir(&self) -> std::path::PathBuf {
         Path::new(&self.run.runs_dir).join(&self.run.name)
@@ -801,6 +937,9 @@ impl RunConfig {
         }
         if self.oracle.concurrency == 0 {
             return Err(ConfigError::invalid("oracle.concurrency", "must be at least 1".to_string()));
+        }
+        if self.oracle.backend.needs_frames() {
+            self.validate_gemini()?;
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
             return Err(ConfigError::invalid("zenoh.mode", format!("{:?} must be \"peer\" or \"client\"", self.zenoh.mode)));

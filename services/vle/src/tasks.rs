@@ -65,6 +65,16 @@ pub fn sentence(task: &str) -> Option<&'static str> {
     SENTENCES.iter().find(|(t, _)| *t == task).map(|(_, s)| *s)
 }
 
+/// The sentence a run's VLE and oracles take as the task's goal:
+/// `instruction` when set (`vle.instruction`), else the task's sentence.
+pub fn goal(instruction: &str, task: &str) -> Option<String> {
+    if instruction.is_empty() {
+        sentence(task).map(str::to_string)
+    } else {
+        Some(instruction.to_string())
+    }
+}
+
 /// The tasks VLE pretraining may use: all but the evaluation tasks.
 pub fn pretraining_tasks() -> Vec<&'static str> {
     SENTENCES.iter().map(|(t, _)| *t).filter(|t| !EVAL_TASKS.contains(t)).collect()

@@ -1,0 +1,206 @@
+//! The simulator states the gateway keeps so that an oracle that judges
+//! images (Gemini, a person) can see a segment: each step's MuJoCo state
+//! and its episode's scene, as the actor sends them on its `states` key.
+//! The frames themselves are rendered only when a query needs them
+//! ([`crate::render`]); nothing is kept for the scripted teacher.
+//!
+//! A batch is checked against what the gateway knows before it is kept:
+//! the actor is one of the run's, every step below the run's length, the
+//! state and scene of the sizes the gateway's own Meta-World env has, every
+//! value finite. Memory is bounded: each actor keeps the states of its
+//! newest `window` steps (a query on an older step is `Unavailable`, never
+//! charged), and a step already held is never overwritten.
+//!
+//! Which frames show a segment: the oracle sees one image per segment (as
+//! RL-VLM-F compares two images), the segment's last step, which shows how
+//! far the segment got; with `feedback.segment_length = 1` that is the
+//! segment's only step.
+
+use roved_proto::{SegmentRef, StateBatch};
+use roved_sim::SimSnapshot;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+/// What the run and the gateway's env allow a state batch to hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameLimits {
+    /// Actor ids are `0..actors`.
+    pub actors: u32,
+    /// Steps are `0..horizon`.
+    pub horizon: u64,
+    /// Doubles in one step's state and in one episode's scene.
+    pub state_len: usize,
+    pub scene_len: usize,
+    /// Steps kept per actor (the newest).
+    pub window: u64,
+}
+
+/// Why a state batch was refused (the metric's reason label).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StateRefusal {
+    UnknownActor,
+    SeqBeyondHorizon,
+    WrongStateSize,
+    WrongSceneSize,
+    NonFinite,
+}
+
+impl StateRefusal {
+    pub fn reason(self) -> &'static str {
+        match self {
+            StateRefusal::UnknownActor => "unknown_actor",
+            StateRefusal::SeqBeyondHorizon => "seq_beyond_horizon",
+            StateRefusal::WrongStateSize => "wrong_state_size",
+            StateRefusal::WrongSceneSize => "wrong_scene_size",
+            StateRefusal::NonFinite => "non_finite_state",
+        }
+    }
+}
+
+#[derive(Default)]
+struct ActorStates {
+    /// step -> (episode, state).
+    steps: BTreeMap<u64, (u64, Vec<f64>)>,
+    /// episode -> (scene, steps of it held).
+    scenes: HashMap<u64, (Arc<Vec<f64>>, u64)>,
+}
+
+/// The newest states of each actor's steps.
+pub struct FrameStore {
+    limits: FrameLimits,
+    actors: HashMap<u32, ActorStates>,
+}
+
+impl FrameStore {
+    pub fn new(limits: FrameLimits) -> Self {
+        FrameStore { limits, actors: HashMap::new() }
+    }
+
+    pub fn limits(&self) -> FrameLimits {
+        self.limits
+    }
+
+    /// Keeps a batch's states, or refuses all of it.
+    pub fn observe(&mut self, b: &StateBatch) -> Result<(), StateRefusal> {
+        let l = self.limits;
+        if b.actor >= l.actors {
+            return Err(StateRefusal::UnknownActor);
+        }
+        if b.frames.iter().any(|f| f.seq >= l.horizon) {
+            return Err(StateRefusal::SeqBeyondHorizon);
+        }
+        if b.scene.0.len() != l.scene_len {
+            return Err(StateRefusal::WrongSceneSize);
+        }
+        if b.frames.iter().any(|f| f.state.0.len() != l.state_len) {
+            return Err(StateRefusal::WrongStateSize);
+        }
+        if !b.scene.0.iter().chain(b.frames.iter().flat_map(|f| f.state.0.iter())).all(|v| v.is_finite()) {
+            return Err(StateRefusal::NonFinite);
+        }
+        if b.frames.is_empty() {
+            return Ok(());
+        }
+        let a = self.actors.entry(b.actor).or_default();
+        let held = &mut a.scenes.entry(b.episode).or_insert_with(|| (Arc::new(b.scene.0.clone()), 0)).1;
+        for f in &b.frames {
+            if let std::collections::btree_map::Entry::Vacant(slot) = a.steps.entry(f.seq) {
+                slot.insert((b.episode, f.state.0.clone()));
+                *held += 1;
+            }
+        }
+        while a.steps.len() as u64 > l.window {
+            let Some((_, (episode, _))) = a.steps.pop_first() else { break };
+            if let Some(s) = a.scenes.get_mut(&episode) {
+                s.1 -= 1;
+                if s.1 == 0 {
+                    a.scenes.remove(&episode);
+                }
+            }
+        }
+        // An episode whose every step was already held keeps no scene.
+        a.scenes.retain(|_, s| s.1 > 0);
+        Ok(())
+    }
+
+    /// The snapshot of step `seq` of `actor`, if held.
+    pub fn snapshot(&self, actor: u32, seq: u64) -> Option<SimSnapshot> {
+        let a = self.actors.get(&actor)?;
+        let (episode, state) = a.steps.get(&seq)?;
+        let (scene, _) = a.scenes.get(episode)?;
+        Some(SimSnapshot { scene: scene.as_ref().clone(), state: state.clone() })
+    }
+
+    /// The frame that shows segment `s` to an image oracle: its last step.
+    pub fn segment_frame(&self, s: &SegmentRef) -> Option<SimSnapshot> {
+        let last = s.start_seq.checked_add(u64::from(s.len.checked_sub(1)?))?;
+        self.snapshot(s.actor, last)
+    }
+
+    /// Steps held, over all actors (a heartbeat figure).
+    pub fn held(&self) -> u64 {
+        self.actors.values().map(|a| a.steps.len() as u64).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use roved_proto::{Doubles, FrameState};
+
+    fn limits() -> FrameLimits {
+        FrameLimits { actors: 2, horizon: 1000, state_len: 3, scene_len: 2, window: 10 }
+    }
+
+    fn batch(actor: u32, episode: u64, seqs: std::ops::Range<u64>) -> StateBatch {
+        let frames = seqs.map(|s| FrameState { seq: s, state: Doubles(vec![s as f64, 0.0, 1.0]) }).collect();
+        StateBatch { actor, episode, scene: Doubles(vec![episode as f64, 7.0]), frames }
+    }
+
+    #[test]
+    fn a_segment_is_shown_by_its_last_step_with_its_episodes_scene() {
+        let mut f = FrameStore::new(limits());
+        f.observe(&batch(1, 4, 0..5)).unwrap();
+        let snap = f.segment_frame(&SegmentRef { actor: 1, start_seq: 1, len: 3 }).unwrap();
+        assert_eq!(snap, SimSnapshot { scene: vec![4.0, 7.0], state: vec![3.0, 0.0, 1.0] });
+        assert_eq!(f.segment_frame(&SegmentRef { actor: 1, start_seq: 3, len: 3 }), None, "step 5 never came");
+        assert_eq!(f.segment_frame(&SegmentRef { actor: 0, start_seq: 0, len: 1 }), None, "another actor");
+        assert_eq!(f.segment_frame(&SegmentRef { actor: 1, start_seq: 0, len: 0 }), None, "an empty segment has no frame");
+        assert_eq!(f.segment_frame(&SegmentRef { actor: 1, start_seq: u64::MAX, len: 2 }), None, "no overflow");
+    }
+
+    #[test]
+    fn each_actor_keeps_only_its_newest_window_of_steps_and_their_scenes() {
+        let mut f = FrameStore::new(limits());
+        for e in 0..5 {
+            f.observe(&batch(0, e, e * 4..e * 4 + 4)).unwrap();
+        }
+        assert_eq!(f.held(), 10);
+        assert_eq!(f.snapshot(0, 9), None, "evicted");
+        assert_eq!(f.snapshot(0, 10).unwrap().scene[0], 2.0);
+        assert_eq!(f.actors[&0].scenes.len(), 3, "episodes 0 and 1 have no step left");
+    }
+
+    #[test]
+    fn a_hostile_batch_is_refused_whole_and_a_held_step_is_never_overwritten() {
+        let mut f = FrameStore::new(limits());
+        f.observe(&batch(0, 1, 0..2)).unwrap();
+        assert_eq!(f.observe(&batch(2, 1, 0..2)), Err(StateRefusal::UnknownActor));
+        assert_eq!(f.observe(&batch(0, 1, 999..1001)), Err(StateRefusal::SeqBeyondHorizon));
+        let mut b = batch(0, 1, 2..4);
+        b.frames[1].state.0.push(0.0);
+        assert_eq!(f.observe(&b), Err(StateRefusal::WrongStateSize));
+        let mut b = batch(0, 1, 2..4);
+        b.scene.0 = vec![0.0; 3000];
+        assert_eq!(f.observe(&b), Err(StateRefusal::WrongSceneSize));
+        let mut b = batch(0, 1, 2..4);
+        b.frames[0].state.0[1] = f64::NAN;
+        assert_eq!(f.observe(&b), Err(StateRefusal::NonFinite));
+        assert_eq!(f.held(), 2, "nothing of the refused batches kept");
+        let mut again = batch(0, 9, 0..2);
+        again.frames[0].state.0[0] = 42.0;
+        f.observe(&again).unwrap();
+        assert_eq!(f.snapshot(0, 0).unwrap(), SimSnapshot { scene: vec![1.0, 7.0], state: vec![0.0, 0.0, 1.0] });
+        assert_eq!(f.actors[&0].scenes.len(), 1, "the replayed episode keeps no scene");
+    }
+}

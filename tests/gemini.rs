@@ -1,0 +1,210 @@
+//! End to end with Gemini as the oracle: a tiny PEBBLE run over real Zenoh
+//! on real Meta-World whose gateway sends the segments' rendered frames to
+//! a local stand-in of Gemini's REST API (the product's client, unchanged).
+//! The stand-in answers from the run's ground truth: this test renders
+//! every state the actor sends, by the gateway's rules, and knows each
+//! frame's step and reward by its PNG's hash. It also throws a 429 storm,
+//! a 503 and, after a number of paid comparisons, the per-day quota.
+
+use base64::Engine as _;
+use roved_gemini_standin::{Canned, Seen, StandIn};
+use roved_proto::{decode, StateBatch, TransitionBatch};
+use roved_tests::*;
+use sha2::{Digest, Sha256};
+use std::collections::HashMap;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
+use zenoh::Wait;
+
+const KEY: &str = "AIza-e2e-secret-5b1c9d";
+const RPM: usize = 24;
+const STORM: usize = 5;
+const PAID_BEFORE_QUOTA: usize = 14;
+const IMAGE: usize = 32;
+
+/// What the test knows of the run: each step's reward, and which step
+/// each rendered frame shows.
+#[derive(Default)]
+struct Truth {
+    rewards: HashMap<(u32, u64), f32>,
+    frames: HashMap<[u8; 32], (u32, u64)>,
+}
+
+type Shared = Arc<(Mutex<Truth>, Condvar)>;
+
+fn sha(bytes: &[u8]) -> [u8; 32] {
+    Sha256::digest(bytes).into()
+}
+
+/// The reward of the step a base64 PNG shows, waiting up to 20 s for the
+/// test's renderer to catch up with the actor.
+fn reward_of(truth: &Shared, image: &str) -> Option<f32> {
+    let png = base64::engine::general_purpose::STANDARD.decode(image).ok()?;
+    let h = sha(&png);
+    let (lock, cv) = &**truth;
+    let (t, _) =
+        cv.wait_timeout_while(lock.lock().unwrap(), Duration::from_secs(20), |t| !t.frames.get(&h).is_some_and(|s| t.rewards.contains_key(s))).unwrap();
+    t.frames.get(&h).and_then(|s| t.rewards.get(s)).copied()
+}
+
+/// Gemini as the test plays it.
+struct Script {
+    truth: Shared,
+    calls: usize,
+    paid: usize,
+}
+
+impl Script {
+    fn respond(&mut self, seen: &Seen) -> Canned {
+        self.calls += 1;
+        if self.calls <= STORM {
+            return Canned::rate_limited("0.3s");
+        }
+        if self.calls == STORM + 3 {
+            return Canned::new(503, r#"{"error":{"code":503,"message":"The model is overloaded. Please try again later.","status":"UNAVAILABLE"}}"#);
+        }
+        if self.paid >= PAID_BEFORE_QUOTA {
+            return Canned::quota_per_day();
+        }
+        let images = seen.images();
+        if images.len() == 2 {
+            let (l, r) = (reward_of(&self.truth, &images[0]), reward_of(&self.truth, &images[1]));
+            let verdict = match (l, r) {
+                (Some(l), Some(r)) if l > r => "0",
+                (Some(l), Some(r)) if r > l => "1",
+                _ => "-1",
+            };
+            return Canned::text(&format!("Comparing the two images against the goal. VERDICT {verdict}"));
+        }
+        // The second step: the comparison's verdict, as the model would.
+        let text = seen.text();
+        match text.split("VERDICT ").nth(1).and_then(|t| t.split_whitespace().next()) {
+            Some(v) => {
+                self.paid += 1;
+                Canned::text(v)
+            }
+            None => Canned::new(400, r#"{"error":{"code":400,"message":"Request contains an invalid argument.","status":"INVALID_ARGUMENT"}}"#),
+        }
+    }
+}
+
+/// Follows the run's transitions and states: rewards, and the frames the
+/// gateway will render, hashed.
+fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pubsub::Subscriber<()>>) {
+    let z = roved_runtime::config::ZenohSection { connect: (0..5).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(), ..Default::default() };
+    let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
+    let keys = roved_proto::Keys::new(name).unwrap();
+    let t = truth.clone();
+    let transitions = session
+        .declare_subscriber(keys.transitions())
+        .callback(move |s| {
+            if let Ok(b) = decode::<TransitionBatch>(&s.payload().to_bytes()) {
+                let (lock, cv) = &*t;
+                let mut t = lock.lock().unwrap();
+                for tr in &b.transitions {
+                    t.rewards.insert((b.actor, tr.seq), tr.gt_reward);
+                }
+                cv.notify_all();
+            }
+        })
+        .wait()
+        .unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<StateBatch>();
+    let states = session
+        .declare_subscriber(keys.states())
+        .callback(move |s| {
+            if let Ok(b) = decode::<StateBatch>(&s.payload().to_bytes()) {
+                let _ = tx.send(b);
+            }
+        })
+        .wait()
+        .unwrap();
+    std::thread::spawn(move || {
+        let camera = roved_sim::Camera { name: "corner".into(), width: IMAGE, height: IMAGE };
+        let renderer = roved_oracle::render::Renderer::start("drawer-close-v3", camera, &venv(), "egl").unwrap();
+        let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+        for b in rx {
+            let snaps = b.frames.iter().map(|f| roved_sim::SimSnapshot { scene: b.scene.0.clone(), state: f.state.0.clone() }).collect();
+            let pngs = rt.block_on(renderer.pngs(snaps)).unwrap();
+            let (lock, cv) = &*truth;
+            let mut t = lock.lock().unwrap();
+            for (f, png) in b.frames.iter().zip(pngs) {
+                t.frames.insert(sha(&png), (b.actor, f.seq));
+            }
+            cv.notify_all();
+        }
+    });
+    (session, vec![transitions, states])
+}
+
+#[test]
+fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quota_and_the_budget() {
+    let truth: Shared = Arc::default();
+    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0 };
+    let standin = StandIn::serve(move |seen| script.respond(seen));
+    let run = Run::new("gemini", 5);
+    let (endpoint, rpm) = (format!("gemini.endpoint={:?}", standin.base), format!("oracle.requests_per_minute={RPM}"));
+    let size = format!("gemini.image_size={IMAGE}");
+    let sets = ["oracle.backend=\"gemini\"", &endpoint, &size, &rpm, "reward.segment_len=1", "gemini.attempts=8", "feedback.label_timeout_s=300.0"];
+    let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", s]).collect();
+    let child = train_with_env(&run, "gemini", &extra, &[("GEMINI_API_KEY", KEY)]);
+    let (session, _subs) = watch(&run, "gemini", truth.clone());
+    finish(&run, child);
+    session.close().wait().unwrap();
+    let s = summary(&run, "gemini");
+    let dir = run.dir.0.join("runs/gemini");
+
+    // The run went on to its end after the quota, with what it had.
+    assert_eq!(fig(&s, "learner", "received"), 3000.0, "{s}");
+    assert_eq!(fig(&s, "oracle", "exhausted"), 1.0, "{s}");
+    let seen = standin.seen.lock().unwrap().clone();
+    assert!(seen.iter().all(|r| r.api_key.as_deref() == Some(KEY)), "every call carries the key in its header");
+    assert!(seen.iter().all(|r| r.request_line.starts_with("POST /v1beta/models/gemini-2.0-flash:generateContent ")));
+
+    // Each comparison was paid once and charged once: the stand-in's
+    // answered second steps, the cache's lines and the ledger agree.
+    let paid = seen.iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
+    assert_eq!(paid, PAID_BEFORE_QUOTA, "comparisons answered before the quota");
+    let cached = std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().filter(|l| !l.is_empty()).count();
+    assert_eq!(cached, paid);
+    assert_eq!(fig(&s, "oracle", "oracle_used") as usize, cached, "{s}");
+    let mut asked: Vec<Vec<String>> = seen.iter().filter(|r| r.status == 200).map(Seen::images).filter(|i| i.len() == 2).collect();
+    let n = asked.len();
+    asked.sort();
+    asked.dedup();
+    assert_eq!(asked.len(), n, "the same two images were answered twice");
+
+    // The limit held in every minute, the storm and the retries included
+    // (the stand-in sees arrivals, a few milliseconds after the gateway's
+    // starts: the window here is 59.5 s); after the quota the gateway
+    // stopped asking (at most its in-flight calls met it too).
+    let mut at: Vec<_> = seen.iter().map(|r| r.at).collect();
+    at.sort();
+    assert!(at.len() > RPM, "{} calls: the limit was never tested", at.len());
+    for w in at.windows(RPM + 1) {
+        let span = w[RPM].duration_since(w[0]);
+        assert!(span >= Duration::from_millis(59_500), "{} calls within {span:?}", RPM + 1);
+    }
+    let quota_hits = seen.iter().skip(STORM).filter(|r| r.status == 429).count();
+    assert!((1..=4).contains(&quota_hits), "{quota_hits} calls met the spent quota (4 in flight at most)");
+
+    // Every oracle label the learner got is the ground truth's on the
+    // segment's step: the right frames, in the right order.
+    let t = truth.0.lock().unwrap();
+    let mut checked = 0;
+    for line in std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines() {
+        let d: serde_json::Value = serde_json::from_str(line).unwrap();
+        let Some(label) = d["oracle_label"].as_f64() else { continue };
+        let step = |side: &str| t.rewards[&(d[side]["actor"].as_u64().unwrap() as u32, d[side]["start_seq"].as_u64().unwrap())];
+        let want = if step("right") > step("left") { 1.0 } else { 0.0 };
+        assert_eq!(label, want, "{d}");
+        checked += 1;
+    }
+    assert!(checked >= 10, "{checked} oracle labels checked");
+
+    // The key is nowhere on disk.
+    for f in files_under(&dir) {
+        let bytes = std::fs::read(&f).unwrap();
+        assert!(!bytes.windows(KEY.len()).any(|w| w == KEY.as_bytes()), "the key in {}", f.display());
+    }
+}
