@@ -4,7 +4,8 @@
 //! The stand-in answers from the run's ground truth: this test renders
 //! every state the actor sends, by the gateway's rules, and knows each
 //! frame's step and reward by its PNG's hash. It also throws a 429 storm,
-//! a 503 and, after a number of paid comparisons, the per-day quota.
+//! a 503 and, after a number of paid comparisons, the per-day quota; and
+//! the gateway is SIGKILLed in the middle of the run.
 
 use base64::Engine as _;
 use roved_gemini_standin::{Canned, Seen, StandIn};
@@ -12,6 +13,7 @@ use roved_proto::{decode, StateBatch, TransitionBatch};
 use roved_tests::*;
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 use zenoh::Wait;
@@ -52,16 +54,23 @@ struct Script {
     truth: Shared,
     calls: usize,
     paid: usize,
+    /// While set, every call gets a 503 (nothing is paid).
+    paused: Arc<AtomicBool>,
 }
+
+const OVERLOADED: &str = r#"{"error":{"code":503,"message":"The model is overloaded. Please try again later.","status":"UNAVAILABLE"}}"#;
 
 impl Script {
     fn respond(&mut self, seen: &Seen) -> Canned {
+        if self.paused.load(Ordering::SeqCst) {
+            return Canned::new(503, OVERLOADED);
+        }
         self.calls += 1;
         if self.calls <= STORM {
             return Canned::rate_limited("0.3s");
         }
         if self.calls == STORM + 3 {
-            return Canned::new(503, r#"{"error":{"code":503,"message":"The model is overloaded. Please try again later.","status":"UNAVAILABLE"}}"#);
+            return Canned::new(503, OVERLOADED);
         }
         if self.paid >= PAID_BEFORE_QUOTA {
             return Canned::quota_per_day();
@@ -90,7 +99,10 @@ impl Script {
 
 /// Follows the run's transitions and states: rewards, and the frames the
 /// gateway will render, hashed.
-fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pubsub::Subscriber<()>>) {
+/// The session, its subscribers, and the render thread (it ends when the
+/// subscribers are gone; join it before the test ends, so that no frame is
+/// being rendered while the process exits).
+fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pubsub::Subscriber<()>>, std::thread::JoinHandle<()>) {
     let z = roved_runtime::config::ZenohSection { connect: (0..5).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(), ..Default::default() };
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
     let keys = roved_proto::Keys::new(name).unwrap();
@@ -119,7 +131,7 @@ fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pu
         })
         .wait()
         .unwrap();
-    std::thread::spawn(move || {
+    let render = std::thread::spawn(move || {
         let camera = roved_sim::Camera { name: "corner".into(), width: IMAGE, height: IMAGE };
         let renderer = roved_oracle::render::Renderer::start("drawer-close-v3", camera, &venv(), "egl").unwrap();
         let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
@@ -134,13 +146,14 @@ fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pu
             cv.notify_all();
         }
     });
-    (session, vec![transitions, states])
+    (session, vec![transitions, states], render)
 }
 
 #[test]
 fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quota_and_the_budget() {
     let truth: Shared = Arc::default();
-    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0 };
+    let paused = Arc::new(AtomicBool::new(false));
+    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0, paused: paused.clone() };
     let standin = StandIn::serve(move |seen| script.respond(seen));
     let run = Run::new("gemini", 5);
     let (endpoint, rpm) = (format!("gemini.endpoint={:?}", standin.base), format!("oracle.requests_per_minute={RPM}"));
@@ -148,24 +161,45 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     let sets = ["oracle.backend=\"gemini\"", &endpoint, &size, &rpm, "reward.segment_len=1", "gemini.attempts=8", "feedback.label_timeout_s=300.0"];
     let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", s]).collect();
     let child = train_with_env(&run, "gemini", &extra, &[("GEMINI_API_KEY", KEY)]);
-    let (session, _subs) = watch(&run, "gemini", truth.clone());
+    let (session, subs, render) = watch(&run, "gemini", truth.clone());
+    // SIGKILL the gateway after 6 paid comparisons, once the calls in
+    // flight have come back (503s meanwhile, so nothing is paid and lost
+    // with the process: what it was paid for is on disk).
+    let paid_now = |s: &StandIn| s.seen.lock().unwrap().iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
+    assert!(wait_until(Duration::from_secs(240), || paid_now(&standin) >= 6), "6 comparisons paid");
+    paused.store(true, Ordering::SeqCst);
+    std::thread::sleep(Duration::from_millis(1500));
+    let pid = pid_of(&run.dir.0, &["roved-oracle"]).expect("the gateway runs");
+    // SAFETY: a signal to a process this test's launcher started.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    std::thread::sleep(Duration::from_millis(500));
+    paused.store(false, Ordering::SeqCst);
     finish(&run, child);
+    for sub in subs {
+        sub.undeclare().wait().unwrap();
+    }
     session.close().wait().unwrap();
+    render.join().unwrap();
     let s = summary(&run, "gemini");
     let dir = run.dir.0.join("runs/gemini");
 
-    // The run went on to its end after the quota, with what it had.
+    // The run went on to its end after the crash and the quota, with what
+    // it had.
+    assert_eq!(s["restarts"]["oracle"].as_u64(), Some(1), "{s}");
     assert_eq!(fig(&s, "learner", "received"), 3000.0, "{s}");
     assert_eq!(fig(&s, "oracle", "exhausted"), 1.0, "{s}");
     let seen = standin.seen.lock().unwrap().clone();
     assert!(seen.iter().all(|r| r.api_key.as_deref() == Some(KEY)), "every call carries the key in its header");
     assert!(seen.iter().all(|r| r.request_line.starts_with("POST /v1beta/models/gemini-2.0-flash:generateContent ")));
 
-    // Each comparison was paid once and charged once: the stand-in's
-    // answered second steps, the cache's lines and the ledger agree.
+    // Each comparison was paid once and charged once, across the crash:
+    // the stand-in's answered second steps, the cache's lines and the
+    // ledger agree.
     let paid = seen.iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
     assert_eq!(paid, PAID_BEFORE_QUOTA, "comparisons answered before the quota");
-    let cached = std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().filter(|l| !l.is_empty()).count();
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let cached = lines.iter().filter(|l| l["answer"] != "compared").count();
     assert_eq!(cached, paid);
     assert_eq!(fig(&s, "oracle", "oracle_used") as usize, cached, "{s}");
     let mut asked: Vec<Vec<String>> = seen.iter().filter(|r| r.status == 200).map(Seen::images).filter(|i| i.len() == 2).collect();
@@ -200,7 +234,9 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
         assert_eq!(label, want, "{d}");
         checked += 1;
     }
-    assert!(checked >= 10, "{checked} oracle labels checked");
+    let preferences = lines.iter().filter(|l| l["answer"] == "left" || l["answer"] == "right").count();
+    assert_eq!(checked, preferences, "every answered pair is in the decision log");
+    assert!(checked >= 7, "{checked} oracle labels checked");
 
     // The key is nowhere on disk.
     for f in files_under(&dir) {

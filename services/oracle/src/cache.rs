@@ -5,6 +5,9 @@
 //! a crash between the oracle's answer and the ledger) is answered from
 //! here and never paid twice.
 //!
+//! A comparison's first step is kept too (its text, `answer = "compared"`),
+//! so that a crash between the two steps costs no second vision request.
+//!
 //! The file is JSON lines, one answer per line, appended and synced
 //! before the answer is used; a line cut short by a crash is skipped on
 //! open (that answer was never used).
@@ -60,9 +63,12 @@ pub enum Cached {
 #[derive(Serialize, Deserialize)]
 struct Line {
     key: String,
-    /// "left", "right", "equal" or "unsure".
+    /// "left", "right", "equal", "unsure", or "compared" (the first step).
     answer: String,
     tokens: u64,
+    /// The first step's text (`compared` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    comparison: Option<String>,
 }
 
 fn word(c: Cached) -> &'static str {
@@ -88,6 +94,7 @@ pub struct AnswerCache {
     path: PathBuf,
     file: File,
     answers: HashMap<CacheKey, Cached>,
+    comparisons: HashMap<CacheKey, String>,
     /// Lines skipped on open (cut short or unreadable).
     pub skipped: usize,
 }
@@ -95,16 +102,25 @@ pub struct AnswerCache {
 impl AnswerCache {
     /// Opens (or creates) the cache at `path` with what it holds.
     pub fn open(path: &Path) -> std::io::Result<Self> {
-        let mut answers = HashMap::new();
+        let (mut answers, mut comparisons) = (HashMap::new(), HashMap::new());
         let mut skipped = 0;
         if path.exists() {
             for line in std::fs::read_to_string(path)?.lines().filter(|l| !l.trim().is_empty()) {
-                let parsed = serde_json::from_str::<Line>(line).ok().and_then(|l| Some((CacheKey::from_hex(&l.key)?, parse_word(&l.answer)?)));
-                match parsed {
-                    Some((k, a)) => {
-                        answers.insert(k, a);
+                let Some((key, l)) = serde_json::from_str::<Line>(line).ok().and_then(|l| Some((CacheKey::from_hex(&l.key)?, l))) else {
+                    skipped += 1;
+                    continue;
+                };
+                match (parse_word(&l.answer), l.comparison) {
+                    (Some(a), _) => {
+                        answers.insert(key, a);
+                        comparisons.remove(&key);
                     }
-                    None => skipped += 1,
+                    (None, Some(text)) if l.answer == "compared" => {
+                        if !answers.contains_key(&key) {
+                            comparisons.insert(key, text);
+                        }
+                    }
+                    _ => skipped += 1,
                 }
             }
         }
@@ -114,7 +130,7 @@ impl AnswerCache {
         if std::fs::read(path)?.last().is_some_and(|&b| b != b'\n') {
             file.write_all(b"\n")?;
         }
-        Ok(AnswerCache { path: path.to_path_buf(), file, answers, skipped })
+        Ok(AnswerCache { path: path.to_path_buf(), file, answers, comparisons, skipped })
     }
 
     pub fn path(&self) -> &Path {
@@ -125,19 +141,40 @@ impl AnswerCache {
         self.answers.get(key).copied()
     }
 
+    /// The first step's text of a comparison whose answer is not in yet.
+    pub fn comparison(&self, key: &CacheKey) -> Option<&str> {
+        self.comparisons.get(key).map(String::as_str)
+    }
+
     /// Stores an answer, synced to disk before this returns.
     pub fn put(&mut self, key: CacheKey, answer: Cached, tokens: u64) -> std::io::Result<()> {
         if self.answers.contains_key(&key) {
             return Ok(());
         }
-        let mut line = serde_json::to_string(&Line { key: key.hex(), answer: word(answer).into(), tokens }).map_err(std::io::Error::other)?;
-        line.push('\n');
-        self.file.write_all(line.as_bytes())?;
-        self.file.sync_data()?;
+        self.append(&Line { key: key.hex(), answer: word(answer).into(), tokens, comparison: None })?;
         self.answers.insert(key, answer);
+        self.comparisons.remove(&key);
         Ok(())
     }
 
+    /// Stores a comparison's first step, synced before this returns.
+    pub fn put_comparison(&mut self, key: CacheKey, text: &str, tokens: u64) -> std::io::Result<()> {
+        if self.answers.contains_key(&key) || self.comparisons.contains_key(&key) {
+            return Ok(());
+        }
+        self.append(&Line { key: key.hex(), answer: "compared".into(), tokens, comparison: Some(text.to_string()) })?;
+        self.comparisons.insert(key, text.to_string());
+        Ok(())
+    }
+
+    fn append(&mut self, l: &Line) -> std::io::Result<()> {
+        let mut line = serde_json::to_string(l).map_err(std::io::Error::other)?;
+        line.push('\n');
+        self.file.write_all(line.as_bytes())?;
+        self.file.sync_data()
+    }
+
+    /// Answers held (first steps not counted).
     pub fn len(&self) -> usize {
         self.answers.len()
     }
@@ -189,5 +226,20 @@ mod tests {
         cache.put(c, Cached::Prefer(Preference::Left), 5).unwrap();
         let cache = AnswerCache::open(&path).unwrap();
         assert_eq!((cache.get(&c), cache.len(), cache.skipped), (Some(Cached::Prefer(Preference::Left)), 3, 1), "written after the torn line");
+    }
+
+    #[test]
+    fn a_first_step_is_kept_until_its_answer_comes() {
+        let path = dir("first").join("cache.jsonl");
+        let k = CacheKey::of(&[b"k"]);
+        {
+            let mut cache = AnswerCache::open(&path).unwrap();
+            cache.put_comparison(k, "Image 2 shows \"more\".\nDone", 40).unwrap();
+        }
+        let mut cache = AnswerCache::open(&path).unwrap();
+        assert_eq!((cache.comparison(&k), cache.get(&k), cache.len()), (Some("Image 2 shows \"more\".\nDone"), None, 0));
+        cache.put(k, Cached::Prefer(Preference::Right), 3).unwrap();
+        let cache = AnswerCache::open(&path).unwrap();
+        assert_eq!((cache.comparison(&k), cache.get(&k)), (None, Some(Cached::Prefer(Preference::Right))), "the answer supersedes it");
     }
 }

@@ -11,6 +11,13 @@
 //! newest `window` steps (a query on an older step is `Unavailable`, never
 //! charged), and a step already held is never overwritten.
 //!
+//! With a directory, every step kept is also appended to
+//! `states-<actor>.bin` (little-endian u64 step, u64 episode, the state's
+//! f64s) and every episode's scene to `scenes-<actor>.bin` (u64 episode,
+//! the scene's f64s), and read back on start (the newest `window` steps),
+//! so that a restarted gateway still shows the segments it was asked about
+//! before. A record cut short by a crash is the one step lost.
+//!
 //! Which frames show a segment: the oracle sees one image per segment (as
 //! RL-VLM-F compares two images), the segment's last step, which shows how
 //! far the segment got; with `feedback.segment_length = 1` that is the
@@ -19,6 +26,9 @@
 use roved_proto::{SegmentRef, StateBatch};
 use roved_sim::SimSnapshot;
 use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// What the run and the gateway's env allow a state batch to hold.
@@ -63,17 +73,94 @@ struct ActorStates {
     steps: BTreeMap<u64, (u64, Vec<f64>)>,
     /// episode -> (scene, steps of it held).
     scenes: HashMap<u64, (Arc<Vec<f64>>, u64)>,
+    /// Where new steps and scenes are appended (with a directory).
+    files: Option<(File, File)>,
 }
 
 /// The newest states of each actor's steps.
 pub struct FrameStore {
     limits: FrameLimits,
     actors: HashMap<u32, ActorStates>,
+    dir: Option<PathBuf>,
+}
+
+fn u64_at(b: &[u8], at: usize) -> u64 {
+    u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"))
+}
+
+fn f64s(b: &[u8]) -> Vec<f64> {
+    b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()
+}
+
+fn push_f64s(out: &mut Vec<u8>, v: &[f64]) {
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
 }
 
 impl FrameStore {
+    /// An empty store kept in memory only.
     pub fn new(limits: FrameLimits) -> Self {
-        FrameStore { limits, actors: HashMap::new() }
+        FrameStore { limits, actors: HashMap::new(), dir: None }
+    }
+
+    /// A store persisted in `dir` (created if needed), with the newest
+    /// `window` steps of each actor it holds. Records of other sizes (a
+    /// file of another task) or outside the limits are skipped.
+    pub fn open(dir: &Path, limits: FrameLimits) -> std::io::Result<Self> {
+        std::fs::create_dir_all(dir)?;
+        let mut store = FrameStore { dir: Some(dir.to_path_buf()), ..FrameStore::new(limits) };
+        for actor in 0..limits.actors {
+            let (states, scenes) = Self::paths(dir, actor);
+            if !states.exists() {
+                continue;
+            }
+            let (scene_rec, state_rec) = (8 + 8 * limits.scene_len, 16 + 8 * limits.state_len);
+            // A record cut short by a crash is dropped, so that the next
+            // ones are appended whole after the last whole one.
+            for (path, rec) in [(&scenes, scene_rec), (&states, state_rec)] {
+                if let Ok(f) = std::fs::OpenOptions::new().write(true).open(path) {
+                    let len = f.metadata()?.len();
+                    f.set_len(len - len % rec as u64)?;
+                }
+            }
+            let a = store.actors.entry(actor).or_default();
+            for r in std::fs::read(&scenes).unwrap_or_default().chunks_exact(scene_rec) {
+                a.scenes.insert(u64_at(r, 0), (Arc::new(f64s(&r[8..])), 0));
+            }
+            let bytes = std::fs::read(&states)?;
+            let records: Vec<&[u8]> = bytes.chunks_exact(state_rec).collect();
+            let from = records.len().saturating_sub(usize::try_from(limits.window).unwrap_or(usize::MAX));
+            for r in &records[from..] {
+                let (seq, episode) = (u64_at(r, 0), u64_at(r, 8));
+                if seq >= limits.horizon || a.steps.contains_key(&seq) {
+                    continue;
+                }
+                if let Some(scene) = a.scenes.get_mut(&episode) {
+                    scene.1 += 1;
+                    a.steps.insert(seq, (episode, f64s(&r[16..])));
+                }
+            }
+            a.scenes.retain(|_, s| s.1 > 0);
+            a.files = Self::files(dir, actor);
+        }
+        Ok(store)
+    }
+
+    fn paths(dir: &Path, actor: u32) -> (PathBuf, PathBuf) {
+        (dir.join(format!("states-{actor}.bin")), dir.join(format!("scenes-{actor}.bin")))
+    }
+
+    fn files(dir: &Path, actor: u32) -> Option<(File, File)> {
+        let (states, scenes) = Self::paths(dir, actor);
+        let open = |p: &Path| std::fs::OpenOptions::new().create(true).append(true).open(p);
+        match (open(&states), open(&scenes)) {
+            (Ok(a), Ok(b)) => Some((a, b)),
+            (Err(e), _) | (_, Err(e)) => {
+                tracing::warn!(error = %e, dir = %dir.display(), "cannot persist simulator states; a restarted gateway will not show these steps");
+                None
+            }
+        }
     }
 
     pub fn limits(&self) -> FrameLimits {
@@ -101,12 +188,28 @@ impl FrameStore {
         if b.frames.is_empty() {
             return Ok(());
         }
-        let a = self.actors.entry(b.actor).or_default();
+        let dir = self.dir.clone();
+        let a = self.actors.entry(b.actor).or_insert_with(|| ActorStates { files: dir.as_deref().and_then(|d| Self::files(d, b.actor)), ..Default::default() });
+        let (mut state_bytes, mut scene_bytes) = (Vec::new(), Vec::new());
+        let known = a.scenes.contains_key(&b.episode);
         let held = &mut a.scenes.entry(b.episode).or_insert_with(|| (Arc::new(b.scene.0.clone()), 0)).1;
         for f in &b.frames {
             if let std::collections::btree_map::Entry::Vacant(slot) = a.steps.entry(f.seq) {
                 slot.insert((b.episode, f.state.0.clone()));
                 *held += 1;
+                state_bytes.extend_from_slice(&f.seq.to_le_bytes());
+                state_bytes.extend_from_slice(&b.episode.to_le_bytes());
+                push_f64s(&mut state_bytes, &f.state.0);
+            }
+        }
+        if !known && *held > 0 {
+            scene_bytes.extend_from_slice(&b.episode.to_le_bytes());
+            push_f64s(&mut scene_bytes, &b.scene.0);
+        }
+        if let Some((states, scenes)) = &mut a.files {
+            // The scene first: a step is read back only with its scene.
+            if let Err(e) = scenes.write_all(&scene_bytes).and_then(|()| states.write_all(&state_bytes)) {
+                tracing::warn!(error = %e, "cannot persist simulator states");
             }
         }
         while a.steps.len() as u64 > l.window {
@@ -179,6 +282,33 @@ mod tests {
         assert_eq!(f.snapshot(0, 9), None, "evicted");
         assert_eq!(f.snapshot(0, 10).unwrap().scene[0], 2.0);
         assert_eq!(f.actors[&0].scenes.len(), 3, "episodes 0 and 1 have no step left");
+    }
+
+    #[test]
+    fn a_reopened_store_shows_the_newest_window_of_steps_it_kept_and_skips_a_torn_record() {
+        let dir = std::env::temp_dir().join(format!("roved-frames-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        {
+            let mut f = FrameStore::open(&dir, limits()).unwrap();
+            for e in 0..4 {
+                f.observe(&batch(0, e, e * 4..e * 4 + 4)).unwrap();
+            }
+            f.observe(&batch(1, 9, 0..2)).unwrap();
+        }
+        // A crash in the middle of a record.
+        let mut states = std::fs::OpenOptions::new().append(true).open(dir.join("states-0.bin")).unwrap();
+        states.write_all(&[1, 2, 3]).unwrap();
+        drop(states);
+        let mut f = FrameStore::open(&dir, limits()).unwrap();
+        assert_eq!(f.held(), 12, "10 of actor 0, 2 of actor 1");
+        assert_eq!(f.snapshot(0, 5), None, "older than the window");
+        assert_eq!(f.snapshot(0, 6), Some(SimSnapshot { scene: vec![1.0, 7.0], state: vec![6.0, 0.0, 1.0] }));
+        assert_eq!(f.snapshot(1, 1).unwrap().scene, vec![9.0, 7.0]);
+        assert_eq!(f.actors[&0].scenes.len(), 3);
+        f.observe(&batch(0, 4, 16..18)).unwrap();
+        let f = FrameStore::open(&dir, limits()).unwrap();
+        assert_eq!(f.snapshot(0, 17).unwrap().state, vec![17.0, 0.0, 1.0], "appended after the torn record");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -5,10 +5,17 @@
 //! query), so a scripted run can take a real oracle's pace (a person's 10
 //! labels a minute) and show what that costs in wall time; Gemini's two
 //! requests per comparison, and every retry, each take a request's slot.
+//!
+//! With a file ([`Limiter::persisted`]), every request started and every
+//! token count is also appended to it, and a restarted gateway starts
+//! with the last minute's: a crash and restart cannot burst past the
+//! limits either.
 
 use std::collections::VecDeque;
+use std::io::Write;
+use std::path::Path;
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::{Semaphore, SemaphorePermit};
 
 const MINUTE: Duration = Duration::from_secs(60);
@@ -76,6 +83,18 @@ pub struct Limiter {
     requests: Mutex<Window>,
     tokens: Mutex<Window>,
     slots: Semaphore,
+    log: Option<Mutex<std::fs::File>>,
+}
+
+fn unix_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// The `Instant` of a wall-clock time `ms` (Unix milliseconds) in the
+/// past, if it was within the last minute.
+fn instant_of(ms: u64, now_ms: u64, now: Instant) -> Option<Instant> {
+    let age = Duration::from_millis(now_ms.checked_sub(ms)?);
+    (age < MINUTE).then(|| now.checked_sub(age)).flatten()
 }
 
 /// A query's place under the limits: holds its concurrency slot until
@@ -96,6 +115,45 @@ impl Limiter {
             requests: Mutex::new(Window::new(u64::from(requests_per_minute))),
             tokens: Mutex::new(Window::new(tokens_per_minute)),
             slots: Semaphore::new(concurrency.max(1)),
+            log: None,
+        }
+    }
+
+    /// The limits, with the last minute's requests and tokens read from
+    /// `path` (lines `r <unix ms>` and `t <unix ms> <tokens>`; others are
+    /// skipped) and new ones appended to it.
+    pub fn persisted(requests_per_minute: u32, tokens_per_minute: u64, concurrency: usize, path: &Path) -> std::io::Result<Self> {
+        let mut l = Limiter::new(requests_per_minute, tokens_per_minute, concurrency);
+        let (now_ms, now) = (unix_ms(), Instant::now());
+        let text = if path.exists() { std::fs::read_to_string(path)? } else { String::new() };
+        for line in text.lines() {
+            let w: Vec<&str> = line.split_whitespace().collect();
+            let at = |i: usize| w.get(i).and_then(|x| x.parse::<u64>().ok());
+            match (w.first().copied(), at(1).and_then(|ms| instant_of(ms, now_ms, now)), at(2)) {
+                (Some("r"), Some(t), _) => locked(&l.requests).spend(t, 1),
+                (Some("t"), Some(t), Some(n)) => locked(&l.tokens).spend(t, n),
+                _ => {}
+            }
+        }
+        // Only the last minute matters: the file starts again from it.
+        let mut keep = String::new();
+        for (kind, w) in [("r", &l.requests), ("t", &l.tokens)] {
+            for &(t, n) in &locked(w).spent {
+                let ms = now_ms.saturating_sub(now.saturating_duration_since(t).as_millis() as u64);
+                keep.push_str(&if kind == "r" { format!("r {ms}\n") } else { format!("t {ms} {n}\n") });
+            }
+        }
+        std::fs::write(path, keep)?;
+        l.log = Some(Mutex::new(std::fs::OpenOptions::new().append(true).open(path)?));
+        Ok(l)
+    }
+
+    fn record(&self, line: String) {
+        if let Some(f) = &self.log {
+            let mut f = f.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            if let Err(e) = f.write_all(line.as_bytes()) {
+                tracing::warn!(error = %e, "cannot record a request for the rate limits");
+            }
         }
     }
 
@@ -113,7 +171,10 @@ impl Limiter {
         loop {
             let wait = locked(&self.tokens).room(Instant::now()).and_then(|()| locked(&self.requests).try_start(Instant::now()));
             match wait {
-                Ok(()) => return t0.elapsed(),
+                Ok(()) => {
+                    self.record(format!("r {}\n", unix_ms()));
+                    return t0.elapsed();
+                }
                 Err(d) => tokio::time::sleep(d).await,
             }
         }
@@ -121,7 +182,10 @@ impl Limiter {
 
     /// Counts the tokens a reply says it used.
     pub fn spent_tokens(&self, tokens: u64) {
-        locked(&self.tokens).spend(Instant::now(), tokens);
+        if tokens > 0 {
+            locked(&self.tokens).spend(Instant::now(), tokens);
+            self.record(format!("t {} {tokens}\n", unix_ms()));
+        }
     }
 
     /// A query of one request: its slot, then its request.
@@ -185,6 +249,28 @@ mod tests {
         none.spend(t0, 1 << 40);
         assert_eq!(none.room(t0), Ok(()), "0: no limit, nothing kept");
         assert!(none.spent.is_empty());
+    }
+
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_restarted_limiter_starts_with_the_last_minutes_requests_and_tokens() {
+        let dir = std::env::temp_dir().join(format!("roved-limiter-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("rate.log");
+        let old = unix_ms() - 120_000;
+        std::fs::write(&path, format!("r {old}\nt {old} 999999\ngarbage\n")).unwrap();
+        {
+            let l = Limiter::persisted(2, 1000, 4, &path).unwrap();
+            assert!(locked(&l.requests).spent.is_empty() && locked(&l.tokens).spent.is_empty(), "older than a minute: forgotten");
+            l.request().await;
+            l.request().await;
+            l.spent_tokens(1500);
+        }
+        let l = Limiter::persisted(2, 1000, 4, &path).unwrap();
+        let now = Instant::now();
+        assert!(locked(&l.requests).try_start(now).is_err(), "the two requests of the last run still count");
+        assert!(locked(&l.tokens).room(now).is_err(), "so do its tokens");
+        assert_eq!(std::fs::read_to_string(&path).unwrap().lines().count(), 3, "the file holds the last minute only");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -99,6 +99,10 @@ async fn main() -> anyhow::Result<()> {
         (figures, false)
     });
 
+    let rate_log = svc.run_dir.join("oracle-rate.log");
+    let (o, rate_path) = (&cfg.oracle, rate_log.display());
+    let limiter =
+        Limiter::persisted(o.requests_per_minute, o.tokens_per_minute, o.concurrency, &rate_log).with_context(|| format!("rate limits' record {rate_path}"))?;
     let (truth_key, query_key) = (svc.keys.oracle_truth(), svc.keys.oracle_query());
     // The ground truth's labels for the router's decision log: free, and
     // never sent to the learner.
@@ -117,7 +121,7 @@ async fn main() -> anyhow::Result<()> {
             "Ground-truth steps fetched from an actor's log (sent while the gateway was down)",
             &["actor"],
         ),
-        limiter: Arc::new(Limiter::new(cfg.oracle.requests_per_minute, cfg.oracle.tokens_per_minute, cfg.oracle.concurrency)),
+        limiter: Arc::new(limiter),
         latency: svc.metrics.histogram_vec(
             "oracle_query_seconds",
             "Time the oracle took to judge one comparison",
@@ -161,7 +165,9 @@ fn gemini(svc: &Service) -> anyhow::Result<(Backend, FrameStore)> {
         window: cfg.oracle.frame_window,
     };
     let oracle = GeminiOracle::new(client, question, cache, GeminiMetrics::register(&svc.metrics));
-    Ok((Backend::Gemini(Box::new(oracle), renderer), FrameStore::new(limits)))
+    let states = svc.run_dir.join("oracle-states");
+    let frames = FrameStore::open(&states, limits).with_context(|| format!("simulator states in {}", states.display()))?;
+    Ok((Backend::Gemini(Box::new(oracle), renderer), frames))
 }
 
 /// How long the gateway waits for an actor's log.

@@ -33,6 +33,8 @@ struct Routing {
     /// What the gateway last reported of its budget.
     budget: Option<OracleState>,
     plans: VecDeque<(roved_proto::LabelRequest, Plan)>,
+    /// Requests whose round is in the decision log (the newest).
+    logged: VecDeque<u64>,
     agreement: Agreement,
     /// The newest round's pairs per decision.
     last_round: [u64; 4],
@@ -41,10 +43,10 @@ struct Routing {
 
 impl Routing {
     /// The plan of `req`: the one made before for the same request, or a
-    /// new one (true).
-    fn plan(&mut self, req: &LabelRequest, rule: &Rule) -> Result<(Plan, bool), roved_router::PlanError> {
+    /// new one.
+    fn plan(&mut self, req: &LabelRequest, rule: &Rule) -> Result<Plan, roved_router::PlanError> {
         if let Some((_, p)) = self.plans.iter().find(|(r, _)| r == req) {
-            return Ok((p.clone(), false));
+            return Ok(p.clone());
         }
         let left = self.budget.map(|b| b.left());
         let plan = Plan::decide(req, rule, left, &mut self.rng)?;
@@ -52,7 +54,20 @@ impl Routing {
             self.plans.pop_front();
         }
         self.plans.push_back((req.clone(), plan.clone()));
-        Ok((plan, true))
+        Ok(plan)
+    }
+
+    /// Whether the round of `request_id` is answered for the first time
+    /// (a repeat, e.g. after a failed oracle request, is logged once).
+    fn first_answer(&mut self, request_id: u64) -> bool {
+        if self.logged.contains(&request_id) {
+            return false;
+        }
+        if self.logged.len() == PLANS_KEPT {
+            self.logged.pop_front();
+        }
+        self.logged.push_back(request_id);
+        true
     }
 }
 
@@ -77,6 +92,7 @@ async fn main() -> anyhow::Result<()> {
         rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.run.seed ^ 0x0ac1e),
         budget: None,
         plans: VecDeque::new(),
+        logged: VecDeque::new(),
         agreement: Agreement::default(),
         last_round: [0; 4],
         log: Some(log),
@@ -116,7 +132,7 @@ async fn main() -> anyhow::Result<()> {
             (&routed, &round_pairs, &rounds, &agreement_gauge, &failures, &refused, &rule);
         async move {
             let planned = routing.lock().unwrap_or_else(std::sync::PoisonError::into_inner).plan(&req, rule);
-            let (plan, fresh) = match planned {
+            let plan = match planned {
                 Ok(p) => p,
                 Err(e) => {
                     refused.with_label_values(&["malformed"]).inc();
@@ -128,7 +144,9 @@ async fn main() -> anyhow::Result<()> {
             let reply = if oracle_req.pairs.is_empty() {
                 None
             } else {
-                match svc.ask::<_, OracleReply>(oracle_key, &oracle_req, timeout).await {
+                // A restarting gateway is waited for: a repeated request is
+                // answered from its ledger and cache, never paid twice.
+                match svc.client().ask_until_served::<_, OracleReply>(oracle_key, &oracle_req, timeout).await {
                     Ok(reply) => Some(reply),
                     Err(e) => {
                         failures.with_label_values(&["oracle"]).inc();
@@ -148,6 +166,7 @@ async fn main() -> anyhow::Result<()> {
                 r.budget.unwrap_or(OracleState { used: 0, budget: cfg.oracle.budget, exhausted: false })
             };
             let batch = plan.labels(reply.as_ref(), last);
+            let fresh = routing.lock().unwrap_or_else(std::sync::PoisonError::into_inner).first_answer(req.request_id);
             if fresh {
                 // The ground truth's labels, free of charge, for the log and
                 // the agreement figures only.

@@ -122,6 +122,30 @@ impl Client {
     }
 }
 
+impl Client {
+    /// [`Client::ask`], asked again each second while no queryable answers
+    /// at all (its service restarting), until `timeout` has passed since
+    /// the first ask. A refusal, a malformed reply or a server that took
+    /// the whole time ends it at once. Only for requests that are safe to
+    /// repeat.
+    pub async fn ask_until_served<Q: Serialize, R: DeserializeOwned>(&self, key: &str, req: &Q, timeout: Duration) -> Result<R, AskError> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            match self.ask(key, req, left).await {
+                Err(AskError::NoReply { .. }) if deadline.saturating_duration_since(tokio::time::Instant::now()) > RETRY_PAUSE => {
+                    tokio::time::sleep(RETRY_PAUSE).await;
+                }
+                Err(AskError::NoReply { key, .. }) => return Err(AskError::NoReply { key, timeout }),
+                other => return other,
+            }
+        }
+    }
+}
+
+/// The pause between asks of [`Client::ask_until_served`].
+const RETRY_PAUSE: Duration = Duration::from_secs(1);
+
 impl Service {
     /// Loads the config, sets up logs, opens the Zenoh session, serves
     /// metrics and declares this instance's liveliness token. Any failure

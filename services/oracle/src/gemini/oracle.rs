@@ -133,7 +133,7 @@ impl GeminiOracle {
             return (OracleOutcome::Unavailable, slot.waited);
         }
         let mut pace = Paced { limiter, metrics: &self.metrics, waited: slot.waited, calls: 0 };
-        let asked = self.ask(images[0], images[1], &mut pace).await;
+        let asked = self.ask(key, images[0], images[1], &mut pace).await;
         let waited = pace.waited;
         let answer = match asked {
             Ok((answer, tokens)) => (answer, tokens),
@@ -161,12 +161,25 @@ impl GeminiOracle {
     }
 
     /// The two steps of one comparison: the answer and the tokens used.
-    async fn ask(&self, left: &[u8], right: &[u8], pace: &mut Paced<'_>) -> Result<(Cached, u64), CallError> {
+    /// The first step's text is cached before the second is asked, and
+    /// taken from the cache when a crash came between them.
+    async fn ask(&self, key: CacheKey, left: &[u8], right: &[u8], pace: &mut Paced<'_>) -> Result<(Cached, u64), CallError> {
         let q = &self.question;
-        let comparison = self.client.generate(&q.prompts.vision_request(&q.goal, left, right), pace).await?;
-        let label = self.client.generate(&q.prompts.label_request(&q.goal, &comparison.text), pace).await?;
+        let cached = self.cache().comparison(&key).map(str::to_string);
+        let (comparison, mut tokens) = match cached {
+            Some(text) => (text, 0),
+            None => {
+                let c = self.client.generate(&q.prompts.vision_request(&q.goal, left, right), pace).await?;
+                if let Err(e) = self.cache().put_comparison(key, &c.text, c.tokens) {
+                    tracing::warn!(error = %e, "cannot store the first step of a comparison");
+                }
+                (c.text, c.tokens)
+            }
+        };
+        let label = self.client.generate(&q.prompts.label_request(&q.goal, &comparison), pace).await?;
+        tokens += label.tokens;
         let answer = super::read_label(&label.text).map_or(Cached::Unsure, Cached::Prefer);
-        Ok((answer, comparison.tokens + label.tokens))
+        Ok((answer, tokens))
     }
 }
 
@@ -217,6 +230,17 @@ mod tests {
         assert_eq!(seen.len(), 2, "one vision and one text call in all");
         assert_eq!(seen[0].images().len(), 2);
         assert!(seen[1].text().contains("Image 2 shows the drawer closed.") && seen[1].images().is_empty(), "the second step quotes the first");
+    }
+
+    #[test]
+    fn a_comparison_cut_between_its_two_steps_asks_only_the_second_again() {
+        let s = StandIn::start(vec![Canned::text("Image 1 is closer."), Canned::new(400, "{}"), Canned::text("0")]);
+        let path = cache_path("between");
+        assert_eq!(judge(&oracle(&s, &path), [b"a", b"b"]), OracleOutcome::Unavailable, "the second step failed");
+        assert_eq!(judge(&oracle(&s, &path), [b"a", b"b"]), OracleOutcome::Answered(Preference::Left), "after a restart");
+        let seen = s.seen.lock().unwrap();
+        assert_eq!(seen.iter().filter(|r| !r.images().is_empty()).count(), 1, "one vision request in all");
+        assert!(seen[2].text().contains("Image 1 is closer."));
     }
 
     #[test]
