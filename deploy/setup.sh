@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Everything roved needs on a fresh Debian machine of this kind:
-#   - Debian packages for headless MuJoCo rendering (EGL / OSMesa) and for
-#     the oracle's HTTPS client (OpenSSL headers, pkg-config),
+#   - Debian packages for headless MuJoCo rendering (EGL / OSMesa), for
+#     the oracle's HTTPS client (OpenSSL headers, pkg-config), and Chromium
+#     with its WebDriver for the labelling page's browser test,
 #   - the Python venv (.venv) with Meta-World and all-MiniLM-L6-v2,
 #   - the build (release binaries unless --no-build).
 # Idempotent: re-running skips what is already there.
@@ -17,7 +18,7 @@ for arg in "$@"; do
   esac
 done
 
-debs=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 libssl-dev pkg-config)
+debs=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 libssl-dev pkg-config chromium chromium-driver)
 missing=()
 for p in "${debs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then

@@ -56,6 +56,11 @@ struct Script {
     paid: usize,
     /// While set, every call gets a 503 (nothing is paid).
     paused: Arc<AtomicBool>,
+    /// 429s the first calls get; paid comparisons before the per-day
+    /// quota; how long each answer takes.
+    storm: usize,
+    quota_after: Option<usize>,
+    latency: Duration,
 }
 
 const OVERLOADED: &str = r#"{"error":{"code":503,"message":"The model is overloaded. Please try again later.","status":"UNAVAILABLE"}}"#;
@@ -66,13 +71,13 @@ impl Script {
             return Canned::new(503, OVERLOADED);
         }
         self.calls += 1;
-        if self.calls <= STORM {
+        if self.calls <= self.storm {
             return Canned::rate_limited("0.3s");
         }
-        if self.calls == STORM + 3 {
+        if self.storm > 0 && self.calls == self.storm + 3 {
             return Canned::new(503, OVERLOADED);
         }
-        if self.paid >= PAID_BEFORE_QUOTA {
+        if self.quota_after.is_some_and(|q| self.paid >= q) {
             return Canned::quota_per_day();
         }
         let images = seen.images();
@@ -83,14 +88,14 @@ impl Script {
                 (Some(l), Some(r)) if r > l => "1",
                 _ => "-1",
             };
-            return Canned::text(&format!("Comparing the two images against the goal. VERDICT {verdict}"));
+            return Canned::text(&format!("Comparing the two images against the goal. VERDICT {verdict}")).slow(self.latency);
         }
         // The second step: the comparison's verdict, as the model would.
         let text = seen.text();
         match text.split("VERDICT ").nth(1).and_then(|t| t.split_whitespace().next()) {
             Some(v) => {
                 self.paid += 1;
-                Canned::text(v)
+                Canned::text(v).slow(self.latency)
             }
             None => Canned::new(400, r#"{"error":{"code":400,"message":"Request contains an invalid argument.","status":"INVALID_ARGUMENT"}}"#),
         }
@@ -153,7 +158,8 @@ fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pu
 fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quota_and_the_budget() {
     let truth: Shared = Arc::default();
     let paused = Arc::new(AtomicBool::new(false));
-    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0, paused: paused.clone() };
+    let mut script =
+        Script { truth: truth.clone(), calls: 0, paid: 0, paused: paused.clone(), storm: STORM, quota_after: Some(PAID_BEFORE_QUOTA), latency: Duration::ZERO };
     let standin = StandIn::serve(move |seen| script.respond(seen));
     let run = Run::new("gemini", 5);
     let (endpoint, rpm) = (format!("gemini.endpoint={:?}", standin.base), format!("oracle.requests_per_minute={RPM}"));
@@ -242,5 +248,51 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     for f in files_under(&dir) {
         let bytes = std::fs::read(&f).unwrap();
         assert!(!bytes.windows(KEY.len()).any(|w| w == KEY.as_bytes()), "the key in {}", f.display());
+    }
+}
+
+/// The benchmark of BENCHMARKS.md ("Gemini's latency"): a tiny `pebble`
+/// and a tiny `roved` run, each asking a stand-in that takes 2.5 s a call
+/// (about 5 s a comparison, as Gemini did for RL-VLM-F), same budget;
+/// prints each run's wall time, oracle queries and time spent waiting for
+/// labels. `cargo test --workspace --test gemini -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn bench_wall_time_of_pebble_and_roved_at_five_seconds_a_comparison() {
+    let weights = workspace_root().join("services/vle/weights/roved-vle.safetensors");
+    let weights = format!("vle.weights={:?}", weights.display().to_string());
+    for (method, procs) in [("pebble", 5u16), ("roved", 6)] {
+        let truth: Shared = Arc::default();
+        let mut script =
+            Script { truth: truth.clone(), calls: 0, paid: 0, paused: Arc::default(), storm: 0, quota_after: None, latency: Duration::from_millis(2500) };
+        let standin = StandIn::serve(move |seen| script.respond(seen));
+        let name = format!("latency-{method}");
+        let run = Run::new(&name, procs);
+        let (endpoint, size, m) = (format!("gemini.endpoint={:?}", standin.base), format!("gemini.image_size={IMAGE}"), format!("run.method={method:?}"));
+        let mut sets = vec!["oracle.backend=\"gemini\"", &endpoint, &size, &m, "reward.segment_len=1", "feedback.label_timeout_s=600.0"];
+        if method == "roved" {
+            sets.extend(["vle.replicas=1", &weights, "vle.frames_per_job=20", "vle.drain_timeout_s=240.0"]);
+        }
+        let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
+        let t0 = std::time::Instant::now();
+        let mut child = train_with_env(&run, &name, &extra, &[("GEMINI_API_KEY", KEY)]);
+        let (session, subs, render) = watch(&run, &name, truth);
+        let Some(status) = wait_exit(&mut child, Duration::from_secs(1800)) else { panic!("{name} did not finish") };
+        assert!(status.success(), "{name} failed; see {}", run.dir.0.display());
+        for sub in subs {
+            sub.undeclare().wait().unwrap();
+        }
+        session.close().wait().unwrap();
+        render.join().unwrap();
+        let s = summary(&run, &name);
+        let calls = standin.seen.lock().unwrap().len();
+        println!(
+            "{method}: wall {:.0} s (launcher {:.0} s), oracle queries {}, Gemini calls {calls}, learner waiting for labels {:.0} s, env steps {}",
+            t0.elapsed().as_secs_f64(),
+            s["wall_s"].as_f64().unwrap_or(0.0),
+            fig(&s, "oracle", "oracle_used"),
+            fig(&s, "learner", "label_wait_s"),
+            fig(&s, "learner", "received"),
+        );
     }
 }

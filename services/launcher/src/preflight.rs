@@ -10,7 +10,7 @@ use std::process::Command;
 pub fn check_oracle_key(cfg: &roved_runtime::config::RunConfig, env: &dyn Fn(&str) -> Option<String>) -> Result<(), String> {
     match cfg.oracle.backend {
         roved_runtime::config::OracleKind::Gemini => roved_runtime::config::gemini_key(env).map(drop),
-        roved_runtime::config::OracleKind::Scripted => Ok(()),
+        roved_runtime::config::OracleKind::Scripted | roved_runtime::config::OracleKind::Human => Ok(()),
     }
 }
 

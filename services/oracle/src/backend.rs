@@ -7,6 +7,7 @@
 //! HTTP call).
 
 use crate::gemini::oracle::GeminiOracle;
+use crate::human::HumanOracle;
 use crate::limiter::Limiter;
 use crate::render::Renderer;
 use crate::teacher::{ScriptedTeacher, TeacherLabel};
@@ -19,6 +20,8 @@ pub enum Backend {
     Scripted(ScriptedTeacher),
     /// Gemini on the segments' frames, rendered here (RL-VLM-F).
     Gemini(Box<GeminiOracle>, Renderer),
+    /// A person on the labelling page, shown clips rendered here.
+    Human(HumanOracle, Renderer),
 }
 
 impl Backend {
@@ -27,6 +30,7 @@ impl Backend {
         match self {
             Backend::Scripted(_) => OracleBackend::Scripted,
             Backend::Gemini(..) => OracleBackend::Gemini,
+            Backend::Human(..) => OracleBackend::Human,
         }
     }
 
@@ -38,14 +42,14 @@ impl Backend {
     /// Whether the backend judges images (the gateway then keeps the
     /// simulator states its queries need).
     pub fn needs_frames(&self) -> bool {
-        matches!(self, Backend::Gemini(..))
+        matches!(self, Backend::Gemini(..) | Backend::Human(..))
     }
 
     /// Whether the backend can answer no more new queries (a per-day
     /// quota spent).
     pub fn exhausted(&self) -> bool {
         match self {
-            Backend::Scripted(_) => false,
+            Backend::Scripted(_) | Backend::Human(..) => false,
             Backend::Gemini(g, _) => g.exhausted(),
         }
     }
@@ -61,12 +65,23 @@ impl Backend {
             }
             Backend::Gemini(g, renderer) => {
                 let Some(frames) = &ask.frames else { return (OracleOutcome::Unavailable, Duration::ZERO) };
-                match renderer.pngs(frames.to_vec()).await {
+                let last = |side: &Vec<roved_sim::SimSnapshot>| side.last().cloned();
+                let Some(pair) = last(&frames[0]).zip(last(&frames[1])) else { return (OracleOutcome::Unavailable, Duration::ZERO) };
+                match renderer.pngs(vec![pair.0, pair.1]).await {
                     Ok(images) if images.len() == 2 => g.judge([&images[0], &images[1]], limiter).await,
-                    Ok(_) | Err(_) => {
-                        tracing::error!(pair = ask.pair_id, "cannot render the frames of a comparison; its pair is unavailable (not charged)");
-                        (OracleOutcome::Unavailable, Duration::ZERO)
+                    Ok(_) | Err(_) => unrendered(ask),
+                }
+            }
+            Backend::Human(h, renderer) => {
+                let Some([left, right]) = ask.frames.clone() else { return (OracleOutcome::Unavailable, Duration::ZERO) };
+                let admitted = limiter.admit().await;
+                let (n, all) = (left.len(), left.into_iter().chain(right).collect());
+                match renderer.pngs(all).await {
+                    Ok(mut pngs) if pngs.len() > n => {
+                        let right = pngs.split_off(n);
+                        (h.judge(ask.pair_id, [pngs, right]).await, admitted.waited)
                     }
+                    Ok(_) | Err(_) => unrendered(ask),
                 }
             }
         }
@@ -78,9 +93,14 @@ impl Backend {
     pub fn judge_at_once(&self, ask: &Ask) -> Option<OracleOutcome> {
         match self {
             Backend::Scripted(t) => Some(scripted(t, ask)),
-            Backend::Gemini(..) => None,
+            Backend::Gemini(..) | Backend::Human(..) => None,
         }
     }
+}
+
+fn unrendered(ask: &Ask) -> (OracleOutcome, Duration) {
+    tracing::error!(pair = ask.pair_id, "cannot render the frames of a comparison; its pair is unavailable (not charged)");
+    (OracleOutcome::Unavailable, Duration::ZERO)
 }
 
 fn scripted(t: &ScriptedTeacher, ask: &Ask) -> OracleOutcome {

@@ -18,10 +18,11 @@
 //! so that a restarted gateway still shows the segments it was asked about
 //! before. A record cut short by a crash is the one step lost.
 //!
-//! Which frames show a segment: the oracle sees one image per segment (as
+//! Which frames show a segment: Gemini sees one image per segment (as
 //! RL-VLM-F compares two images), the segment's last step, which shows how
-//! far the segment got; with `feedback.segment_length = 1` that is the
-//! segment's only step.
+//! far the segment got; with `reward.segment_len = 1` that is the
+//! segment's only step. A person sees a short clip: `n` steps evenly
+//! spaced over the segment, the last among them.
 
 use roved_proto::{SegmentRef, StateBatch};
 use roved_sim::SimSnapshot;
@@ -236,8 +237,16 @@ impl FrameStore {
 
     /// The frame that shows segment `s` to an image oracle: its last step.
     pub fn segment_frame(&self, s: &SegmentRef) -> Option<SimSnapshot> {
-        let last = s.start_seq.checked_add(u64::from(s.len.checked_sub(1)?))?;
-        self.snapshot(s.actor, last)
+        self.segment_frames(s, 1).map(|mut f| f.remove(0))
+    }
+
+    /// `n` frames of segment `s` (at most its length), evenly spaced and
+    /// ending at its last step; `None` unless every one is held.
+    pub fn segment_frames(&self, s: &SegmentRef, n: usize) -> Option<Vec<SimSnapshot>> {
+        let len = u64::from(s.len);
+        s.start_seq.checked_add(len.checked_sub(1)?)?;
+        let n = (n.max(1) as u64).min(len);
+        (1..=n).map(|i| self.snapshot(s.actor, s.start_seq + len * i / n - 1)).collect()
     }
 
     /// Steps held, over all actors (a heartbeat figure).
@@ -270,6 +279,10 @@ mod tests {
         assert_eq!(f.segment_frame(&SegmentRef { actor: 0, start_seq: 0, len: 1 }), None, "another actor");
         assert_eq!(f.segment_frame(&SegmentRef { actor: 1, start_seq: 0, len: 0 }), None, "an empty segment has no frame");
         assert_eq!(f.segment_frame(&SegmentRef { actor: 1, start_seq: u64::MAX, len: 2 }), None, "no overflow");
+        let clip = |n| f.segment_frames(&SegmentRef { actor: 1, start_seq: 0, len: 5 }, n).unwrap().iter().map(|s| s.state[0]).collect::<Vec<_>>();
+        assert_eq!(clip(2), vec![1.0, 4.0], "evenly spaced, ending at the last step");
+        assert_eq!(clip(5), vec![0.0, 1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(clip(9), clip(5), "at most every step");
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The oracle gateway's library: the oracles it can ask ([`backend`]; the
-//! scripted teacher is [`teacher`], Gemini [`gemini`]), the limits in
+//! scripted teacher is [`teacher`], Gemini [`gemini`], a person on the
+//! labelling page [`human`]), the limits in
 //! front of them ([`limiter`]), the ground-truth reward store it reads
 //! segment returns from ([`store`]), the simulator states an image oracle's
 //! frames are rendered from ([`frames`], [`render`]), the answer cache
@@ -11,6 +12,7 @@ pub mod backend;
 pub mod cache;
 pub mod frames;
 pub mod gemini;
+pub mod human;
 pub mod ledger;
 pub mod limiter;
 pub mod render;
@@ -36,8 +38,9 @@ pub struct Gateway {
     ledger: Ledger,
     store: GtStore,
     /// The states an image oracle's frames come from (none for the
-    /// scripted teacher).
+    /// scripted teacher), and how many frames it sees per segment.
     frames: Option<FrameStore>,
+    frames_per_segment: usize,
     budget: u64,
     segment_len: u32,
     segment_scale: f64,
@@ -67,8 +70,8 @@ pub struct Ask {
     pub right: Vec<f32>,
     pub returns: [f32; 2],
     pub margin: f64,
-    /// The frames that show the two segments (image oracles only).
-    pub frames: Option<[SimSnapshot; 2]>,
+    /// The frames that show each segment (image oracles only).
+    pub frames: Option<[Vec<SimSnapshot>; 2]>,
     /// Where its answer goes in the reply.
     index: usize,
 }
@@ -96,6 +99,7 @@ impl Gateway {
             ledger,
             store,
             frames: None,
+            frames_per_segment: 1,
             budget,
             segment_len,
             segment_scale,
@@ -105,10 +109,11 @@ impl Gateway {
     }
 
     /// The gateway asking `backend`, an oracle that judges frames rendered
-    /// from the states `frames` keeps.
-    pub fn with_image_oracle(mut self, backend: Backend, frames: FrameStore) -> Self {
+    /// from the states `frames` keeps, `per_segment` frames a segment.
+    pub fn with_image_oracle(mut self, backend: Backend, frames: FrameStore, per_segment: usize) -> Self {
         self.backend = Arc::new(backend);
         self.frames = Some(frames);
+        self.frames_per_segment = per_segment.max(1);
         self
     }
 
@@ -228,7 +233,10 @@ impl Gateway {
                 // the pair is unavailable, unpaid.
                 let frames = match &self.frames {
                     None => Some(None),
-                    Some(f) => f.segment_frame(&pair.left).zip(f.segment_frame(&pair.right)).map(|(l, r)| Some([l, r])),
+                    Some(f) => {
+                        let n = self.frames_per_segment;
+                        f.segment_frames(&pair.left, n).zip(f.segment_frames(&pair.right, n)).map(|(l, r)| Some([l, r]))
+                    }
                 };
                 if let Some(frames) = frames {
                     let index = plan.answers.len();

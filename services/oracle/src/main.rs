@@ -12,6 +12,9 @@ use roved_oracle::cache::AnswerCache;
 use roved_oracle::frames::{FrameLimits, FrameStore};
 use roved_oracle::gemini::oracle::{GeminiMetrics, GeminiOracle, Question};
 use roved_oracle::gemini::{self, ApiKey, RetryPolicy};
+use roved_oracle::human::desk::Desk;
+use roved_oracle::human::web::{self, PageInfo};
+use roved_oracle::human::{HumanOracle, SharedDesk};
 use roved_oracle::limiter::Limiter;
 use roved_oracle::render::Renderer;
 use roved_oracle::{
@@ -54,11 +57,25 @@ async fn main() -> anyhow::Result<()> {
     let store = GtStore::open(&svc.run_dir.join("oracle-gt"), limits).with_context(|| format!("ground-truth store in {}", svc.run_dir.display()))?;
     let teacher = ScriptedTeacher::new(params, cfg.run.seed);
     let mut gateway = Gateway::new(teacher, ledger, store, cfg.oracle.budget, cfg.reward.segment_len, scale);
-    if cfg.oracle.backend == OracleKind::Gemini {
-        let (gemini, frames) = gemini(&svc)?;
-        gateway = gateway.with_image_oracle(gemini, frames);
+    let mut page = None;
+    match cfg.oracle.backend {
+        OracleKind::Scripted => {}
+        OracleKind::Gemini => {
+            let (gemini, frames) = gemini(&svc)?;
+            gateway = gateway.with_image_oracle(gemini, frames, 1);
+        }
+        OracleKind::Human => {
+            let (human, frames, desk) = human(&svc)?;
+            gateway = gateway.with_image_oracle(human, frames, cfg.human.frames);
+            page = Some(desk);
+        }
     }
     let gateway = Arc::new(Mutex::new(gateway));
+    // The labelling page, once the gateway it reports on exists.
+    let _page = match page {
+        Some(desk) => Some(labelling_page(&svc, desk, gateway.clone()).await?),
+        None => None,
+    };
 
     let queries = svc.metrics.counter_vec("oracle_queries_total", "Oracle queries by backend and outcome", &["backend", "outcome"]);
     let used_gauge = svc.metrics.gauge("oracle_budget_used", "Oracle queries spent");
@@ -138,25 +155,12 @@ async fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The Gemini backend and the state store its frames come from; stops at
-/// start-up, naming the setting, without a key, a task sentence, Meta-World
-/// or a writable cache.
-fn gemini(svc: &Service) -> anyhow::Result<(Backend, FrameStore)> {
+/// The renderer and the state store of an image oracle, frames of `size`.
+fn image_oracle(svc: &Service, size: usize) -> anyhow::Result<(Renderer, FrameStore)> {
     let cfg = &svc.config;
-    let key = ApiKey::from_env(&|v| std::env::var(v).ok()).map_err(anyhow::Error::msg)?;
-    let goal = roved_vle::tasks::goal(&cfg.vle.instruction, &cfg.env.task)
-        .with_context(|| format!("env.task = {:?} has no task sentence for Gemini's prompts; set vle.instruction", cfg.env.task))?;
-    let size = cfg.gemini.image_size;
     let camera = roved_sim::Camera { name: cfg.vle.camera.clone(), width: size, height: size };
     let renderer = Renderer::start(&cfg.env.task, camera, std::path::Path::new(&cfg.python.venv), &cfg.python.mujoco_gl)
         .with_context(|| format!("rendering frames of env.task = {:?}, vle.camera = {:?}", cfg.env.task, cfg.vle.camera))?;
-    let cache_path = svc.run_dir.join(&cfg.oracle.cache);
-    let cache = AnswerCache::open(&cache_path).with_context(|| format!("oracle.cache = {}", cache_path.display()))?;
-    tracing::info!(model = cfg.gemini.model, cached = cache.len(), skipped_lines = cache.skipped, cache = %cache_path.display(), "Gemini is the oracle");
-    let g = &cfg.gemini;
-    let retry = RetryPolicy { attempts: g.attempts, ..RetryPolicy::default() };
-    let client = gemini::Client::new(&g.endpoint, &g.model, key, Duration::from_secs_f64(g.timeout_s), retry);
-    let question = Question { model: g.model.clone(), prompts: (&cfg.gemini).into(), goal };
     let limits = FrameLimits {
         actors: cfg.actor.count,
         horizon: cfg.run.total_env_steps,
@@ -164,9 +168,60 @@ fn gemini(svc: &Service) -> anyhow::Result<(Backend, FrameStore)> {
         scene_len: renderer.scene_len,
         window: cfg.oracle.frame_window,
     };
-    let oracle = GeminiOracle::new(client, question, cache, GeminiMetrics::register(&svc.metrics));
     let states = svc.run_dir.join("oracle-states");
     let frames = FrameStore::open(&states, limits).with_context(|| format!("simulator states in {}", states.display()))?;
+    Ok((renderer, frames))
+}
+
+/// The goal the oracle is shown: the task's sentence, or `vle.instruction`.
+fn goal(cfg: &roved_runtime::config::RunConfig) -> anyhow::Result<String> {
+    roved_vle::tasks::goal(&cfg.vle.instruction, &cfg.env.task)
+        .with_context(|| format!("env.task = {:?} has no task sentence for the oracle; set vle.instruction", cfg.env.task))
+}
+
+/// The human backend, its state store and its desk.
+fn human(svc: &Service) -> anyhow::Result<(Backend, FrameStore, SharedDesk)> {
+    let h = &svc.config.human;
+    let (renderer, frames) = image_oracle(svc, h.image_size)?;
+    let desk: SharedDesk = Arc::new(Mutex::new(Desk::new(Duration::from_secs_f64(h.claim_s), Duration::from_secs_f64(h.undo_s))));
+    Ok((Backend::Human(HumanOracle::new(desk.clone()), renderer), frames, desk))
+}
+
+/// Serves the labelling page on `human.listen` and prints its address.
+async fn labelling_page(svc: &Service, desk: SharedDesk, gateway: Arc<Mutex<Gateway>>) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let cfg = &svc.config;
+    let listener = tokio::net::TcpListener::bind(&cfg.human.listen).await.with_context(|| format!("human.listen = {:?}", cfg.human.listen))?;
+    let token = roved_oracle::human::token(&|v| std::env::var(v).ok());
+    let url = format!("http://{}/?token={token}", listener.local_addr()?);
+    tracing::info!(%url, "labelling page");
+    println!("labelling page: {url}");
+    let info = PageInfo {
+        token,
+        goal: goal(cfg)?,
+        progress: Box::new(move || {
+            let g = lock(&gateway);
+            (g.used(), g.budget())
+        }),
+    };
+    Ok(tokio::spawn(web::serve(listener, desk, Arc::new(info))))
+}
+
+/// The Gemini backend and the state store its frames come from; stops at
+/// start-up, naming the setting, without a key, a task sentence, Meta-World
+/// or a writable cache.
+fn gemini(svc: &Service) -> anyhow::Result<(Backend, FrameStore)> {
+    let cfg = &svc.config;
+    let key = ApiKey::from_env(&|v| std::env::var(v).ok()).map_err(anyhow::Error::msg)?;
+    let goal = goal(cfg)?;
+    let (renderer, frames) = image_oracle(svc, cfg.gemini.image_size)?;
+    let cache_path = svc.run_dir.join(&cfg.oracle.cache);
+    let cache = AnswerCache::open(&cache_path).with_context(|| format!("oracle.cache = {}", cache_path.display()))?;
+    tracing::info!(model = cfg.gemini.model, cached = cache.len(), skipped_lines = cache.skipped, cache = %cache_path.display(), "Gemini is the oracle");
+    let g = &cfg.gemini;
+    let retry = RetryPolicy { attempts: g.attempts, ..RetryPolicy::default() };
+    let client = gemini::Client::new(&g.endpoint, &g.model, key, Duration::from_secs_f64(g.timeout_s), retry);
+    let question = Question { model: g.model.clone(), prompts: (&cfg.gemini).into(), goal };
+    let oracle = GeminiOracle::new(client, question, cache, GeminiMetrics::register(&svc.metrics));
     Ok((Backend::Gemini(Box::new(oracle), renderer), frames))
 }
 

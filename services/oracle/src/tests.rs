@@ -378,8 +378,11 @@ fn an_image_oracle_is_asked_with_each_segments_last_frame_and_a_pair_without_fra
     use crate::frames::{FrameLimits, FrameStore};
     use roved_proto::{Doubles, FrameState, StateBatch};
     let frames = FrameStore::new(FrameLimits { actors: 1, horizon: 1000, state_len: 1, scene_len: 1, window: 1000 });
-    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("frames")).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1)
-        .with_image_oracle(Backend::Scripted(teacher("oracle")), frames);
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("frames")).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1).with_image_oracle(
+        Backend::Scripted(teacher("oracle")),
+        frames,
+        1,
+    );
     g.observe(&stream(50)).unwrap();
     // States of steps 0..30 only.
     let states = StateBatch {
@@ -394,7 +397,11 @@ fn an_image_oracle_is_asked_with_each_segments_last_frame_and_a_pair_without_fra
     let plan = g.plan(&OracleRequest { request_id: 0, pairs: vec![seen, unseen] });
     assert_eq!(plan.asks.len(), 1);
     let f = plan.asks[0].frames.as_ref().unwrap();
-    assert_eq!((f[0].state.as_slice(), f[1].state.as_slice(), f[0].scene.as_slice()), (&[24.0][..], &[7.0][..], &[9.0][..]), "the last step of each side");
+    assert_eq!(
+        (f[0][0].state.as_slice(), f[1][0].state.as_slice(), f[0][0].scene.as_slice()),
+        (&[24.0][..], &[7.0][..], &[9.0][..]),
+        "the last step of each side"
+    );
     let a = g.commit(plan, vec![OracleOutcome::Answered(Preference::Left)]).unwrap();
     assert_eq!(a.reply.answers.iter().map(|a| a.outcome).collect::<Vec<_>>(), vec![OracleOutcome::Answered(Preference::Left), OracleOutcome::Unavailable]);
     assert_eq!(a.reply.used, 1, "the pair without frames is free");

@@ -91,6 +91,7 @@ pub struct RunConfig {
     pub teacher: TeacherConfig,
     pub oracle: OracleConfig,
     pub gemini: GeminiConfig,
+    pub human: HumanConfig,
     pub python: PythonSection,
     pub zenoh: ZenohSection,
     pub compute: ComputeSection,
@@ -465,13 +466,39 @@ pub enum OracleKind {
     /// Gemini on the segments' rendered frames (RL-VLM-F's prompting);
     /// the API key comes from `GEMINI_API_KEY` only.
     Gemini,
+    /// A person, on the gateway's labelling page (`[human]`).
+    Human,
 }
 
 impl OracleKind {
     /// Whether the oracle judges rendered frames (the actor then sends the
     /// simulator states, and the gateway keeps them).
     pub fn needs_frames(self) -> bool {
-        matches!(self, OracleKind::Gemini)
+        matches!(self, OracleKind::Gemini | OracleKind::Human)
+    }
+}
+
+/// A person as the oracle (`oracle.backend = "human"`): the labelling page
+/// the gateway serves.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HumanConfig {
+    /// Address of the page (`http://<listen>/?token=...`, printed at start).
+    pub listen: String,
+    /// Frames per segment in its looping clip (evenly spaced, the last
+    /// step among them).
+    pub frames: usize,
+    /// Side of the frames, in pixels.
+    pub image_size: usize,
+    /// Seconds an answer can be undone before it goes to the learner.
+    pub undo_s: f64,
+    /// Seconds a pair shown to one person is kept from the others.
+    pub claim_s: f64,
+}
+
+impl Default for HumanConfig {
+    fn default() -> Self {
+        HumanConfig { listen: "127.0.0.1:7780".into(), frames: 8, image_size: 128, undo_s: 10.0, claim_s: 120.0 }
     }
 }
 
@@ -826,9 +853,6 @@ impl RunConfig {
         if !g.label_prompt.contains("{comparison}") {
             return Err(ConfigError::invalid("gemini.label_prompt", "must hold {comparison} (the first step's answer)"));
         }
-        if self.oracle.frame_window == 0 {
-            return Err(ConfigError::invalid("oracle.frame_window", "must be positive"));
-        }
         Ok(())
     }
 
@@ -938,8 +962,25 @@ impl RunConfig {
         if self.oracle.concurrency == 0 {
             return Err(ConfigError::invalid("oracle.concurrency", "must be at least 1".to_string()));
         }
-        if self.oracle.backend.needs_frames() {
+        if self.oracle.backend == OracleKind::Gemini {
             self.validate_gemini()?;
+        }
+        if self.oracle.backend == OracleKind::Human {
+            let h = &self.human;
+            if h.listen.parse::<std::net::SocketAddr>().is_err() {
+                return Err(ConfigError::invalid("human.listen", format!("{:?} is not an address such as 127.0.0.1:7780", h.listen)));
+            }
+            if !(1..=50).contains(&h.frames) || !(16..=512).contains(&h.image_size) {
+                return Err(ConfigError::invalid("human.frames", "1 to 50 frames of 16 to 512 pixels (human.image_size)"));
+            }
+            for (name, v) in [("human.undo_s", h.undo_s), ("human.claim_s", h.claim_s)] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(ConfigError::invalid(name, "must be 0 or more seconds"));
+                }
+            }
+        }
+        if self.oracle.backend.needs_frames() && self.oracle.frame_window == 0 {
+            return Err(ConfigError::invalid("oracle.frame_window", "must be positive"));
         }
         if !matches!(self.zenoh.mode.as_str(), "peer" | "client") {
             return Err(ConfigError::invalid("zenoh.mode", format!("{:?} must be \"peer\" or \"client\"", self.zenoh.mode)));

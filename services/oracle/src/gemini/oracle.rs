@@ -304,4 +304,41 @@ mod tests {
         other.question = o.question.clone();
         assert_eq!(k, other.key(b"a", b"b"));
     }
+
+    /// The gateway's own cost per Gemini query (BENCHMARKS.md): a cache
+    /// miss (both calls to a stand-in that answers at once, the first step
+    /// and the answer synced to the cache) and a cache hit (hashing the two
+    /// frames, the lookup), on two 224 x 224 PNG frames.
+    /// `cargo test --workspace --release --lib bench_gateway_overhead -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn bench_gateway_overhead_per_query() {
+        let n = 200;
+        let frame = |k: u32| {
+            let data = (0..224 * 224 * 3).map(|i: u32| (i.wrapping_mul(2_654_435_761).wrapping_add(k * 97) >> 13) as u8).collect();
+            crate::render::png(&crate::render::Rgb { width: 224, height: 224, data }).unwrap()
+        };
+        let frames: Vec<Vec<u8>> = (0..2 * n as u32).map(frame).collect();
+        let script = (0..n).flat_map(|_| [Canned::text("Image 2 is closer."), Canned::text("1")]).collect();
+        let s = StandIn::start(script);
+        let o = oracle(&s, &cache_path("bench"));
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        let limiter = Limiter::new(0, 0, 4);
+        let time = |i: usize| {
+            let t = std::time::Instant::now();
+            let (outcome, _) = rt.block_on(o.judge([&frames[2 * i], &frames[2 * i + 1]], &limiter));
+            assert_eq!(outcome, OracleOutcome::Answered(Preference::Right));
+            t.elapsed().as_secs_f64() * 1e3
+        };
+        let median = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let miss = median((0..n).map(time).collect());
+        let hit = median((0..n).map(time).collect());
+        println!(
+            "PNG frame {} bytes; per query: cache miss {miss:.2} ms (two calls to the stand-in, two synced cache lines), cache hit {hit:.3} ms",
+            frames[0].len()
+        );
+    }
 }
