@@ -108,7 +108,12 @@ impl Script {
 /// subscribers are gone; join it before the test ends, so that no frame is
 /// being rendered while the process exits).
 fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pubsub::Subscriber<()>>, std::thread::JoinHandle<()>) {
-    let z = roved_runtime::config::ZenohSection { connect: (0..5).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(), ..Default::default() };
+    watch_with(run, name, truth, 5)
+}
+
+/// [`watch`] of a run of `procs` processes.
+fn watch_with(run: &Run, name: &str, truth: Shared, procs: u16) -> (zenoh::Session, Vec<zenoh::pubsub::Subscriber<()>>, std::thread::JoinHandle<()>) {
+    let z = roved_runtime::config::ZenohSection { connect: (0..procs).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(), ..Default::default() };
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
     let keys = roved_proto::Keys::new(name).unwrap();
     let t = truth.clone();
@@ -152,6 +157,34 @@ fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pu
         }
     });
     (session, vec![transitions, states], render)
+}
+
+/// Every oracle label of the run's decision log against the ground truth
+/// of the segment's step (segments of one step): asserts they agree and
+/// returns how many there were, and the largest oracle share of a round.
+fn oracle_labels_agree(dir: &std::path::Path, truth: &Shared) -> (usize, usize) {
+    let t = truth.0.lock().unwrap();
+    let (mut checked, mut rounds) = (0, HashMap::<u64, usize>::new());
+    for line in std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines() {
+        let d: serde_json::Value = serde_json::from_str(line).unwrap();
+        if d["decision"] == "oracle" {
+            *rounds.entry(d["request_id"].as_u64().unwrap()).or_default() += 1;
+        }
+        let Some(label) = d["oracle_label"].as_f64() else { continue };
+        let step = |side: &str| t.rewards[&(d[side]["actor"].as_u64().unwrap() as u32, d[side]["start_seq"].as_u64().unwrap())];
+        let want = if step("right") > step("left") { 1.0 } else { 0.0 };
+        assert_eq!(label, want, "{d}");
+        checked += 1;
+    }
+    (checked, rounds.values().copied().max().unwrap_or(0))
+}
+
+/// No file of the run holds the key.
+fn key_nowhere(dir: &std::path::Path) {
+    for f in files_under(dir) {
+        let bytes = std::fs::read(&f).unwrap();
+        assert!(!bytes.windows(KEY.len()).any(|w| w == KEY.as_bytes()), "the key in {}", f.display());
+    }
 }
 
 #[test]
@@ -230,25 +263,57 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
 
     // Every oracle label the learner got is the ground truth's on the
     // segment's step: the right frames, in the right order.
-    let t = truth.0.lock().unwrap();
-    let mut checked = 0;
-    for line in std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines() {
-        let d: serde_json::Value = serde_json::from_str(line).unwrap();
-        let Some(label) = d["oracle_label"].as_f64() else { continue };
-        let step = |side: &str| t.rewards[&(d[side]["actor"].as_u64().unwrap() as u32, d[side]["start_seq"].as_u64().unwrap())];
-        let want = if step("right") > step("left") { 1.0 } else { 0.0 };
-        assert_eq!(label, want, "{d}");
-        checked += 1;
-    }
+    let (checked, _) = oracle_labels_agree(&dir, &truth);
     let preferences = lines.iter().filter(|l| l["answer"] == "left" || l["answer"] == "right").count();
     assert_eq!(checked, preferences, "every answered pair is in the decision log");
     assert!(checked >= 7, "{checked} oracle labels checked");
 
-    // The key is nowhere on disk.
-    for f in files_under(&dir) {
-        let bytes = std::fs::read(&f).unwrap();
-        assert!(!bytes.windows(KEY.len()).any(|w| w == KEY.as_bytes()), "the key in {}", f.display());
+    key_nowhere(&dir);
+}
+
+#[test]
+fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_answers() {
+    let truth: Shared = Arc::default();
+    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0, paused: Arc::default(), storm: STORM, quota_after: None, latency: Duration::ZERO };
+    let standin = StandIn::serve(move |seen| script.respond(seen));
+    // labeller-0, oracle, router, learner, actor, launcher.
+    let run = Run::new("gemini-roved", 6);
+    let weights = workspace_root().join("services/vle/weights/roved-vle.safetensors");
+    let (endpoint, size, weights) = (format!("gemini.endpoint={:?}", standin.base), format!("gemini.image_size={IMAGE}"), format!("vle.weights={:?}", weights.display().to_string()));
+    let sets = [
+        "oracle.backend=\"gemini\"",
+        &endpoint,
+        &size,
+        &weights,
+        "run.method=\"roved\"",
+        "vle.replicas=1",
+        "vle.frames_per_job=20",
+        "vle.drain_timeout_s=240.0",
+        "reward.segment_len=1",
+        "feedback.pairs_per_round=24",
+        "feedback.label_timeout_s=300.0",
+    ];
+    let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
+    let child = train_with_env(&run, "gemini-roved", &extra, &[("GEMINI_API_KEY", KEY)]);
+    let (session, subs, render) = watch_with(&run, "gemini-roved", truth.clone(), 6);
+    finish(&run, child);
+    for sub in subs {
+        sub.undeclare().wait().unwrap();
     }
+    session.close().wait().unwrap();
+    render.join().unwrap();
+    let s = summary(&run, "gemini-roved");
+    let dir = run.dir.0.join("runs/gemini-roved");
+    assert_eq!(fig(&s, "learner", "received"), 3000.0, "{s}");
+    let used = fig(&s, "oracle", "oracle_used") as usize;
+    let (checked, most) = oracle_labels_agree(&dir, &truth);
+    // The first round (20 pairs) is the oracle's; later ones give it at
+    // most a quarter of their 24 pairs.
+    assert!(most <= 20, "{most} oracle pairs in one round");
+    let rounds: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let vle = rounds.iter().filter(|d| d["decision"] == "vle" || d["decision"] == "vle-flipped").count();
+    assert!(vle > 0 && used < 50 && checked >= 10, "VLE labels {vle}, oracle queries {used}, checked {checked}");
+    key_nowhere(&dir);
 }
 
 /// The benchmark of BENCHMARKS.md ("Gemini's latency"): a tiny `pebble`
@@ -276,7 +341,7 @@ fn bench_wall_time_of_pebble_and_roved_at_five_seconds_a_comparison() {
         let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
         let t0 = std::time::Instant::now();
         let mut child = train_with_env(&run, &name, &extra, &[("GEMINI_API_KEY", KEY)]);
-        let (session, subs, render) = watch(&run, &name, truth);
+        let (session, subs, render) = watch_with(&run, &name, truth, procs);
         let Some(status) = wait_exit(&mut child, Duration::from_secs(1800)) else { panic!("{name} did not finish") };
         assert!(status.success(), "{name} failed; see {}", run.dir.0.display());
         for sub in subs {

@@ -720,6 +720,39 @@ mod tests {
     }
 
     #[test]
+    fn an_exhausted_oracle_ends_the_rounds_and_with_on_exhausted_stop_the_run() {
+        for stop in [false, true] {
+            let mut c = cfg(Method::Pebble);
+            c.oracle.on_exhausted = if stop { OnExhausted::Stop } else { OnExhausted::Continue };
+            let mut l = Learner::new(&c, 3, 2).unwrap();
+            let req = next_round(&mut l, u64::MAX).expect("the first round");
+            l.apply_labels(&LabelBatch { oracle_exhausted: true, ..answer(&req, Preference::Left, 5) }).unwrap();
+            let at = l.processed();
+            let mut rounds = 0;
+            let finished = loop {
+                match l.poll().unwrap() {
+                    Work::Idle => {
+                        let (r, allowed) = (l.received(), l.allowed_env_steps());
+                        if r >= c.run.total_env_steps {
+                            break false;
+                        }
+                        feed(&mut l, r, (r + 37).min(allowed));
+                    }
+                    Work::Query(_) => rounds += 1,
+                    Work::Finished => break true,
+                    _ => {}
+                }
+            };
+            assert_eq!(rounds, 0, "no round after the oracle said it is exhausted");
+            if stop {
+                assert!(finished && l.processed() == at, "stop: the run ends where the oracle ran out");
+            } else {
+                assert!(l.processed() > at, "continue: training goes on");
+            }
+        }
+    }
+
+    #[test]
     fn budget_caps_the_last_round() {
         let mut c = cfg(Method::Pebble);
         c.feedback.every = 200;
