@@ -104,6 +104,19 @@ impl Script {
 
 /// Follows the run's transitions and states: rewards, and the frames the
 /// gateway will render, hashed.
+/// This process's one renderer, shared by its tests: Python and
+/// Meta-World run on one thread of a process, and a second rendering env
+/// made after the first would render black.
+fn renderer() -> roved_oracle::render::Renderer {
+    static RENDERER: std::sync::OnceLock<roved_oracle::render::Renderer> = std::sync::OnceLock::new();
+    RENDERER
+        .get_or_init(|| {
+            let camera = roved_sim::Camera { name: "corner".into(), width: IMAGE, height: IMAGE };
+            roved_oracle::render::Renderer::start("drawer-close-v3", camera, &venv(), "egl").unwrap()
+        })
+        .clone()
+}
+
 /// The session, its subscribers, and the render thread (it ends when the
 /// subscribers are gone; join it before the test ends, so that no frame is
 /// being rendered while the process exits).
@@ -142,8 +155,7 @@ fn watch_with(run: &Run, name: &str, truth: Shared, procs: u16) -> (zenoh::Sessi
         .wait()
         .unwrap();
     let render = std::thread::spawn(move || {
-        let camera = roved_sim::Camera { name: "corner".into(), width: IMAGE, height: IMAGE };
-        let renderer = roved_oracle::render::Renderer::start("drawer-close-v3", camera, &venv(), "egl").unwrap();
+        let renderer = renderer();
         let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
         for b in rx {
             let snaps = b.frames.iter().map(|f| roved_sim::SimSnapshot { scene: b.scene.0.clone(), state: f.state.0.clone() }).collect();
@@ -258,6 +270,8 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
         let span = w[RPM].duration_since(w[0]);
         assert!(span >= Duration::from_millis(59_500), "{} calls within {span:?}", RPM + 1);
     }
+    let most = (0..at.len()).map(|i| at[i..].iter().take_while(|t| t.duration_since(at[i]) < Duration::from_millis(59_500)).count()).max().unwrap_or(0);
+    println!("Gemini calls {}, most in any 59.5 s: {most} (limit {RPM} a minute)", at.len());
     let quota_hits = seen.iter().skip(STORM).filter(|r| r.status == 429).count();
     assert!((1..=4).contains(&quota_hits), "{quota_hits} calls met the spent quota (4 in flight at most)");
 
@@ -274,12 +288,14 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
 #[test]
 fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_answers() {
     let truth: Shared = Arc::default();
-    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0, paused: Arc::default(), storm: STORM, quota_after: None, latency: Duration::ZERO };
+    // The per-day quota comes after the first round's 20 and one more.
+    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0, paused: Arc::default(), storm: STORM, quota_after: Some(21), latency: Duration::ZERO };
     let standin = StandIn::serve(move |seen| script.respond(seen));
     // labeller-0, oracle, router, learner, actor, launcher.
     let run = Run::new("gemini-roved", 6);
     let weights = workspace_root().join("services/vle/weights/roved-vle.safetensors");
-    let (endpoint, size, weights) = (format!("gemini.endpoint={:?}", standin.base), format!("gemini.image_size={IMAGE}"), format!("vle.weights={:?}", weights.display().to_string()));
+    let (endpoint, size, weights) =
+        (format!("gemini.endpoint={:?}", standin.base), format!("gemini.image_size={IMAGE}"), format!("vle.weights={:?}", weights.display().to_string()));
     let sets = [
         "oracle.backend=\"gemini\"",
         &endpoint,
@@ -310,9 +326,17 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
     // The first round (20 pairs) is the oracle's; later ones give it at
     // most a quarter of their 24 pairs.
     assert!(most <= 20, "{most} oracle pairs in one round");
-    let rounds: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let rounds: Vec<serde_json::Value> =
+        std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let vle = rounds.iter().filter(|d| d["decision"] == "vle" || d["decision"] == "vle-flipped").count();
     assert!(vle > 0 && used < 50 && checked >= 10, "VLE labels {vle}, oracle queries {used}, checked {checked}");
+    // Paid once, charged once; the quota ended the oracle's share.
+    let cached = std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().filter(|l| !l.contains("\"compared\"")).count();
+    let paid = standin.seen.lock().unwrap().iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
+    assert_eq!((used, cached), (paid, paid), "{s}");
+    if paid == 21 {
+        assert_eq!(fig(&s, "oracle", "exhausted"), 1.0, "{s}");
+    }
     key_nowhere(&dir);
 }
 

@@ -274,7 +274,10 @@ fn bad_config_and_bad_task_stop_at_start_up_with_the_fix() {
 
 #[test]
 fn a_service_that_leaves_early_is_reported_at_once_and_never_hangs_the_run() {
-    let (run, mut child) = start("early");
+    // Long enough that the run is still going when the router leaves, also
+    // on an idle machine (a tiny run of 3,000 steps can end in 10 s).
+    let run = Run::new("early", 5);
+    let mut child = train(&run, "early", &["--set", "run.total_env_steps=20000"]);
     let dir = run.dir.0.clone();
     // Once the learner has taken steps, the router stops cleanly (exit 0).
     assert!(wait_until(Duration::from_secs(120), || std::fs::read_to_string(dir.join("runs/early/logs/actor.log"))
@@ -298,25 +301,28 @@ fn a_service_that_leaves_early_is_reported_at_once_and_never_hangs_the_run() {
 #[test]
 fn a_killed_oracle_router_and_actor_are_started_again_and_the_run_completes_within_budget() {
     let run = Run::new("restart", 5);
-    let child = train(&run, "restart", &["--set", "run.total_env_steps=9000"]);
+    let child = train(&run, "restart", &["--set", "run.total_env_steps=20000"]);
     let dir = run.dir.0.clone();
     let out = || std::fs::read_to_string(dir.join("launcher0.out")).unwrap_or_default();
     assert!(wait_until(Duration::from_secs(120), || std::fs::read_to_string(dir.join("runs/restart/logs/actor.log"))
         .is_ok_and(|l| l.contains("learner's run control"))));
     std::thread::sleep(Duration::from_secs(2));
-    for service in ["roved-actor", "roved-oracle", "roved-router"] {
-        let pid = pid_of(&dir, &[service]).unwrap_or_else(|| panic!("{service} runs"));
+    // All three at once: the run is still going, however fast the machine.
+    let services = ["roved-actor", "roved-oracle", "roved-router"];
+    let pids: Vec<i32> = services.iter().map(|s| pid_of(&dir, &[s]).unwrap_or_else(|| panic!("{s} runs"))).collect();
+    for pid in &pids {
         // SAFETY: a signal to a process this test's launcher started.
-        unsafe { libc::kill(pid, libc::SIGKILL) };
+        unsafe { libc::kill(*pid, libc::SIGKILL) };
+    }
+    for (service, pid) in services.iter().zip(pids) {
         let name = service.trim_start_matches("roved-");
         assert!(wait_until(Duration::from_secs(30), || out().contains(&format!("service {name} exited with signal: 9"))), "{}", out());
         assert!(wait_until(Duration::from_secs(30), || pid_of(&dir, &[service]).is_some_and(|p| p != pid)), "{service} started again");
-        std::thread::sleep(Duration::from_secs(3));
     }
     finish(&run, child);
     let s = summary(&run, "restart");
     assert_eq!((s["restarts"]["oracle"].as_u64(), s["restarts"]["actor"].as_u64(), s["restarts"]["router"].as_u64()), (Some(1), Some(1), Some(1)), "{s}");
-    assert_eq!(fig(&s, "learner", "received"), 9000.0, "the new actor went on where the learner was");
+    assert_eq!(fig(&s, "learner", "received"), 20000.0, "the new actor went on where the learner was");
     let ledger = std::fs::read_to_string(dir.join("runs/restart/oracle-ledger.jsonl")).unwrap().lines().count() as f64;
     assert!(ledger <= 50.0 && fig(&s, "oracle", "oracle_used") == ledger, "the budget holds across the restart: {s}");
     // Steps sent while the gateway was down were fetched from the actor's

@@ -44,6 +44,10 @@ pub struct Gateway {
     budget: u64,
     segment_len: u32,
     segment_scale: f64,
+    /// Comparisons being judged (planned, not yet committed): asked by a
+    /// repeated request meanwhile, they are unavailable, never judged or
+    /// charged twice; and they count against the budget.
+    in_flight: HashSet<LedgerKey>,
     /// Pairs answered `Unavailable` since start, and steps fetched from
     /// actors' logs (heartbeat figures).
     unavailable: u64,
@@ -100,6 +104,7 @@ impl Gateway {
             store,
             frames: None,
             frames_per_segment: 1,
+            in_flight: HashSet::new(),
             budget,
             segment_len,
             segment_scale,
@@ -226,7 +231,10 @@ impl Gateway {
                 }
                 None => OracleOutcome::Unavailable,
             };
-            if self.ledger.used() + plan.asks.len() as u64 >= self.budget {
+            if self.in_flight.contains(&key) {
+                // Being judged for an earlier request: its answer is
+                // recorded when it comes (this one is not charged).
+            } else if self.ledger.used() + self.in_flight.len() as u64 >= self.budget {
                 outcome = OracleOutcome::RefusedOverBudget;
             } else if let (Some(left), Some(right), Some(returns)) = (left, right, returns) {
                 // An image oracle needs both segments' frames; without them
@@ -240,6 +248,7 @@ impl Gateway {
                 };
                 if let Some(frames) = frames {
                     let index = plan.answers.len();
+                    self.in_flight.insert(key);
                     plan.asks.push(Ask { pair_id: pair.pair_id, key, left, right, returns, margin, frames, index });
                     outcome = OracleOutcome::NotAsked;
                 }
@@ -257,6 +266,9 @@ impl Gateway {
     /// in the ledger, synced before the reply is returned: answers and
     /// skips are charged, an oracle that could not answer is not.
     pub fn commit(&mut self, mut plan: Plan, judged: Vec<OracleOutcome>) -> std::io::Result<Answered> {
+        for ask in &plan.asks {
+            self.in_flight.remove(&ask.key);
+        }
         let mut records = Vec::with_capacity(plan.asks.len());
         for (ask, outcome) in plan.asks.iter().zip(judged) {
             if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {

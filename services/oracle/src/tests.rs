@@ -408,3 +408,25 @@ fn an_image_oracle_is_asked_with_each_segments_last_frame_and_a_pair_without_fra
     let bad = StateBatch { scene: Doubles(vec![1.0, 2.0]), ..states };
     assert_eq!(g.observe_states(&bad), Err(crate::frames::StateRefusal::WrongSceneSize));
 }
+
+#[test]
+fn a_pair_asked_again_while_it_is_being_judged_is_neither_judged_nor_charged_twice_and_in_flight_asks_count_against_the_budget() {
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("inflight")).unwrap(), GtStore::new(LIMITS), 3, 5, 0.1);
+    g.observe(&stream(50)).unwrap();
+    let first = g.plan(&OracleRequest { request_id: 0, pairs: pairs(0, 2) });
+    assert_eq!(first.asks.len(), 2);
+    // The router gave up waiting and asks the same pairs and one more.
+    let again = g.plan(&OracleRequest { request_id: 1, pairs: pairs(0, 3) });
+    assert_eq!(again.asks.iter().map(|a| a.pair_id).collect::<Vec<_>>(), vec![2], "only the new pair");
+    let over = g.plan(&OracleRequest { request_id: 2, pairs: pairs(3, 1) });
+    assert!(over.asks.is_empty(), "3 in flight of a budget of 3");
+    let a = g.commit(first, vec![OracleOutcome::Answered(Preference::Left); 2]).unwrap();
+    assert_eq!(a.reply.used, 2);
+    let b = g.commit(again, vec![OracleOutcome::Answered(Preference::Right)]).unwrap();
+    assert_eq!(b.reply.answers.iter().map(|a| a.outcome).collect::<Vec<_>>()[..2], [OracleOutcome::Unavailable, OracleOutcome::Unavailable]);
+    assert_eq!(b.reply.used, 3, "each comparison charged once");
+    g.commit(over, vec![]).unwrap();
+    let later = g.answer(&OracleRequest { request_id: 3, pairs: pairs(0, 2) }).unwrap();
+    assert!(later.reply.answers.iter().all(|a| a.outcome == OracleOutcome::Answered(Preference::Left)), "answered from the ledger");
+    assert_eq!(later.reply.used, 3);
+}

@@ -314,8 +314,10 @@ mod tests {
     #[ignore]
     fn bench_gateway_overhead_per_query() {
         let n = 200;
+        // Noise in the low bits over a smooth image: about as large as a
+        // rendered Meta-World frame's PNG.
         let frame = |k: u32| {
-            let data = (0..224 * 224 * 3).map(|i: u32| (i.wrapping_mul(2_654_435_761).wrapping_add(k * 97) >> 13) as u8).collect();
+            let data = (0..224 * 224 * 3).map(|i: u32| ((i / 672 + k) as u8 & 0xf0) | (rand::random::<u8>() & 0x0f)).collect();
             crate::render::png(&crate::render::Rgb { width: 224, height: 224, data }).unwrap()
         };
         let frames: Vec<Vec<u8>> = (0..2 * n as u32).map(frame).collect();

@@ -7,8 +7,8 @@
 //! - `POST /api/answer?who=W&id=N&choice=left|right|equal|unsure`,
 //!   `POST /api/undo?who=W`.
 //!
-//! Requests are read up to 8 KiB of head and no body; anything else is
-//! refused with 400 and the server goes on.
+//! Requests are read up to 8 KiB of head and no body, within 10 s; a
+//! malformed one is refused with 400 and the server goes on.
 
 use super::desk::{Choice, DeskError};
 use super::{lock, SharedDesk};
@@ -31,9 +31,13 @@ pub async fn serve(listener: TcpListener, desk: SharedDesk, info: Arc<PageInfo>)
     loop {
         let Ok((stream, _)) = listener.accept().await else { continue };
         let (desk, info) = (desk.clone(), info.clone());
+        // A connection gets 10 s in all: one that sends nothing cannot
+        // hold a task for ever.
         tokio::spawn(async move {
-            if let Err(e) = serve_one(stream, &desk, &info).await {
-                tracing::debug!(error = %e, "labelling page connection");
+            match tokio::time::timeout(std::time::Duration::from_secs(10), serve_one(stream, &desk, &info)).await {
+                Ok(Err(e)) => tracing::debug!(error = %e, "labelling page connection"),
+                Err(_) => tracing::debug!("labelling page connection timed out"),
+                Ok(Ok(())) => {}
             }
         });
     }
