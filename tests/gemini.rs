@@ -117,15 +117,28 @@ fn renderer() -> roved_oracle::render::Renderer {
         .clone()
 }
 
-/// The session, its subscribers, and the render thread (it ends when the
-/// subscribers are gone; join it before the test ends, so that no frame is
-/// being rendered while the process exits).
-fn watch(run: &Run, name: &str, truth: Shared) -> (zenoh::Session, Vec<zenoh::pubsub::Subscriber<()>>, std::thread::JoinHandle<()>) {
-    watch_with(run, name, truth, 5)
+/// The test's view of a run: its session, subscribers and render thread.
+struct Watch {
+    session: zenoh::Session,
+    subs: Vec<zenoh::pubsub::Subscriber<()>>,
+    render: std::thread::JoinHandle<()>,
 }
 
-/// [`watch`] of a run of `procs` processes.
-fn watch_with(run: &Run, name: &str, truth: Shared, procs: u16) -> (zenoh::Session, Vec<zenoh::pubsub::Subscriber<()>>, std::thread::JoinHandle<()>) {
+impl Watch {
+    /// Ends the view: the render thread ends once the subscribers are
+    /// gone, and is joined, so that no frame is being rendered while the
+    /// process exits.
+    fn close(self) {
+        for sub in self.subs {
+            sub.undeclare().wait().unwrap();
+        }
+        self.session.close().wait().unwrap();
+        self.render.join().unwrap();
+    }
+}
+
+/// Follows the transitions and states of a run of `procs` processes.
+fn watch(run: &Run, name: &str, truth: Shared, procs: u16) -> Watch {
     let z = roved_runtime::config::ZenohSection { connect: (0..procs).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(), ..Default::default() };
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
     let keys = roved_proto::Keys::new(name).unwrap();
@@ -168,7 +181,7 @@ fn watch_with(run: &Run, name: &str, truth: Shared, procs: u16) -> (zenoh::Sessi
             cv.notify_all();
         }
     });
-    (session, vec![transitions, states], render)
+    Watch { session, subs: vec![transitions, states], render }
 }
 
 /// Every oracle label of the run's decision log against the ground truth
@@ -212,7 +225,7 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     let sets = ["oracle.backend=\"gemini\"", &endpoint, &size, &rpm, "reward.segment_len=1", "gemini.attempts=8", "feedback.label_timeout_s=300.0"];
     let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", s]).collect();
     let child = train_with_env(&run, "gemini", &extra, &[("GEMINI_API_KEY", KEY)]);
-    let (session, subs, render) = watch(&run, "gemini", truth.clone());
+    let watching = watch(&run, "gemini", truth.clone(), 5);
     // SIGKILL the gateway after 6 paid comparisons, once the calls in
     // flight have come back (503s meanwhile, so nothing is paid and lost
     // with the process: what it was paid for is on disk).
@@ -226,11 +239,7 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     std::thread::sleep(Duration::from_millis(500));
     paused.store(false, Ordering::SeqCst);
     finish(&run, child);
-    for sub in subs {
-        sub.undeclare().wait().unwrap();
-    }
-    session.close().wait().unwrap();
-    render.join().unwrap();
+    watching.close();
     let s = summary(&run, "gemini");
     let dir = run.dir.0.join("runs/gemini");
 
@@ -311,13 +320,9 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
     ];
     let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
     let child = train_with_env(&run, "gemini-roved", &extra, &[("GEMINI_API_KEY", KEY)]);
-    let (session, subs, render) = watch_with(&run, "gemini-roved", truth.clone(), 6);
+    let watching = watch(&run, "gemini-roved", truth.clone(), 6);
     finish(&run, child);
-    for sub in subs {
-        sub.undeclare().wait().unwrap();
-    }
-    session.close().wait().unwrap();
-    render.join().unwrap();
+    watching.close();
     let s = summary(&run, "gemini-roved");
     let dir = run.dir.0.join("runs/gemini-roved");
     assert_eq!(fig(&s, "learner", "received"), 3000.0, "{s}");
@@ -365,14 +370,10 @@ fn bench_wall_time_of_pebble_and_roved_at_five_seconds_a_comparison() {
         let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
         let t0 = std::time::Instant::now();
         let mut child = train_with_env(&run, &name, &extra, &[("GEMINI_API_KEY", KEY)]);
-        let (session, subs, render) = watch_with(&run, &name, truth, procs);
+        let watching = watch(&run, &name, truth, procs);
         let Some(status) = wait_exit(&mut child, Duration::from_secs(1800)) else { panic!("{name} did not finish") };
         assert!(status.success(), "{name} failed; see {}", run.dir.0.display());
-        for sub in subs {
-            sub.undeclare().wait().unwrap();
-        }
-        session.close().wait().unwrap();
-        render.join().unwrap();
+        watching.close();
         let s = summary(&run, &name);
         let calls = standin.seen.lock().unwrap().len();
         println!(
