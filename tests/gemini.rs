@@ -334,9 +334,14 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
     let rounds: Vec<serde_json::Value> =
         std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let vle = rounds.iter().filter(|d| d["decision"] == "vle" || d["decision"] == "vle-flipped").count();
-    assert!(vle > 0 && used < 50 && checked >= 10, "VLE labels {vle}, oracle queries {used}, checked {checked}");
+    // Every preference Gemini gave is in the decision log, equal to the
+    // truth (steps whose rewards tie are answered "-1": skipped).
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let preferences = lines.iter().filter(|l| l["answer"] == "left" || l["answer"] == "right").count();
+    assert!(vle > 0 && used < 50 && checked == preferences && checked >= 5, "VLE labels {vle}, oracle queries {used}, checked {checked} of {preferences}");
     // Paid once, charged once; the quota ended the oracle's share.
-    let cached = std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().filter(|l| !l.contains("\"compared\"")).count();
+    let cached = lines.iter().filter(|l| l["answer"] != "compared").count();
     let paid = standin.seen.lock().unwrap().iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
     assert_eq!((used, cached), (paid, paid), "{s}");
     if paid == 21 {
