@@ -210,6 +210,8 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
             .display()
             .to_string();
     }
+    // The loopback mesh names every link, one opener per pair.
+    cfg.zenoh.gossip = false;
     let config_path = run_dir.join("config.toml");
     std::fs::write(&config_path, cfg.to_toml())?;
     let keys = Keys::new(&cfg.run.name)?;
@@ -393,6 +395,10 @@ fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, 
     if p.service == "labeller" {
         cmd.env("RAYON_NUM_THREADS", cfg.vle.threads.to_string());
     }
+    // The first process opens no link.
+    if !p.connect.is_empty() {
+        cmd.arg("--connect").arg(p.connect.join(","));
+    }
     let child = cmd
         .arg("--config")
         .arg(config)
@@ -402,8 +408,6 @@ fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, 
         .arg(&p.name)
         .arg("--listen")
         .arg(&p.listen)
-        .arg("--connect")
-        .arg(p.connect.join(","))
         .arg("--metrics-addr")
         .arg(&p.metrics_addr)
         .stdin(Stdio::null())

@@ -32,8 +32,12 @@ pub struct Proc {
 }
 
 /// Every service (and the launcher's own monitor session, named
-/// "launcher") listens on its own loopback port and connects to all the
-/// others: a full mesh that needs no scouting.
+/// "launcher") listens on its own loopback port and connects to every
+/// process started before it: a full mesh that needs no scouting, with one
+/// opener per pair. (When both ends of a pair open links to each other at
+/// once and links authenticate, Zenoh can refuse both.) A process that
+/// restarts opens its links again; those opened to it are reopened by
+/// their openers, which retry their configured endpoints.
 pub fn loopback(cfg: &RunConfig) -> Vec<Proc> {
     let mut names = services(cfg);
     names.push(("launcher", "launcher".into()));
@@ -45,7 +49,7 @@ pub fn loopback(cfg: &RunConfig) -> Vec<Proc> {
             service: service.to_string(),
             name: name.clone(),
             listen: endpoint(i),
-            connect: (0..names.len()).filter(|&j| j != i).map(endpoint).chain(cfg.zenoh.connect.iter().cloned()).collect(),
+            connect: (0..i).map(endpoint).chain(cfg.zenoh.connect.iter().cloned()).collect(),
             metrics_addr: format!("127.0.0.1:{}", cfg.zenoh.metrics_base_port as usize + i),
         })
         .collect()
@@ -57,13 +61,15 @@ mod tests {
     use roved_runtime::config::Method;
 
     #[test]
-    fn full_mesh_without_self_and_distinct_ports() {
+    fn every_pair_is_linked_once_by_the_later_process_and_ports_are_distinct() {
         let cfg = RunConfig::default();
         let p = loopback(&cfg);
         assert_eq!(p.iter().map(|p| p.name.as_str()).collect::<Vec<_>>(), ["oracle", "router", "learner", "actor", "launcher"]);
-        for x in &p {
-            assert_eq!(x.connect.len(), 4);
-            assert!(!x.connect.contains(&x.listen));
+        for (i, x) in p.iter().enumerate() {
+            for (j, y) in p.iter().enumerate() {
+                let opens = x.connect.contains(&y.listen);
+                assert_eq!(opens, j < i, "{} opens a link to {}: {opens}", x.name, y.name);
+            }
         }
         let mut ports: Vec<_> = p.iter().map(|x| x.metrics_addr.clone()).collect();
         ports.dedup();

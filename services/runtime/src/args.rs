@@ -93,8 +93,8 @@ pub const LOOPBACK_LISTEN: &str = "tcp/127.0.0.1:0";
 
 /// Builds the Zenoh config: the optional base file, then mode and explicit
 /// endpoints (a peer without any listens on loopback only). Multicast scouting is always off (it fails in containers and
-/// is not wanted on loopback); gossip stays on so that peers given one seed
-/// endpoint still form a full mesh.
+/// is not wanted on loopback); gossip stays on, unless `zenoh.gossip` is
+/// false, so that peers given one seed endpoint still form a full mesh.
 pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
     let zerr = |e: Box<dyn std::error::Error + Send + Sync>| StartError::Zenoh(e.to_string());
     let mut config = match &z.config_file {
@@ -105,6 +105,9 @@ pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
     };
     config.insert_json5("mode", &serde_json::to_string(&z.mode).unwrap()).map_err(zerr)?;
     config.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
+    if !z.gossip {
+        config.insert_json5("scouting/gossip/enabled", "false").map_err(zerr)?;
+    }
     // Zenoh reassembles up to 1 GiB per message by default; nothing roved
     // decodes is larger than the wire format's limit, so a larger message
     // is dropped by Zenoh before it is buffered whole.
@@ -163,6 +166,14 @@ mod tests {
         assert_eq!(c.get_json("listen/endpoints").unwrap(), format!("[\"{LOOPBACK_LISTEN}\"]"));
         let client = ZenohSection { mode: "client".into(), ..Default::default() };
         assert_ne!(zenoh_config(&client).unwrap().get_json("listen/endpoints").unwrap(), format!("[\"{LOOPBACK_LISTEN}\"]"));
+    }
+
+    #[test]
+    fn gossip_is_on_unless_turned_off() {
+        let on = zenoh_config(&ZenohSection::default()).unwrap();
+        assert_ne!(on.get_json("scouting/gossip/enabled").unwrap(), "false");
+        let off = zenoh_config(&ZenohSection { gossip: false, ..Default::default() }).unwrap();
+        assert_eq!(off.get_json("scouting/gossip/enabled").unwrap(), "false");
     }
 
     #[test]

@@ -781,6 +781,13 @@ pub struct ZenohSection {
     /// accepts against (and its own password, when ROVED_ZENOH_PASSWORD is
     /// unset). Empty: none (a client needs none).
     pub users_file: String,
+    /// Peers tell each other where they listen and open links to the peers
+    /// they learn of, so that one seed endpoint gives a full mesh. The
+    /// launcher's loopback mesh names every link and turns it off: when two
+    /// authenticating peers open links to each other at once, Zenoh can
+    /// refuse both (the second link's principal differs from the first's)
+    /// and the pair stays unconnected.
+    pub gossip: bool,
 }
 
 impl Default for ZenohSection {
@@ -794,6 +801,7 @@ impl Default for ZenohSection {
             metrics_base_port: 9600,
             auth: false,
             users_file: String::new(),
+            gossip: true,
         }
     }
 }
