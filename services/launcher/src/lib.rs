@@ -1,7 +1,8 @@
 //! The launcher's plain parts: the loopback port plan, the run directory's
-//! files (`metrics.csv`, `summary.json`) and the progress line, and the
-//! checks before and after services run.
+//! files (`metrics.csv`, `summary.json`), following a run (the monitor),
+//! and the checks before services run.
 
+pub mod monitor;
 pub mod plan;
 pub mod preflight;
 pub mod rundir;

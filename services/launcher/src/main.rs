@@ -4,15 +4,15 @@
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
+use roved_launcher::monitor::{self, plot, Monitor};
 use roved_launcher::plan::{loopback, Proc};
-use roved_launcher::rundir::{read_metrics, MetricsCsv, Summary};
-use roved_proto::{EvalResult, Heartbeat, Keys};
+use roved_launcher::rundir::{read_metrics, Summary};
+use roved_proto::Keys;
 use roved_runtime::access::Role;
 use roved_runtime::config::RunConfig;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::process::{Child, Command};
 
@@ -72,6 +72,17 @@ enum Cmd {
         #[arg(long, default_value = "tcp/0.0.0.0:7447", value_delimiter = ',')]
         listen: Vec<String>,
     },
+    /// Follow a run whose services were started elsewhere (a `docker
+    /// compose` deployment): print its progress, write its metrics.csv,
+    /// summary.json and success.png into the run directory. Ends when the
+    /// learner has finished, or on SIGINT/SIGTERM.
+    Monitor {
+        #[command(flatten)]
+        service: roved_runtime::args::ServiceArgs,
+        /// The most labeller replicas followed at once.
+        #[arg(long, default_value_t = 64)]
+        max_replicas: usize,
+    },
     /// Plot eval success of one or more runs into one PNG.
     Report {
         /// Run directories (each with a metrics.csv).
@@ -128,6 +139,7 @@ async fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&roved_runtime::access::zenohd_config(&keys, &users, &path, &listen))?);
             Ok(())
         }
+        Cmd::Monitor { service, max_replicas } => follow(&service, max_replicas).await,
         Cmd::Report { runs, out, venv, threshold } => {
             let labelled: Vec<(String, PathBuf)> =
                 runs.iter().map(|r| (r.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), r.join("metrics.csv"))).collect();
@@ -143,24 +155,53 @@ async fn main() -> anyhow::Result<()> {
     }
 }
 
-/// Plots with the venv's matplotlib (the script ships in the binary).
-fn plot(venv: &Path, out: &Path, runs: &[(String, PathBuf)]) -> anyhow::Result<()> {
-    for (_, csv) in runs {
-        read_metrics(csv).map_err(anyhow::Error::msg)?;
+/// `roved monitor`: follows a deployed run until its learner finishes.
+async fn follow(args: &roved_runtime::args::ServiceArgs, max_replicas: usize) -> anyhow::Result<()> {
+    let cfg = args.load_config()?;
+    let run_dir = args.run_dir(&cfg);
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("run directory {}", run_dir.display()))?;
+    let keys = Keys::new(&cfg.run.name)?;
+    let zconf = roved_runtime::args::session_config(&cfg, Role::Monitor.name(), &roved_runtime::args::process_env)?;
+    let session = zenoh::open(zconf).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    let singletons: Vec<&str> = roved_launcher::plan::services(&cfg).into_iter().map(|(s, _)| s).filter(|s| *s != "labeller").collect();
+    let resume = run_dir.join("metrics.csv").exists();
+    let summary = Summary::deployment(&singletons, max_replicas);
+    let mut mon = Monitor::open(&session, &keys, summary, &run_dir, resume, cfg.run.total_env_steps).await?;
+    println!(
+        "following run {} ({:?} on {}; {}); writing {}",
+        cfg.run.name,
+        cfg.run.method,
+        cfg.env.task,
+        if resume { "resumed" } else { "new" },
+        run_dir.display()
+    );
+    let shutdown = roved_runtime::Shutdown::new();
+    shutdown.on_signals();
+    let mut tick = tokio::time::interval(monitor::TICK);
+    let none = (BTreeMap::new(), BTreeMap::new());
+    loop {
+        tokio::select! {
+            open = mon.next_eval() => {
+                if !open? {
+                    break;
+                }
+            }
+            _ = tick.tick() => {
+                println!("{}", mon.tick());
+                mon.write_summary(&none.0, &none.1)?;
+                if mon.summary().finished("learner") {
+                    println!("the learner has finished");
+                    break;
+                }
+            }
+            _ = shutdown.wait() => { println!("interrupted"); break; }
+        }
     }
-    let script = std::env::temp_dir().join(format!("roved-plot-{}.py", std::process::id()));
-    std::fs::write(&script, include_str!("../python/plot_success.py"))?;
-    let python = venv.join("bin/python");
-    let status = std::process::Command::new(&python)
-        .arg(&script)
-        .arg(out)
-        .args(runs.iter().map(|(l, p)| format!("{l}={}", p.display())))
-        .status()
-        .with_context(|| format!("running {} (make the venv with deploy/setup.sh)", python.display()))?;
-    let _ = std::fs::remove_file(&script);
-    if !status.success() {
-        bail!("plotting failed ({status})");
-    }
+    mon.drain_evals()?;
+    mon.write_summary(&none.0, &none.1)?;
+    mon.plot(Path::new(&cfg.python.venv), &cfg.run.name);
+    drop(mon);
+    let _ = session.close().await;
     Ok(())
 }
 
@@ -190,12 +231,6 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         }
         _ => {}
     }
-    // Wall time carries on across resumes.
-    let wall_before = std::fs::read_to_string(run_dir.join("summary.json"))
-        .ok()
-        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
-        .and_then(|v| v["wall_s"].as_f64())
-        .unwrap_or(0.0);
     std::fs::create_dir_all(run_dir.join("logs"))?;
     // Absolute paths, so that services can run from anywhere.
     cfg.python.venv = std::fs::canonicalize(&cfg.python.venv)
@@ -224,20 +259,8 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     own.zenoh.connect = monitor[0].connect.clone();
     let zconf = roved_runtime::args::session_config(&own, Role::Monitor.name(), &roved_runtime::args::process_env)?;
     let session = zenoh::open(zconf).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    let summary = Arc::new(Mutex::new(Summary::new(services.iter().map(|p| (p.name.clone(), p.service.clone())))));
-    let s = summary.clone();
-    let _hb = session
-        .declare_subscriber(keys.status_all())
-        .callback(move |sample| {
-            if let Ok(hb) = roved_proto::decode::<Heartbeat>(&sample.payload().to_bytes()) {
-                lock(&s).observe(hb);
-            }
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let evals = session.declare_subscriber(keys.eval()).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    let metrics_path = run_dir.join("metrics.csv");
-    let mut csv = if mode == Mode::Resume && metrics_path.exists() { MetricsCsv::append(&metrics_path)? } else { MetricsCsv::create(&metrics_path)? };
+    let summary = Summary::new(services.iter().map(|p| (p.name.clone(), p.service.clone())));
+    let mut mon = Monitor::open(&session, &keys, summary, &run_dir, mode == Mode::Resume, cfg.run.total_env_steps).await?;
 
     let mut running = Vec::new();
     for p in services {
@@ -245,12 +268,9 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     }
     println!("run {} ({:?} on {}): {} services started; logs in {}", cfg.run.name, cfg.run.method, cfg.env.task, running.len(), run_dir.join("logs").display());
 
-    let started = Instant::now() - Duration::from_secs_f64(wall_before);
     let shutdown = roved_runtime::Shutdown::new();
     shutdown.on_signals();
-    let mut tick = tokio::time::interval(Duration::from_secs(5));
-    let mut last_eval: Option<EvalResult> = None;
-    let mut last_steps = (0.0, Instant::now());
+    let mut tick = tokio::time::interval(monitor::TICK);
     let mut failure = None;
     // Services that exited with code 0, and when.
     let mut left: Vec<(String, Instant)> = Vec::new();
@@ -261,27 +281,15 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     let mut due: Vec<(String, Instant)> = Vec::new();
     loop {
         tokio::select! {
-            s = evals.recv_async() => {
-                let Ok(s) = s else { break };
-                if let Some(e) = record_eval(&s, &mut csv, &summary, started)? {
-                    last_eval = Some(e);
+            open = mon.next_eval() => {
+                if !open? {
+                    break;
                 }
             }
             _ = tick.tick() => {
-                let sm = lock(&summary);
+                println!("{}", mon.tick());
+                let sm = mon.summary();
                 let steps = sm.figure("actor", "env_steps").unwrap_or(0.0);
-                let rate = (steps - last_steps.0) / last_steps.1.elapsed().as_secs_f64().max(1e-9);
-                last_steps = (steps, Instant::now());
-                let eval = last_eval.as_ref().map(|e| format!("{:.2} @{}", e.success_rate, e.env_steps)).unwrap_or_else(|| "-".into());
-                let oracle = match (sm.figure("oracle", "oracle_used"), sm.figure("oracle", "oracle_budget")) {
-                    (Some(u), Some(b)) => format!("{u}/{b}"),
-                    _ => "-".into(),
-                };
-                println!(
-                    "[{:>6.0}s] steps {}/{} | updates {} | eval success {} | oracle labels {} | {:.0} steps/s",
-                    started.elapsed().as_secs_f64(), steps, cfg.run.total_env_steps,
-                    sm.figure("learner", "updates").unwrap_or(0.0), eval, oracle, rate
-                );
                 let done = sm.finished("learner");
                 let all_sent = sm.figure("learner", "received").unwrap_or(0.0).max(steps) >= cfg.run.total_env_steps as f64;
                 drop(sm);
@@ -346,37 +354,19 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
         }
     }
     // Collect the final eval that may still be in flight.
-    while let Ok(Some(s)) = evals.try_recv() {
-        record_eval(&s, &mut csv, &summary, started)?;
-    }
+    mon.drain_evals()?;
     tokio::time::sleep(Duration::from_millis(1500)).await; // last heartbeats
     let exits = stop_all(running, exits).await;
-    let wall = started.elapsed().as_secs_f64();
-    let json = lock(&summary).to_json(wall, &exits, &restarts);
-    std::fs::write(run_dir.join("summary.json"), serde_json::to_string_pretty(&json)?)?;
+    mon.write_summary(&exits, &restarts)?;
+    let wall = mon.wall_s();
+    mon.plot(Path::new(&cfg.python.venv), &cfg.run.name);
+    drop(mon);
     let _ = session.close().await;
-    let png = run_dir.join("success.png");
-    match plot(Path::new(&cfg.python.venv), &png, &[(cfg.run.name.clone(), run_dir.join("metrics.csv"))]) {
-        Ok(()) => println!("plot: {}", png.display()),
-        Err(e) => eprintln!("no plot: {e:#}"),
-    }
     println!("run directory: {} ({wall:.0} s)", run_dir.display());
     if let Some(f) = failure {
         bail!(f);
     }
     Ok(())
-}
-
-/// Writes an evaluation sample as a `metrics.csv` row, with the oracle
-/// labels used so far; an undecodable sample is skipped.
-fn record_eval(s: &zenoh::sample::Sample, csv: &mut MetricsCsv, summary: &Mutex<Summary>, started: Instant) -> anyhow::Result<Option<EvalResult>> {
-    let Ok(e) = roved_proto::decode::<EvalResult>(&s.payload().to_bytes()) else { return Ok(None) };
-    let sm = lock(summary);
-    let used = sm.figure("oracle", "oracle_used").unwrap_or(0.0) as u64;
-    let vle: Vec<Option<f64>> = roved_launcher::rundir::VLE_FIGURES.iter().map(|(svc, f)| sm.figure(svc, f)).collect();
-    drop(sm);
-    csv.row(&e, used, started.elapsed().as_secs_f64(), &vle)?;
-    Ok(Some(e))
 }
 
 fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, cfg: &RunConfig) -> anyhow::Result<Running> {
@@ -493,10 +483,4 @@ async fn stop_all(running: Vec<Running>, mut exits: BTreeMap<String, Option<i32>
         exits.insert(r.name, code);
     }
     exits
-}
-
-/// The run's summary, also after a panic elsewhere poisoned its lock (it
-/// holds plain figures, usable as they are).
-fn lock(summary: &Mutex<Summary>) -> std::sync::MutexGuard<'_, Summary> {
-    summary.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }

@@ -109,14 +109,20 @@ pub fn report_line(name: &str, rows: &[Row], threshold: f64) -> String {
 
 pub const REPORT_HEADER: &str = "| run | env steps | final success | best success | first >= threshold (steps / wall / labels) | oracle labels | wall s |\n| --- | --- | --- | --- | --- | --- | --- |";
 
-/// The latest heartbeat of each service the launcher started, as written
-/// to `summary.json`.
+/// The service that runs as replicas with instance names of their own.
+pub const REPLICATED: &str = "labeller";
+
+/// The latest heartbeat of each service of the run, as written to
+/// `summary.json`.
 #[derive(Default)]
 pub struct Summary {
     pub latest: BTreeMap<String, Heartbeat>,
-    /// Instance name to service of every process the launcher started.
+    /// Instance name to service of every process the run is known to have.
     known: BTreeMap<String, String>,
-    /// Heartbeats of instances the launcher did not start.
+    /// How many labeller replicas of other names are kept (a deployment's,
+    /// whose replicas are named by their hosts).
+    max_replicas: usize,
+    /// Heartbeats of instances that are not the run's.
     pub refused: u64,
 }
 
@@ -126,12 +132,27 @@ impl Summary {
         Summary { known: instances.into_iter().collect(), ..Default::default() }
     }
 
-    /// Keeps the latest heartbeat per instance the launcher started (each
-    /// singleton's instance is named after its service, `learner`,
-    /// `actor`, ..., replicas `labeller-<i>`); any other is counted and
-    /// dropped, so foreign peers cannot grow the summary.
+    /// A summary of a deployment: each of `singletons` with its instance
+    /// named after its service, and up to `max_replicas` labeller replicas
+    /// of any other names.
+    pub fn deployment(singletons: &[&str], max_replicas: usize) -> Self {
+        Summary { known: singletons.iter().map(|s| (s.to_string(), s.to_string())).collect(), max_replicas, ..Default::default() }
+    }
+
+    /// Keeps the latest heartbeat per known instance (each singleton's is
+    /// named after its service, `learner`, `actor`, ...; the launcher's
+    /// replicas `labeller-<i>`) and per replica within the deployment's
+    /// limit; any other is counted and dropped, so foreign peers cannot
+    /// grow the summary.
     pub fn observe(&mut self, hb: Heartbeat) {
-        if self.known.get(&hb.instance) != Some(&hb.service) {
+        let known = self.known.get(&hb.instance) == Some(&hb.service);
+        let replica = hb.service == REPLICATED
+            && !self.known.contains_key(&hb.instance)
+            && match self.latest.get(&hb.instance) {
+                Some(seen) => seen.service == REPLICATED,
+                None => self.latest.values().filter(|h| h.service == REPLICATED && !self.known.contains_key(&h.instance)).count() < self.max_replicas,
+            };
+        if !known && !replica {
             self.refused += 1;
             return;
         }
@@ -179,6 +200,25 @@ mod tests {
         s.observe(hb("actor", "learner"));
         assert_eq!((s.latest.len(), s.refused), (2, 2001));
         assert_eq!(s.figure("learner", "x"), Some(1.0));
+    }
+
+    #[test]
+    fn a_deployment_keeps_its_singletons_and_replicas_up_to_the_limit() {
+        let mut s = Summary::deployment(&["learner", "actor"], 3);
+        let hb =
+            |service: &str, instance: &str| Heartbeat { service: service.into(), instance: instance.into(), uptime_s: 1.0, figures: vec![], finished: false };
+        s.observe(hb("learner", "learner"));
+        for i in 0..10 {
+            s.observe(hb("labeller", &format!("c0ffee{i}")));
+        }
+        // A replica seen before is kept up to date; one named like a
+        // singleton is not a replica.
+        s.observe(hb("labeller", "c0ffee0"));
+        s.observe(hb("labeller", "actor"));
+        s.observe(hb("router", "c0ffee1"));
+        assert_eq!(s.latest.keys().collect::<Vec<_>>(), ["c0ffee0", "c0ffee1", "c0ffee2", "learner"]);
+        assert_eq!(s.refused, 9);
+        assert_eq!(s.latest["c0ffee1"].service, "labeller");
     }
 
     #[test]

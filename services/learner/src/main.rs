@@ -31,6 +31,11 @@ struct Args {
     /// Continue from the run directory's `checkpoints/latest`.
     #[arg(long)]
     resume: bool,
+    /// Continue from `checkpoints/latest` when the run directory has one,
+    /// else start the run: what a container restarted by its policy, or
+    /// brought up again on the same run volume, needs.
+    #[arg(long, env = "ROVED_RESUME_IF_SAVED")]
+    resume_if_saved: bool,
 }
 
 type Figures = Arc<Mutex<(Vec<(String, f64)>, bool)>>;
@@ -104,7 +109,11 @@ async fn main() -> anyhow::Result<()> {
     let checkpoints = svc.run_dir.join("checkpoints");
     let journal_path = checkpoints.join("labels.journal");
     let (mut journal, rounds) = Journal::open(&journal_path).with_context(|| format!("label journal {}", journal_path.display()))?;
-    if args.resume {
+    let saved = checkpoints.join("latest/state.json").exists();
+    if args.resume_if_saved {
+        tracing::info!(run_dir = %svc.run_dir.display(), "{}", if saved { "a checkpoint is saved: resuming" } else { "no checkpoint saved: a new run" });
+    }
+    if args.resume || (args.resume_if_saved && saved) {
         let latest = checkpoints.join("latest");
         learner.load_checkpoint(&latest).with_context(|| format!("resuming from {}", latest.display()))?;
         tracing::info!(steps = learner.processed(), updates = learner.sac().updates(), prefs = learner.prefs().len(), "resumed from {}", latest.display());

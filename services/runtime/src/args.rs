@@ -87,6 +87,9 @@ impl ServiceArgs {
 /// and room for Zenoh's own headers.
 pub const MAX_ZENOH_MESSAGE: usize = roved_proto::MAX_MESSAGE_BYTES + 64 * 1024;
 
+/// How long a client tries to reach its router before it stops.
+pub const CLIENT_CONNECT_TIMEOUT_MS: u64 = 30_000;
+
 /// Where a peer listens when neither `--listen`, `zenoh.listen` nor a
 /// Zenoh config file says: loopback only, a port the system picks.
 pub const LOOPBACK_LISTEN: &str = "tcp/127.0.0.1:0";
@@ -121,6 +124,11 @@ pub fn zenoh_config(z: &ZenohSection) -> Result<zenoh::Config, StartError> {
     }
     if !z.connect.is_empty() {
         config.insert_json5("connect/endpoints", &serde_json::to_string(&z.connect).unwrap()).map_err(zerr)?;
+    }
+    if z.mode == "client" {
+        // A client started with (or before) its router keeps trying for a
+        // while, instead of Zenoh's single attempt.
+        config.insert_json5("connect/timeout_ms", &CLIENT_CONNECT_TIMEOUT_MS.to_string()).map_err(zerr)?;
     }
     Ok(config)
 }
@@ -166,6 +174,13 @@ mod tests {
         assert_eq!(c.get_json("listen/endpoints").unwrap(), format!("[\"{LOOPBACK_LISTEN}\"]"));
         let client = ZenohSection { mode: "client".into(), ..Default::default() };
         assert_ne!(zenoh_config(&client).unwrap().get_json("listen/endpoints").unwrap(), format!("[\"{LOOPBACK_LISTEN}\"]"));
+    }
+
+    #[test]
+    fn a_client_keeps_trying_to_reach_its_router() {
+        let client = ZenohSection { mode: "client".into(), connect: vec!["tcp/zenohd:7447".into()], ..Default::default() };
+        let timeout = zenoh_config(&client).unwrap().get_json("connect/timeout_ms").unwrap();
+        assert!(timeout.contains(&CLIENT_CONNECT_TIMEOUT_MS.to_string()), "{timeout}");
     }
 
     #[test]
