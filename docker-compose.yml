@@ -30,7 +30,7 @@ services:
   zenohd:
     image: roved-zenohd:latest
     restart: unless-stopped
-    ports: ["7447:7447"]
+    ports: ["${ROVED_ZENOHD_PORT:-7447}:7447"]
 
   oracle:
     <<: *roved
@@ -81,7 +81,7 @@ services:
   prometheus:
     image: roved-prometheus:latest
     restart: unless-stopped
-    ports: ["9090:9090"]
+    ports: ["${ROVED_PROMETHEUS_PORT:-9090}:9090"]
 
 volumes:
   runs:

@@ -22,10 +22,15 @@
 # builds whose layers Docker caches. A re-run with nothing changed takes
 # seconds. Images hold no secret and no run data.
 #
-# Usage: deploy/docker/build.sh   (after `cargo build --release`, which
-# deploy/setup.sh does)
+# Usage: deploy/docker/build.sh [--profile release|debug]   (after that
+# profile's `cargo build --workspace --bins`; deploy/setup.sh builds release)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+# --profile debug puts target/debug's binaries in the image (this
+# workspace's dev profile is optimised; the test suite builds it anyway).
+profile=release
+if [ "${1:-}" = "--profile" ]; then profile=$2; fi
+case "$profile" in release|debug) ;; *) echo "usage: deploy/docker/build.sh [--profile release|debug]" >&2; exit 2 ;; esac
 root=$(pwd)
 work=target/docker
 mkdir -p "$work"
@@ -78,15 +83,17 @@ fi
 #    load the image's libpython3.11, the same ABI).
 bins=(roved roved-actor roved-learner roved-router roved-oracle roved-labeller roved-vle)
 for b in "${bins[@]}"; do
-  [ -x "target/release/$b" ] || { echo "docker/build: target/release/$b is missing: run cargo build --release --workspace --bins (deploy/setup.sh)" >&2; exit 1; }
+  [ -x "target/$profile/$b" ] || { echo "docker/build: target/$profile/$b is missing: run cargo build --workspace --bins$([ "$profile" = release ] && echo " --release")" >&2; exit 1; }
 done
 ctx="$work/context"
 mkdir -p "$ctx/bin"
 for b in "${bins[@]}"; do
-  # Re-stripped only when the binary changed, so that an unchanged build
-  # keeps Docker's cached layer.
-  if [ ! -e "$ctx/bin/$b" ] || [ "target/release/$b" -nt "$ctx/bin/$b" ]; then
-    objcopy --strip-debug "target/release/$b" "$ctx/bin/$b.tmp" && mv "$ctx/bin/$b.tmp" "$ctx/bin/$b"
+  # Re-stripped only when the binary changed (another profile's counts as
+  # changed), so that an unchanged build keeps Docker's cached layer.
+  sum=$(sha256sum "target/$profile/$b" | cut -d' ' -f1)
+  if [ ! -e "$ctx/bin/$b" ] || [ "$(cat "$work/sums/$b" 2>/dev/null)" != "$sum" ]; then
+    objcopy --strip-debug "target/$profile/$b" "$ctx/bin/$b.tmp" && mv "$ctx/bin/$b.tmp" "$ctx/bin/$b"
+    mkdir -p "$work/sums" && echo "$sum" >"$work/sums/$b"
   fi
 done
 rm -rf "$ctx/weights" "$ctx/deploy"
@@ -109,10 +116,15 @@ fi
 # 4. The images, with Docker's layer cache.
 build() { # image dockerfile context
   log "docker build $1"
-  DOCKER_BUILDKIT=0 docker build -q -t "$1" -f "$2" "$3" >/dev/null
+  # The legacy builder: this engine has no BuildKit client (buildx), and
+  # nothing here needs one. Its deprecation notice goes to the log.
+  DOCKER_BUILDKIT=0 docker build -q -t "$1" -f "$2" "$3" >"$work/build-${1%%:*}.log" 2>&1 \
+    || { cat "$work/build-${1%%:*}.log" >&2; exit 1; }
 }
 build roved:latest deploy/docker/Dockerfile.roved "$ctx"
 build roved-zenohd:latest deploy/docker/Dockerfile.zenohd "$zctx"
 build roved-prometheus:latest deploy/docker/Dockerfile.prometheus deploy/prometheus
+# Runtime images of earlier inputs, and untagged layers, go.
+docker images --format '{{.Repository}}:{{.Tag}}' | grep '^roved-runtime:' | grep -v -e ":latest$" -e ":$runtime_hash$" | xargs -r docker rmi >/dev/null
 docker image prune -f >/dev/null
 docker images --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep '^roved' | sort

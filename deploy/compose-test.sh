@@ -1,0 +1,102 @@
+#!/usr/bin/env bash
+# The compose deployment end to end, on this machine's Docker engine:
+# builds the images, brings up a tiny ROVED run (deploy/compose-test.toml)
+# with 2 labeller replicas, checks through Prometheus's HTTP API that the
+# oracle was queried and that both replicas embed frames, scales to 3
+# replicas mid-run, kills one, and at the end checks from the run volume
+# that no frame was lost or embedded twice and that the budget held.
+# Skipped, saying so, where no Docker engine answers.
+#
+# Usage: deploy/compose-test.sh [--profile debug|release]
+#   (the binaries of that cargo profile go into the image; default release)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+profile=release
+[ "${1:-}" = "--profile" ] && profile=$2
+
+if ! docker info >/dev/null 2>&1; then
+  echo "compose-test: SKIPPED: no Docker engine answers (docker info failed)"
+  exit 0
+fi
+command -v docker-compose >/dev/null || { echo "compose-test: docker-compose is missing (apt-get install docker-compose)" >&2; exit 1; }
+
+deploy/docker/build.sh --profile "$profile"
+
+project=rovedtest
+export ROVED_CONFIG=deploy/compose-test.toml ROVED_RUN=compose-test
+export ROVED_PROMETHEUS_PORT=${ROVED_PROMETHEUS_PORT:-19090} ROVED_ZENOHD_PORT=${ROVED_ZENOHD_PORT:-17447}
+compose() { docker-compose -p "$project" "$@"; }
+prom="http://127.0.0.1:$ROVED_PROMETHEUS_PORT"
+fail() {
+  echo "compose-test: FAILED: $*" >&2
+  compose ps >&2 || true
+  compose logs --tail=30 >&2 || true
+  compose down -v >/dev/null 2>&1 || true
+  exit 1
+}
+# query EXPR -> the number of series it returns, then their values (space separated)
+query() {
+  curl -sf --get --data-urlencode "query=$1" "$prom/api/v1/query" \
+    | python3 -c 'import json,sys; r=json.load(sys.stdin)["data"]["result"]; print(len(r), *[s["value"][1] for s in r])'
+}
+# wait_for SECONDS DESCRIPTION COMMAND...: polls COMMAND until it succeeds
+wait_for() {
+  local t=$1 what=$2; shift 2
+  for _ in $(seq "$t"); do "$@" >/dev/null 2>&1 && return 0; sleep 1; done
+  fail "$what (waited $t s)"
+}
+count_at_least() { # EXPR N: EXPR returns at least N series, each > 0
+  local out; out=$(query "$1") || return 1
+  python3 -c 'import sys; n,*v=sys.argv[2].split(); sys.exit(not (int(n) >= int(sys.argv[1]) and all(float(x) > 0 for x in v)))' "$2" "$out"
+}
+
+compose down -v >/dev/null 2>&1 || true
+started=$(date +%s)
+compose up -d --scale labeller=2 >/dev/null 2>&1 || fail "docker-compose up"
+
+wait_for 120 "Prometheus scrapes 2 labeller replicas" count_at_least 'up{compose_service="labeller"} == 1' 2
+wait_for 180 "both replicas embed frames" count_at_least 'rate(roved_labeller_frames_total[20s])' 2
+wait_for 180 "the oracle answers queries" count_at_least 'sum(roved_oracle_queries_total{outcome="answered"})' 1
+echo "compose-test: oracle queried, 2 replicas embedding ($(( $(date +%s) - started )) s)"
+
+compose up -d --no-recreate --scale labeller=3 >/dev/null 2>&1 || fail "scaling to 3 labeller replicas"
+wait_for 60 "Prometheus scrapes 3 labeller replicas" count_at_least 'up{compose_service="labeller"} == 1' 3
+wait_for 120 "the third replica embeds frames" count_at_least 'rate(roved_labeller_frames_total[20s])' 3
+victim=$(compose ps -q labeller | head -1)
+docker kill "$victim" >/dev/null
+echo "compose-test: scaled to 3 replicas and killed one ($(( $(date +%s) - started )) s)"
+
+# Every recording rule returns data.
+for rule in $(python3 -c 'import re,sys; print(" ".join(re.findall(r"record: (\S+)", open(sys.argv[1]).read())))' deploy/prometheus/roved-rules.yml); do
+  wait_for 60 "recording rule $rule returns data" count_at_least "$rule" 1
+done
+
+monitor=$(compose ps -q monitor)
+code=$(timeout 600 docker wait "$monitor") || fail "the run did not end within 10 minutes"
+[ "$code" = 0 ] || fail "the monitor exited with $code"
+echo "compose-test: the run ended ($(( $(date +%s) - started )) s)"
+
+# The run volume: every frame embedded once, the budget held, the files the
+# monitor writes.
+docker run --rm -v "${project}_runs:/runs:ro" --entrypoint python3 roved:latest - <<'PY' || fail "the run's files"
+import json, sys
+run = "/runs/compose-test"
+s = json.load(open(f"{run}/summary.json"))["services"]
+learner, steps = s["learner"]["figures"], 8000
+checks = {
+    "learner finished": s["learner"]["finished"],
+    "every step received": learner["received"] == steps,
+    "every frame embedded": learner["embedded"] == steps and learner["embedding_missing"] == 0,
+    "no frame embedded twice": learner["embedding_duplicates"] == 0,
+    "budget held": 0 < learner["oracle_used"] <= 60,
+    "one ledger record per label used": sum(1 for _ in open(f"{run}/oracle-ledger.jsonl")) == s["oracle"]["figures"]["oracle_used"] == learner["oracle_used"],
+    "metrics.csv has the evaluations": sum(1 for _ in open(f"{run}/metrics.csv")) >= 1 + steps // 1000,
+    "success.png written": open(f"{run}/success.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n",
+    "labeller replicas seen": sum(1 for v in s if v not in ("learner", "actor", "router", "oracle")) >= 3,
+}
+bad = [k for k, ok in checks.items() if not ok]
+print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", {k: learner.get(k) for k in ("received", "embedded", "embedding_duplicates", "oracle_used")})
+sys.exit(1 if bad else 0)
+PY
+compose down -v >/dev/null 2>&1
+echo "compose-test: passed in $(( $(date +%s) - started )) s"
