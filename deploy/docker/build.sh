@@ -125,6 +125,6 @@ build roved:latest deploy/docker/Dockerfile.roved "$ctx"
 build roved-zenohd:latest deploy/docker/Dockerfile.zenohd "$zctx"
 build roved-prometheus:latest deploy/docker/Dockerfile.prometheus deploy/prometheus
 # Runtime images of earlier inputs, and untagged layers, go.
-docker images --format '{{.Repository}}:{{.Tag}}' | grep '^roved-runtime:' | grep -v -e ":latest$" -e ":$runtime_hash$" | xargs -r docker rmi >/dev/null
+docker images --format '{{.Repository}}:{{.Tag}}' | grep '^roved-runtime:' | { grep -v -e ':latest$' -e ":$runtime_hash$" || true; } | xargs -r docker rmi >/dev/null
 docker image prune -f >/dev/null
 docker images --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep '^roved' | sort
