@@ -3,8 +3,10 @@
 # builds the images, brings up a tiny ROVED run (deploy/compose-test.toml)
 # with 2 labeller replicas, checks through Prometheus's HTTP API that the
 # oracle was queried and that both replicas embed frames, scales to 3
-# replicas mid-run, kills one, and at the end checks from the run volume
-# that no frame was lost or embedded twice and that the budget held.
+# replicas mid-run and kills one, crashes the oracle gateway (restarted by
+# its policy), and at the end
+# checks from the run volume that no frame was lost or embedded twice and
+# that no query was charged twice.
 # Skipped, saying so, where no Docker engine answers.
 #
 # Usage: deploy/compose-test.sh [--profile debug|release]
@@ -62,13 +64,36 @@ echo "compose-test: oracle queried, 2 replicas embedding ($(( $(date +%s) - star
 compose up -d --no-recreate --scale labeller=3 >/dev/null 2>&1 || fail "scaling to 3 labeller replicas"
 wait_for 60 "Prometheus scrapes 3 labeller replicas" count_at_least 'up{compose_service="labeller"} == 1' 3
 wait_for 120 "the third replica embeds frames" count_at_least 'rate(roved_labeller_frames_total[20s])' 3
-victim=$(compose ps -q labeller | head -1)
+victim=$(compose ps -q labeller | sed -n 1p)  # sed reads all: no SIGPIPE under pipefail
 docker kill "$victim" >/dev/null
 echo "compose-test: scaled to 3 replicas and killed one ($(( $(date +%s) - started )) s)"
 
+# log_has SERVICE TEXT: the service's container has logged TEXT.
+log_has() { docker logs "$(compose ps -q "$1")" 2>&1 | grep -q "$2"; }
+# log_count SERVICE TEXT N: ... at least N times (a restarted container keeps its log).
+log_count() { [ "$(docker logs "$(compose ps -q "$1")" 2>&1 | grep -c "$2")" -ge "$3" ]; }
+# The actor's env steps in the monitor's summary.json.
+actor_steps() {
+  docker run --rm -v "${project}_runs:/runs:ro" --entrypoint python3 roved:latest -c \
+    'import json; print(int(json.load(open("/runs/compose-test/summary.json"))["services"]["actor"]["figures"]["env_steps"]))'
+}
+steps_beyond() { [ "$(actor_steps)" -gt "$1" ]; }
+
+# crash SERVICE: SIGKILL of the service's process inside its container. (A
+# `docker kill` is a stop by hand, after which Docker ignores the restart
+# policy; a process that dies is what the policy is for.)
+crash() { docker exec "$(compose ps -q "$1")" sh -c "kill -KILL \$(pidof roved-$1)"; }
+
+crash oracle
+wait_for 60 "the crashed oracle gateway is restarted" log_count oracle "oracle ready" 2
+echo "compose-test: crashed the oracle gateway, restarted by its policy ($(( $(date +%s) - started )) s)"
+at=$(actor_steps)
+wait_for 120 "steps go on after the restart" steps_beyond "$at"
+
 # Every recording rule returns data.
+returns_data() { local out; out=$(query "$1") && [ "${out%% *}" -ge 1 ]; }
 for rule in $(python3 -c 'import re,sys; print(" ".join(re.findall(r"record: (\S+)", open(sys.argv[1]).read())))' deploy/prometheus/roved-rules.yml); do
-  wait_for 60 "recording rule $rule returns data" count_at_least "$rule" 1
+  wait_for 60 "recording rule $rule returns data" returns_data "$rule"
 done
 
 monitor=$(compose ps -q monitor)
@@ -78,10 +103,14 @@ echo "compose-test: the run ended ($(( $(date +%s) - started )) s)"
 
 # The run volume: every frame embedded once, the budget held, the files the
 # monitor writes.
-docker run --rm -v "${project}_runs:/runs:ro" --entrypoint python3 roved:latest - <<'PY' || fail "the run's files"
+docker run -i --rm -v "${project}_runs:/runs:ro" --entrypoint python3 roved:latest - <<'PY' || fail "the run's files"
 import json, sys
 run = "/runs/compose-test"
 s = json.load(open(f"{run}/summary.json"))["services"]
+def comparison(r):  # both segments, either order, with what they held when judged
+    k, ret = r["key"], r.get("returns") or [None, None]
+    return tuple(sorted([(json.dumps(k["left"], sort_keys=True), ret[0]), (json.dumps(k["right"], sort_keys=True), ret[1])], key=str))
+ledger = [comparison(json.loads(line)) for line in open(f"{run}/oracle-ledger.jsonl")]
 learner, steps = s["learner"]["figures"], 8000
 checks = {
     "learner finished": s["learner"]["finished"],
@@ -89,7 +118,8 @@ checks = {
     "every frame embedded": learner["embedded"] == steps and learner["embedding_missing"] == 0,
     "no frame embedded twice": learner["embedding_duplicates"] == 0,
     "budget held": 0 < learner["oracle_used"] <= 60,
-    "one ledger record per label used": sum(1 for _ in open(f"{run}/oracle-ledger.jsonl")) == s["oracle"]["figures"]["oracle_used"] == learner["oracle_used"],
+    "no comparison charged twice": len(ledger) == len(set(ledger)),
+    "one ledger record per label used": len(ledger) == s["oracle"]["figures"]["oracle_used"] == learner["oracle_used"],
     "metrics.csv has the evaluations": sum(1 for _ in open(f"{run}/metrics.csv")) >= 1 + steps // 1000,
     "success.png written": open(f"{run}/success.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n",
     "labeller replicas seen": sum(1 for v in s if v not in ("learner", "actor", "router", "oracle")) >= 3,

@@ -59,7 +59,7 @@ fn send_hostile(session: &zenoh::Session, name: &str) -> Vec<(u16, &'static str,
     let snapshot = WeightSnapshot { kind: ModelKind::Policy, version: u64::MAX, env_steps: 0, tensors: vec![] };
     session.put(keys.policy_weights(), encode(&snapshot)).wait().unwrap();
     // A run control letting the actor run past the run's length.
-    let control = roved_proto::RunControl { allowed_env_steps: u64::MAX, start_seq: 0, start_episode: 0, stop: false };
+    let control = roved_proto::RunControl { allowed_env_steps: u64::MAX, start_seq: 0, start_episode: 0, stop: false, learner_epoch: 1 };
     session.put(keys.control(), encode(&control)).wait().unwrap();
     // A pair of one-step segments, twice: never asked, never charged.
     let short = SegmentPair { pair_id: 9_999, left: SegmentRef { actor: 0, start_seq: 0, len: 1 }, right: SegmentRef { actor: 0, start_seq: 5, len: 1 } };
@@ -383,7 +383,7 @@ fn a_run_with_authentication_on_trains_and_a_peer_without_credentials_cannot_sto
     // A peer with no credentials connects to every service and says stop.
     let session = garbage_session(&run);
     let keys = roved_proto::Keys::new("auth").unwrap();
-    let stop = roved_proto::RunControl { allowed_env_steps: 3000, start_seq: 0, start_episode: 0, stop: true };
+    let stop = roved_proto::RunControl { allowed_env_steps: 3000, start_seq: 0, start_episode: 0, stop: true, learner_epoch: 1 };
     for _ in 0..20 {
         session.put(keys.control(), roved_proto::encode(&stop)).wait().unwrap();
         std::thread::sleep(Duration::from_millis(100));

@@ -448,6 +448,11 @@ pub struct RunControl {
     pub start_episode: u64,
     /// The run is over: finish and exit.
     pub stop: bool,
+    /// Names the learner process that sent it (new at every start). An
+    /// actor that sees it change has a new learner, perhaps resumed from
+    /// an earlier checkpoint, which expects the steps from its own
+    /// `start_seq`: the actor stops, and one started anew goes on there.
+    pub learner_epoch: u64,
 }
 
 /// Periodic status of a service, for the launcher's progress line and logs.

@@ -130,7 +130,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
         &mut f,
     );
     case(ErrorReply { message: "bad".into() }, &mut f);
-    case(RunControl { allowed_env_steps: 1500, start_seq: 0, start_episode: 0, stop: false }, &mut f);
+    case(RunControl { allowed_env_steps: 1500, start_seq: 0, start_episode: 0, stop: false, learner_epoch: 1 }, &mut f);
     case(Heartbeat { service: "learner".into(), instance: "a".into(), uptime_s: 1.5, figures: vec![("updates".into(), 3.0)], finished: false }, &mut f);
 }
 
@@ -156,7 +156,7 @@ fn every_truncation_is_an_error_not_a_panic() {
 
 #[test]
 fn truncation_is_reported_as_truncated() {
-    let bytes = encode(&RunControl { allowed_env_steps: 1_000_000, start_seq: 5, start_episode: 1, stop: false });
+    let bytes = encode(&RunControl { allowed_env_steps: 1_000_000, start_seq: 5, start_episode: 1, stop: false, learner_epoch: 1 });
     assert_eq!(decode::<RunControl>(&bytes[..bytes.len() - 2]), Err(DecodeError::Truncated));
     assert_eq!(decode::<RunControl>(&[]), Err(DecodeError::Truncated));
 }
@@ -165,7 +165,8 @@ fn truncation_is_reported_as_truncated() {
 fn wrong_version_is_refused() {
     #[derive(serde::Serialize)]
     struct Old(u16, RunControl);
-    let bytes = rmp_serde::to_vec(&Old(SCHEMA_VERSION + 1, RunControl { allowed_env_steps: 1, start_seq: 0, start_episode: 0, stop: false })).unwrap();
+    let bytes = rmp_serde::to_vec(&Old(SCHEMA_VERSION + 1, RunControl { allowed_env_steps: 1, start_seq: 0, start_episode: 0, stop: false, learner_epoch: 1 }))
+        .unwrap();
     assert_eq!(decode::<RunControl>(&bytes), Err(DecodeError::UnknownVersion { found: SCHEMA_VERSION + 1, expected: SCHEMA_VERSION }));
 }
 
@@ -178,7 +179,7 @@ fn oversized_input_is_refused_before_decoding() {
 
 #[test]
 fn wrong_type_and_garbage_are_malformed() {
-    let bytes = encode(&RunControl { allowed_env_steps: 1, start_seq: 0, start_episode: 0, stop: true });
+    let bytes = encode(&RunControl { allowed_env_steps: 1, start_seq: 0, start_episode: 0, stop: true, learner_epoch: 1 });
     assert!(matches!(decode::<TransitionBatch>(&bytes), Err(DecodeError::Malformed(_))));
     let garbage: Vec<u8> = (0..255u8).map(|i| i.wrapping_mul(37)).collect();
     assert!(decode::<TransitionBatch>(&garbage).is_err());

@@ -158,7 +158,7 @@ fn valid_messages() -> Vec<Vec<u8>> {
             exhausted: false,
         }),
         encode(&ErrorReply { message: "no".into() }),
-        encode(&RunControl { allowed_env_steps: 10, start_seq: 0, start_episode: 0, stop: false }),
+        encode(&RunControl { allowed_env_steps: 10, start_seq: 0, start_episode: 0, stop: false, learner_epoch: 1 }),
         encode(&Heartbeat { service: "learner".into(), instance: "a".into(), uptime_s: 1.0, figures: vec![("x".into(), 1.0)], finished: false }),
     ]
 }

@@ -24,6 +24,40 @@ pub struct Controls {
     pub start_episode: AtomicU64,
     pub stop: AtomicBool,
     pub weights: Mutex<Option<WeightSnapshot>>,
+    /// The epoch of the learner this actor works for (0: none seen yet).
+    pub learner_epoch: AtomicU64,
+    /// A learner of another epoch has taken over: this actor stops, so that
+    /// one started anew takes the steps from that learner's start.
+    pub superseded: AtomicBool,
+}
+
+impl Controls {
+    /// Takes a (valid) run control; one from a learner other than the one
+    /// this actor started for marks the actor superseded and stopped.
+    pub fn take(&self, rc: &RunControl) -> Take {
+        let first = self.learner_epoch.compare_exchange(0, rc.learner_epoch, Ordering::Relaxed, Ordering::Relaxed);
+        if first.is_err_and(|epoch| epoch != rc.learner_epoch) {
+            self.stop.store(true, Ordering::Relaxed);
+            return if self.superseded.swap(true, Ordering::Relaxed) { Take::Superseded } else { Take::NowSuperseded };
+        }
+        self.allowed_env_steps.fetch_max(rc.allowed_env_steps, Ordering::Relaxed);
+        self.start_seq.store(rc.start_seq, Ordering::Relaxed);
+        self.start_episode.store(rc.start_episode, Ordering::Relaxed);
+        if rc.stop {
+            self.stop.store(true, Ordering::Relaxed);
+        }
+        Take::Taken
+    }
+}
+
+/// What [`Controls::take`] did with a run control.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Take {
+    Taken,
+    /// The first control of a new learner.
+    NowSuperseded,
+    /// Another control of the new learner.
+    Superseded,
 }
 
 /// What the actor sends out.

@@ -6,7 +6,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use roved_actor::actor::{Actor, ControlCheck, Controls, Outgoing, SnapshotCheck};
+use roved_actor::actor::{Actor, ControlCheck, Controls, Outgoing, SnapshotCheck, Take};
 use roved_actor::gt_log::GtLog;
 use roved_proto::{encode, GtLogRequest, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
 use roved_runtime::{Service, ServiceArgs};
@@ -17,6 +17,10 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
+
+/// The exit code of an actor stopped by a new learner (EX_TEMPFAIL): a
+/// supervisor (the launcher, a container's restart policy) starts it again.
+const SUPERSEDED_EXIT: i32 = 75;
 
 #[derive(Parser)]
 #[command(about = "roved actor: real Meta-World with the current policy")]
@@ -63,11 +67,11 @@ async fn main() -> anyhow::Result<()> {
                 rejected.reject(&topic, reason, format_args!("run control allowing {} steps from step {}", rc.allowed_env_steps, rc.start_seq));
                 return;
             }
-            c.allowed_env_steps.fetch_max(rc.allowed_env_steps, Ordering::Relaxed);
-            c.start_seq.store(rc.start_seq, Ordering::Relaxed);
-            c.start_episode.store(rc.start_episode, Ordering::Relaxed);
-            if rc.stop {
-                c.stop.store(true, Ordering::Relaxed);
+            if c.take(&rc) == Take::NowSuperseded {
+                tracing::warn!(
+                    start_seq = rc.start_seq,
+                    "a new learner has taken over the run: stopping, so that an actor started anew takes the steps from its start"
+                );
             }
             n.notify_one();
         })
@@ -141,5 +145,8 @@ async fn main() -> anyhow::Result<()> {
     tokio::time::sleep(Duration::from_millis(200)).await;
     drop((p_tr, p_st, p_ep, p_ev));
     svc.close().await;
+    if controls.superseded.load(Ordering::Relaxed) {
+        std::process::exit(SUPERSEDED_EXIT);
+    }
     Ok(())
 }

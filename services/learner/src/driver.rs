@@ -81,8 +81,17 @@ pub struct Driver<'a> {
     stale_answers: u64,
     started: Instant,
     last_control: Option<Instant>,
+    /// This process's name in its run controls.
+    epoch: u64,
     finished: bool,
     journal: Option<Journal>,
+}
+
+/// A learner process's epoch: the wall clock in nanoseconds at its start
+/// mixed with its pid, never 0 (which an actor reads as "none seen yet").
+fn new_epoch() -> u64 {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    (nanos ^ (u64::from(std::process::id()) << 32)).max(1)
 }
 
 impl<'a> Driver<'a> {
@@ -101,6 +110,7 @@ impl<'a> Driver<'a> {
             stale_answers: 0,
             started: Instant::now(),
             last_control: None,
+            epoch: new_epoch(),
             finished: false,
             journal: None,
         }
@@ -269,7 +279,8 @@ impl<'a> Driver<'a> {
         let now = Instant::now();
         if self.last_control.is_none_or(|t| now.duration_since(t) > Duration::from_millis(100)) {
             let (start_seq, start_episode) = (self.learner.received(), self.learner.next_episode());
-            let control = RunControl { allowed_env_steps: self.learner.allowed_env_steps(), start_seq, start_episode, stop: self.finished };
+            let control =
+                RunControl { allowed_env_steps: self.learner.allowed_env_steps(), start_seq, start_episode, stop: self.finished, learner_epoch: self.epoch };
             out.control(&control);
             self.clock.publish += now.elapsed();
             self.last_control = Some(now);

@@ -220,10 +220,26 @@ fn run_controls_past_the_runs_length_are_refused() {
     let cfg = cfg();
     let check = ControlCheck::new(&cfg);
     let n = cfg.run.total_env_steps;
-    let ok = RunControl { allowed_env_steps: n, start_seq: 10, start_episode: 2, stop: false };
+    let ok = RunControl { allowed_env_steps: n, start_seq: 10, start_episode: 2, stop: false, learner_epoch: 1 };
     assert_eq!(check.refusal(&ok), None);
     assert_eq!(check.refusal(&RunControl { stop: true, ..ok.clone() }), None);
     assert_eq!(check.refusal(&RunControl { allowed_env_steps: u64::MAX, ..ok.clone() }), Some("beyond_horizon"));
     assert_eq!(check.refusal(&RunControl { start_seq: n + 1, ..ok.clone() }), Some("beyond_horizon"));
     assert_eq!(check.refusal(&RunControl { start_episode: n + 1, ..ok }), Some("beyond_horizon"));
+}
+
+#[test]
+fn a_control_from_a_new_learner_stops_the_actor_and_changes_nothing_else() {
+    let c = Controls::default();
+    let first = RunControl { allowed_env_steps: 500, start_seq: 0, start_episode: 0, stop: false, learner_epoch: 7 };
+    assert_eq!(c.take(&first), Take::Taken);
+    assert_eq!(c.take(&RunControl { allowed_env_steps: 900, start_seq: 400, ..first.clone() }), Take::Taken);
+    assert_eq!((c.allowed_env_steps.load(Ordering::Relaxed), c.start_seq.load(Ordering::Relaxed)), (900, 400));
+    assert!(!c.stop.load(Ordering::Relaxed));
+    // A learner resumed from an earlier checkpoint, with a new epoch.
+    let resumed = RunControl { allowed_env_steps: 1200, start_seq: 300, start_episode: 1, stop: false, learner_epoch: 8 };
+    assert_eq!(c.take(&resumed), Take::NowSuperseded);
+    assert_eq!(c.take(&resumed), Take::Superseded);
+    assert!(c.stop.load(Ordering::Relaxed) && c.superseded.load(Ordering::Relaxed));
+    assert_eq!((c.allowed_env_steps.load(Ordering::Relaxed), c.start_seq.load(Ordering::Relaxed)), (900, 400), "the old learner's grant stands");
 }
