@@ -68,8 +68,6 @@ victim=$(compose ps -q labeller | sed -n 1p)  # sed reads all: no SIGPIPE under 
 docker kill "$victim" >/dev/null
 echo "compose-test: scaled to 3 replicas and killed one ($(( $(date +%s) - started )) s)"
 
-# log_has SERVICE TEXT: the service's container has logged TEXT.
-log_has() { docker logs "$(compose ps -q "$1")" 2>&1 | grep -q "$2"; }
 # log_count SERVICE TEXT N: ... at least N times (a restarted container keeps its log).
 log_count() { [ "$(docker logs "$(compose ps -q "$1")" 2>&1 | grep -c "$2")" -ge "$3" ]; }
 # The actor's env steps in the monitor's summary.json.

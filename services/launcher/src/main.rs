@@ -4,7 +4,7 @@
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
-use roved_launcher::monitor::{self, plot, Monitor};
+use roved_launcher::monitor::{plot, Monitor};
 use roved_launcher::plan::{loopback, Proc};
 use roved_launcher::rundir::{read_metrics, Summary};
 use roved_proto::Keys;
@@ -175,27 +175,19 @@ async fn follow(args: &roved_runtime::args::ServiceArgs, max_replicas: usize) ->
         if resume { "resumed" } else { "new" },
         run_dir.display()
     );
-    let shutdown = roved_runtime::Shutdown::new();
-    shutdown.on_signals();
-    let mut tick = tokio::time::interval(monitor::TICK);
     let none = (BTreeMap::new(), BTreeMap::new());
-    loop {
-        tokio::select! {
-            open = mon.next_eval() => {
-                if !open? {
-                    break;
-                }
+    let interrupted = mon
+        .follow(|mon| {
+            mon.write_summary(&none.0, &none.1)?;
+            let done = mon.summary().finished("learner");
+            if done {
+                println!("the learner has finished");
             }
-            _ = tick.tick() => {
-                println!("{}", mon.tick());
-                mon.write_summary(&none.0, &none.1)?;
-                if mon.summary().finished("learner") {
-                    println!("the learner has finished");
-                    break;
-                }
-            }
-            _ = shutdown.wait() => { println!("interrupted"); break; }
-        }
+            Ok(done)
+        })
+        .await?;
+    if interrupted {
+        println!("interrupted");
     }
     mon.drain_evals()?;
     mon.write_summary(&none.0, &none.1)?;
@@ -268,9 +260,6 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     }
     println!("run {} ({:?} on {}): {} services started; logs in {}", cfg.run.name, cfg.run.method, cfg.env.task, running.len(), run_dir.join("logs").display());
 
-    let shutdown = roved_runtime::Shutdown::new();
-    shutdown.on_signals();
-    let mut tick = tokio::time::interval(monitor::TICK);
     let mut failure = None;
     // Services that exited with code 0, and when.
     let mut left: Vec<(String, Instant)> = Vec::new();
@@ -279,79 +268,85 @@ async fn train(mut cfg: RunConfig, mode: Mode, bin_dir: &Path) -> anyhow::Result
     // Restarts made, and those waiting for their backoff.
     let mut restarts: BTreeMap<String, u32> = BTreeMap::new();
     let mut due: Vec<(String, Instant)> = Vec::new();
-    loop {
-        tokio::select! {
-            open = mon.next_eval() => {
-                if !open? {
-                    break;
-                }
-            }
-            _ = tick.tick() => {
-                println!("{}", mon.tick());
-                let sm = mon.summary();
-                let steps = sm.figure("actor", "env_steps").unwrap_or(0.0);
-                let done = sm.finished("learner");
-                let all_sent = sm.figure("learner", "received").unwrap_or(0.0).max(steps) >= cfg.run.total_env_steps as f64;
-                drop(sm);
-                for died in reap(&mut running, &mut exits, &mut left, &run_dir.join("logs")) {
-                    match plan_restart(&died, &cfg, &run_dir, &mut restarts) {
-                        Ok(wait) => {
-                            println!("service {} exited with {}; starting it again in {} s (restart {} of {}); the end of its log:\n  {}",
-                                died.name, died.status, wait.as_secs(), restarts[&died.name], cfg.run.max_restarts, died.last_lines.join("\n  "));
-                            due.push((died.name.clone(), Instant::now() + wait));
-                            if died.name == "learner" {
-                                // The resumed learner starts at its checkpoint:
-                                // a new actor goes on from there.
-                                if let Some(i) = running.iter().position(|r| r.name == "actor") {
-                                    let mut actor = running.remove(i);
-                                    let _ = actor.child.start_kill();
-                                    due.push(("actor".into(), Instant::now() + wait));
-                                }
+    let interrupted = mon
+        .follow(|mon| {
+            let sm = mon.summary();
+            let steps = sm.figure("actor", "env_steps").unwrap_or(0.0);
+            let done = sm.finished("learner");
+            let all_sent = sm.figure("learner", "received").unwrap_or(0.0).max(steps) >= cfg.run.total_env_steps as f64;
+            drop(sm);
+            for died in reap(&mut running, &mut exits, &mut left, &run_dir.join("logs")) {
+                match plan_restart(&died, &cfg, &run_dir, &mut restarts) {
+                    Ok(wait) => {
+                        println!(
+                            "service {} exited with {}; starting it again in {} s (restart {} of {}); the end of its log:\n  {}",
+                            died.name,
+                            died.status,
+                            wait.as_secs(),
+                            restarts[&died.name],
+                            cfg.run.max_restarts,
+                            died.last_lines.join("\n  ")
+                        );
+                        due.push((died.name.clone(), Instant::now() + wait));
+                        if died.name == "learner" {
+                            // The resumed learner starts at its checkpoint:
+                            // a new actor goes on from there.
+                            if let Some(i) = running.iter().position(|r| r.name == "actor") {
+                                let mut actor = running.remove(i);
+                                let _ = actor.child.start_kill();
+                                due.push(("actor".into(), Instant::now() + wait));
                             }
                         }
-                        Err(msg) => failure = Some(msg),
                     }
-                }
-                if failure.is_some() {
-                    break;
-                }
-                let (now, mut started_again) = (Instant::now(), Vec::new());
-                due.retain(|(name, at)| {
-                    let ready = *at <= now;
-                    if ready {
-                        started_again.push(name.clone());
-                    }
-                    !ready
-                });
-                for name in started_again {
-                    let p = services.iter().find(|p| p.name == name).expect("a service of this run");
-                    running.push(spawn(bin_dir, p, &config_path, &run_dir, name == "learner", &cfg)?);
-                    left.retain(|(n, _)| *n != name);
-                    noticed.retain(|n| *n != name);
-                }
-                // A service that exited 0 is done if the run is: the actor
-                // once everything it sent is received, the others once the
-                // learner has finished. Otherwise it left early, whatever
-                // its exit code, noticed after a grace for the last
-                // heartbeats.
-                let needed = |service: &str| if service == "actor" { !all_sent && !done } else { !done };
-                for (service, _) in &left {
-                    if needed(service) && !noticed.contains(service) {
-                        println!("service {service} exited (code 0) before the run's end; see {}", run_dir.join(format!("logs/{service}.log")).display());
-                        noticed.push(service.clone());
-                    }
-                }
-                let early = left.iter().find(|(service, since)| needed(service) && since.elapsed() > LEFT_GRACE);
-                if let Some((service, _)) = early {
-                    failure = Some(format!("service {service} exited before the run's end (at step {steps} of {}); see {}", cfg.run.total_env_steps, run_dir.join(format!("logs/{service}.log")).display()));
-                    break;
-                }
-                if done && due.is_empty() && !running.iter().any(|r| r.name == "actor") {
-                    break;
+                    Err(msg) => failure = Some(msg),
                 }
             }
-            _ = shutdown.wait() => { println!("interrupted: stopping the services"); break; }
-        }
+            if failure.is_some() {
+                return Ok(true);
+            }
+            let (now, mut started_again) = (Instant::now(), Vec::new());
+            due.retain(|(name, at)| {
+                let ready = *at <= now;
+                if ready {
+                    started_again.push(name.clone());
+                }
+                !ready
+            });
+            for name in started_again {
+                let p = services.iter().find(|p| p.name == name).expect("a service of this run");
+                running.push(spawn(bin_dir, p, &config_path, &run_dir, name == "learner", &cfg)?);
+                left.retain(|(n, _)| *n != name);
+                noticed.retain(|n| *n != name);
+            }
+            // A service that exited 0 is done if the run is: the actor
+            // once everything it sent is received, the others once the
+            // learner has finished. Otherwise it left early, whatever
+            // its exit code, noticed after a grace for the last
+            // heartbeats.
+            let needed = |service: &str| if service == "actor" { !all_sent && !done } else { !done };
+            for (service, _) in &left {
+                if needed(service) && !noticed.contains(service) {
+                    println!("service {service} exited (code 0) before the run's end; see {}", run_dir.join(format!("logs/{service}.log")).display());
+                    noticed.push(service.clone());
+                }
+            }
+            let early = left.iter().find(|(service, since)| needed(service) && since.elapsed() > LEFT_GRACE);
+            if let Some((service, _)) = early {
+                failure = Some(format!(
+                    "service {service} exited before the run's end (at step {steps} of {}); see {}",
+                    cfg.run.total_env_steps,
+                    run_dir.join(format!("logs/{service}.log")).display()
+                ));
+                return Ok(true);
+            }
+            if done && due.is_empty() && !running.iter().any(|r| r.name == "actor") {
+                return Ok(true);
+            }
+            Ok(false)
+        })
+        .await?;
+    if interrupted {
+        println!("interrupted: stopping the services");
     }
     // Collect the final eval that may still be in flight.
     mon.drain_evals()?;

@@ -17,7 +17,7 @@ use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 
-/// How often [`Monitor::tick`] is meant to be called.
+/// How often [`Monitor::follow`] prints progress.
 pub const TICK: Duration = Duration::from_secs(5);
 
 pub struct Monitor {
@@ -76,10 +76,37 @@ impl Monitor {
 
     /// Waits for the next evaluation and writes its row; false once the
     /// subscription has closed. An undecodable sample is skipped.
-    pub async fn next_eval(&mut self) -> anyhow::Result<bool> {
+    async fn next_eval(&mut self) -> anyhow::Result<bool> {
         let Ok(s) = self.evals.recv_async().await else { return Ok(false) };
         self.record(&s)?;
         Ok(true)
+    }
+
+    /// Follows the run until `on_tick` says it is over (true), the
+    /// evaluations' subscription closes, or SIGINT/SIGTERM: each
+    /// evaluation is written as it arrives, and every [`TICK`] the progress
+    /// line is printed and `on_tick` called. Returns whether a signal ended
+    /// it.
+    pub async fn follow(&mut self, mut on_tick: impl FnMut(&Monitor) -> anyhow::Result<bool>) -> anyhow::Result<bool> {
+        let shutdown = roved_runtime::Shutdown::new();
+        shutdown.on_signals();
+        let mut tick = tokio::time::interval(TICK);
+        loop {
+            tokio::select! {
+                open = self.next_eval() => {
+                    if !open? {
+                        return Ok(false);
+                    }
+                }
+                _ = tick.tick() => {
+                    println!("{}", self.tick());
+                    if on_tick(self)? {
+                        return Ok(false);
+                    }
+                }
+                _ = shutdown.wait() => return Ok(true),
+            }
+        }
     }
 
     /// Writes the evaluations that arrived but were not read yet.
@@ -103,7 +130,7 @@ impl Monitor {
 
     /// The progress line since the last tick: steps, updates, the latest
     /// evaluation, oracle labels and env steps per second.
-    pub fn tick(&mut self) -> String {
+    fn tick(&mut self) -> String {
         let sm = lock(&self.summary);
         let steps = sm.figure("actor", "env_steps").unwrap_or(0.0);
         let rate = (steps - self.last_steps.0) / self.last_steps.1.elapsed().as_secs_f64().max(1e-9);

@@ -126,7 +126,7 @@ impl Desk {
         };
         let mine = self.items.iter().find(|(_, it)| matches!(&it.state, State::Claimed { by, until } if by == who && *until > now)).map(|(id, _)| *id);
         let id = mine.or_else(|| self.items.iter().find(|(_, it)| free(&it.state)).map(|(id, _)| *id))?;
-        let it = self.items.get_mut(&id).expect("found above");
+        let it = self.items.get_mut(&id)?;
         it.state = State::Claimed { by: who.to_string(), until: now + self.claim };
         Some(Shown { id, pair_id: it.pair_id, frames: [it.frames[0].len(), it.frames[1].len()] })
     }
@@ -156,7 +156,7 @@ impl Desk {
             .max()
             .map(|(_, id)| id)
             .ok_or(DeskError::NothingToUndo)?;
-        let it = self.items.get_mut(&newest).expect("found above");
+        let it = self.items.get_mut(&newest).ok_or(DeskError::NothingToUndo)?;
         it.state = State::Claimed { by: who.to_string(), until: now + self.claim };
         Ok(newest)
     }
