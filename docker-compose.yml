@@ -83,5 +83,18 @@ services:
     restart: unless-stopped
     ports: ["${ROVED_PROMETHEUS_PORT:-9090}:9090"]
 
+  # For users who have Grafana (`docker-compose --profile grafana up`): the
+  # roved dashboard and its data source, provisioned from deploy/grafana/.
+  # No image can be built here; ROVED_GRAFANA_IMAGE names the one you have.
+  grafana:
+    image: ${ROVED_GRAFANA_IMAGE:-grafana/grafana-oss:10.4.2}
+    profiles: [grafana]
+    restart: unless-stopped
+    depends_on: [prometheus]
+    ports: ["${ROVED_GRAFANA_PORT:-3000}:3000"]
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+
 volumes:
   runs:

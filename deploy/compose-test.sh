@@ -4,7 +4,8 @@
 # with 2 labeller replicas, checks through Prometheus's HTTP API that the
 # oracle was queried and that both replicas embed frames, scales to 3
 # replicas mid-run and kills one, crashes the oracle gateway (restarted by
-# its policy), and at the end
+# its policy), evaluates every dashboard expression against the live
+# Prometheus and screenshots the console in headless Chromium, and at the end
 # checks from the run volume that no frame was lost or embedded twice and
 # that no query was charged twice.
 # Skipped, saying so, where no Docker engine answers.
@@ -88,11 +89,45 @@ echo "compose-test: crashed the oracle gateway, restarted by its policy ($(( $(d
 at=$(actor_steps)
 wait_for 120 "steps go on after the restart" steps_beyond "$at"
 
+# The learner's process crashes: its container's policy starts it again, it
+# resumes from its checkpoint, and the actor, seeing a new learner, stops
+# (exit 75) and is started again at the checkpoint's step.
+crash learner
+wait_for 90 "the crashed learner resumes from its checkpoint" log_count learner "a checkpoint is saved: resuming" 1
+wait_for 90 "the actor stops for the new learner" log_count actor "a new learner has taken over" 1
+at=$(actor_steps)
+wait_for 120 "steps go on with the resumed learner" steps_beyond "$at"
+echo "compose-test: crashed the learner, resumed from its checkpoint ($(( $(date +%s) - started )) s)"
+
+# `down` and `up` again on the same volume: the run resumes.
+compose down >/dev/null 2>&1 || fail "docker-compose down"
+compose up -d --scale labeller=2 >/dev/null 2>&1 || fail "docker-compose up again"
+wait_for 120 "the learner brought up again resumes" log_count learner "a checkpoint is saved: resuming" 1
+at=$(actor_steps)
+wait_for 120 "steps go on after down and up" steps_beyond "$at"
+echo "compose-test: down and up again, resumed ($(( $(date +%s) - started )) s)"
+
 # Every recording rule returns data.
 returns_data() { local out; out=$(query "$1") && [ "${out%% *}" -ge 1 ]; }
 for rule in $(python3 -c 'import re,sys; print(" ".join(re.findall(r"record: (\S+)", open(sys.argv[1]).read())))' deploy/prometheus/roved-rules.yml); do
   wait_for 60 "recording rule $rule returns data" returns_data "$rule"
 done
+
+# Every PromQL expression of the console and the Grafana dashboard returns
+# data, and the console renders; then a screenshot of it in headless
+# Chromium (docs/prometheus-console.png is one).
+python3 deploy/prometheus/check-dashboards.py "$prom" --wait 120 || fail "a dashboard expression returned no data"
+shot=${ROVED_CONSOLE_SCREENSHOT:-target/compose-test/console.png}
+if command -v chromium >/dev/null; then
+  mkdir -p "$(dirname "$shot")"
+  timeout 120 chromium --headless --no-sandbox --disable-gpu --hide-scrollbars --window-size=1400,1900 \
+    --virtual-time-budget=20000 --screenshot="$shot" "$prom/consoles/roved.html" >/dev/null 2>&1 || fail "headless Chromium's screenshot of the console"
+  [ "$(stat -c %s "$shot")" -gt 20000 ] || fail "the console's screenshot $shot is nearly empty"
+  echo "compose-test: console screenshot in $shot"
+else
+  echo "compose-test: no chromium here (deploy/setup.sh installs it): no screenshot of the console"
+fi
+[ -z "$(compose ps -q grafana 2>/dev/null)" ] || fail "grafana started without its profile"
 
 monitor=$(compose ps -q monitor)
 code=$(timeout 600 docker wait "$monitor") || fail "the run did not end within 10 minutes"
@@ -113,7 +148,11 @@ learner, steps = s["learner"]["figures"], 8000
 checks = {
     "learner finished": s["learner"]["finished"],
     "every step received": learner["received"] == steps,
-    "every frame embedded": learner["embedded"] == steps and learner["embedding_missing"] == 0,
+    # Frames whose jobs were queued at the router when `down` stopped it
+    # are lost; every other step has its embedding.
+    "every frame embedded but those lost with down": learner["embedded"] + learner["embedding_missing_before_resume"] == steps
+    and learner["embedding_missing"] == learner["embedding_missing_before_resume"] < steps // 20,
+    "no round waited for lost frames": learner["frame_wait_s"] < 60,
     "no frame embedded twice": learner["embedding_duplicates"] == 0,
     "budget held": 0 < learner["oracle_used"] <= 60,
     "no comparison charged twice": len(ledger) == len(set(ledger)),
@@ -123,7 +162,7 @@ checks = {
     "labeller replicas seen": sum(1 for v in s if v not in ("learner", "actor", "router", "oracle")) >= 3,
 }
 bad = [k for k, ok in checks.items() if not ok]
-print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", {k: learner.get(k) for k in ("received", "embedded", "embedding_duplicates", "oracle_used")})
+print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", {k: learner.get(k) for k in ("received", "embedded", "embedding_missing_before_resume", "embedding_duplicates", "frame_wait_s", "oracle_used")})
 sys.exit(1 if bad else 0)
 PY
 compose down -v >/dev/null 2>&1

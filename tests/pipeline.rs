@@ -49,12 +49,21 @@ fn send_hostile(session: &zenoh::Session, name: &str) -> Vec<(u16, &'static str,
             action: Floats(vec![0.0; 4]),
             ..Default::default()
         }],
+        learner_epoch: 0,
     };
     let stranger = TransitionBatch { actor: 7, ..far.clone() };
     session.put(keys.transitions(), encode(&far)).wait().unwrap();
     session.put(keys.transitions(), encode(&stranger)).wait().unwrap();
-    let huge =
-        FrameEmbeddings { job_id: 0, actor: 0, seqs: vec![0], dim: 100_000, data: Floats(vec![0.0; 100_000]), replica: "x".into(), backbone: "x".into() };
+    let huge = FrameEmbeddings {
+        job_id: 0,
+        actor: 0,
+        seqs: vec![0],
+        dim: 100_000,
+        data: Floats(vec![0.0; 100_000]),
+        replica: "x".into(),
+        backbone: "x".into(),
+        learner_epoch: 0,
+    };
     session.put(keys.embeddings(), encode(&huge)).wait().unwrap();
     let snapshot = WeightSnapshot { kind: ModelKind::Policy, version: u64::MAX, env_steps: 0, tensors: vec![] };
     session.put(keys.policy_weights(), encode(&snapshot)).wait().unwrap();

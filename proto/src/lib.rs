@@ -18,7 +18,7 @@ pub use messages::*;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Version of the message schema. Bump it on any incompatible change.
-pub const SCHEMA_VERSION: u16 = 6;
+pub const SCHEMA_VERSION: u16 = 7;
 
 /// Largest payload any service accepts (64 MiB); larger inputs are refused
 /// before any decoding work is done.

@@ -87,6 +87,11 @@ pub struct Transition {
 pub struct TransitionBatch {
     pub actor: u32,
     pub transitions: Vec<Transition>,
+    /// The [`RunControl::learner_epoch`] of the learner the actor was
+    /// stepping for: a learner keeps only what was made for it, so steps
+    /// an actor sent before a new learner took over cannot pass for the
+    /// new actor's steps of the same numbers.
+    pub learner_epoch: u64,
 }
 
 /// One frame to render: the step it belongs to and the simulator state of
@@ -109,6 +114,8 @@ pub struct StateBatch {
     pub episode: u64,
     pub scene: Doubles,
     pub frames: Vec<FrameState>,
+    /// The learner epoch of the steps (as in [`TransitionBatch`]).
+    pub learner_epoch: u64,
 }
 
 /// Router -> one labeller replica: render these frames of one episode and
@@ -121,6 +128,8 @@ pub struct FrameJob {
     pub episode: u64,
     pub scene: Doubles,
     pub frames: Vec<FrameState>,
+    /// The learner epoch of the steps, from their [`StateBatch`].
+    pub learner_epoch: u64,
 }
 
 /// Labeller -> router (reply), and router -> learner (published): the
@@ -136,6 +145,8 @@ pub struct FrameEmbeddings {
     pub replica: String,
     /// The backbone's name (`vle.backbone`).
     pub backbone: String,
+    /// The learner epoch of the steps, from their [`FrameJob`].
+    pub learner_epoch: u64,
 }
 
 impl FrameEmbeddings {
@@ -448,7 +459,8 @@ pub struct RunControl {
     pub start_episode: u64,
     /// The run is over: finish and exit.
     pub stop: bool,
-    /// Names the learner process that sent it (new at every start). An
+    /// Names the learner process that sent it: the Unix time in
+    /// nanoseconds of its start, so a later learner has a larger epoch. An
     /// actor that sees it change has a new learner, perhaps resumed from
     /// an earlier checkpoint, which expects the steps from its own
     /// `start_seq`: the actor stops, and one started anew goes on there.

@@ -35,13 +35,14 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
         f(bytes, &check);
     }
     let pair = SegmentPair { pair_id: 9, left: seg(0), right: seg(100) };
-    case(TransitionBatch { actor: 1, transitions: vec![transition(0), Transition { gt_reward: -0.5, ..transition(1) }] }, &mut f);
+    case(TransitionBatch { actor: 1, transitions: vec![transition(0), Transition { gt_reward: -0.5, ..transition(1) }], learner_epoch: 0 }, &mut f);
     case(
         StateBatch {
             actor: 1,
             episode: 3,
             scene: Doubles(vec![1.0 / 3.0; 5]),
             frames: vec![FrameState { seq: 0, state: Doubles(vec![0.1, -2.5e-300, f64::MAX, 7.0]) }, FrameState { seq: 1, state: Doubles(vec![]) }],
+            learner_epoch: 0,
         },
         &mut f,
     );
@@ -52,6 +53,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
             episode: 3,
             scene: Doubles(vec![0.5; 4]),
             frames: vec![FrameState { seq: 10, state: Doubles(vec![0.25; 3]) }, FrameState { seq: 11, state: Doubles(vec![]) }],
+            learner_epoch: 0,
         },
         &mut f,
     );
@@ -64,6 +66,7 @@ fn check_all(mut f: impl FnMut(Vec<u8>, Check)) {
             data: Floats(vec![0.6, 0.8, 1.0, 0.0]),
             replica: "labeller-1".into(),
             backbone: "roved-cnn".into(),
+            learner_epoch: 0,
         },
         &mut f,
     );
@@ -172,7 +175,7 @@ fn wrong_version_is_refused() {
 
 #[test]
 fn oversized_input_is_refused_before_decoding() {
-    let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect() });
+    let bytes = encode(&TransitionBatch { actor: 0, transitions: (0..20).map(transition).collect(), learner_epoch: 0 });
     assert_eq!(decode_with_limit::<TransitionBatch>(&bytes, 100), Err(DecodeError::TooLarge { size: bytes.len(), limit: 100 }));
     assert!(decode_with_limit::<TransitionBatch>(&bytes, bytes.len()).is_ok());
 }
@@ -220,7 +223,16 @@ fn doubles_round_trip_bit_exactly_and_odd_lengths_are_malformed() {
 
 #[test]
 fn frame_embeddings_consistency_and_instance_keys() {
-    let e = FrameEmbeddings { job_id: 1, actor: 0, seqs: vec![1, 2], dim: 3, data: Floats(vec![0.0; 6]), replica: "r".into(), backbone: "b".into() };
+    let e = FrameEmbeddings {
+        job_id: 1,
+        actor: 0,
+        seqs: vec![1, 2],
+        dim: 3,
+        data: Floats(vec![0.0; 6]),
+        replica: "r".into(),
+        backbone: "b".into(),
+        learner_epoch: 0,
+    };
     assert!(e.is_consistent());
     assert!(!FrameEmbeddings { data: Floats(vec![0.0; 5]), ..e.clone() }.is_consistent());
     assert!(!FrameEmbeddings { dim: 0, data: Floats(vec![]), seqs: vec![], ..e }.is_consistent());

@@ -102,9 +102,22 @@ fn valid_messages() -> Vec<Vec<u8>> {
         ..Default::default()
     };
     vec![
-        encode(&TransitionBatch { actor: 0, transitions: vec![t.clone(), Transition { seq: 4, ..t }] }),
-        encode(&StateBatch { actor: 0, episode: 1, scene: Doubles(vec![0.5; 7]), frames: vec![FrameState { seq: 3, state: Doubles(vec![1.0; 5]) }] }),
-        encode(&FrameJob { job_id: 1, actor: 0, episode: 1, scene: Doubles(vec![0.5; 7]), frames: vec![FrameState { seq: 3, state: Doubles(vec![1.0; 5]) }] }),
+        encode(&TransitionBatch { actor: 0, transitions: vec![t.clone(), Transition { seq: 4, ..t }], learner_epoch: 0 }),
+        encode(&StateBatch {
+            actor: 0,
+            episode: 1,
+            scene: Doubles(vec![0.5; 7]),
+            frames: vec![FrameState { seq: 3, state: Doubles(vec![1.0; 5]) }],
+            learner_epoch: 0,
+        }),
+        encode(&FrameJob {
+            job_id: 1,
+            actor: 0,
+            episode: 1,
+            scene: Doubles(vec![0.5; 7]),
+            frames: vec![FrameState { seq: 3, state: Doubles(vec![1.0; 5]) }],
+            learner_epoch: 0,
+        }),
         encode(&FrameEmbeddings {
             job_id: 1,
             actor: 0,
@@ -113,6 +126,7 @@ fn valid_messages() -> Vec<Vec<u8>> {
             data: Floats(vec![0.6, 0.8, 1.0, 0.0]),
             replica: "r".into(),
             backbone: "roved".into(),
+            learner_epoch: 0,
         }),
         encode(&EpisodeResult { actor: 0, episode: 1, env_steps: 500, length: 500, gt_return: 10.0, success: true }),
         encode(&EvalResult { actor: 0, env_steps: 500, policy_version: 3, episodes: 10, success_rate: 0.5, mean_return: 100.0 }),

@@ -258,7 +258,10 @@ impl<'a> Actor<'a> {
         let mut episode = self.controls.start_episode.load(Ordering::Relaxed);
         let mut t = 0u32;
         let (mut ep_return, mut ep_success) = (0f32, false);
-        let mut batch = Batch { actor: self.actor_id, transitions: Vec::with_capacity(cfg.actor.transition_batch), states: Vec::new(), scene: None };
+        // The learner this actor steps for, from its first run control.
+        let learner_epoch = self.controls.learner_epoch.load(Ordering::Relaxed);
+        let mut batch =
+            Batch { actor: self.actor_id, learner_epoch, transitions: Vec::with_capacity(cfg.actor.transition_batch), states: Vec::new(), scene: None };
         // With frames to render, the state of each transition's obs goes out
         // too, with its episode's scene (batches end at episode ends).
         let states = cfg.sends_states();
@@ -362,6 +365,7 @@ impl<'a> Actor<'a> {
 /// The transitions (and their states) not sent yet: steps of one episode.
 struct Batch {
     actor: u32,
+    learner_epoch: u64,
     transitions: Vec<Transition>,
     states: Vec<FrameState>,
     /// The current episode's scene, when the run renders frames.
@@ -372,10 +376,11 @@ impl Batch {
     fn flush(&mut self, out: &mut dyn FnMut(Outgoing)) {
         let Some(first) = self.transitions.first() else { return };
         let episode = first.episode;
-        out(Outgoing::Transitions(TransitionBatch { actor: self.actor, transitions: std::mem::take(&mut self.transitions) }));
+        let (actor, learner_epoch) = (self.actor, self.learner_epoch);
+        out(Outgoing::Transitions(TransitionBatch { actor, transitions: std::mem::take(&mut self.transitions), learner_epoch }));
         if let Some(scene) = &self.scene {
             let frames = std::mem::take(&mut self.states);
-            out(Outgoing::States(StateBatch { actor: self.actor, episode, scene: Doubles(scene.clone()), frames }));
+            out(Outgoing::States(StateBatch { actor, episode, scene: Doubles(scene.clone()), frames, learner_epoch }));
         }
     }
 }

@@ -62,7 +62,7 @@ mod tests {
             gt_reward: seq as f32 / 10.0,
             success: false,
         };
-        TransitionBatch { actor: 2, transitions: seqs.map(t).collect() }
+        TransitionBatch { actor: 2, transitions: seqs.map(t).collect(), learner_epoch: 0 }
     }
 
     #[test]

@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::Parser;
 use roved_actor::actor::{Actor, ControlCheck, Controls, Outgoing, SnapshotCheck, Take};
 use roved_actor::gt_log::GtLog;
+use roved_actor::metrics::ActorMetrics;
 use roved_proto::{encode, GtLogRequest, RunControl, WeightSnapshot, META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
 use roved_runtime::{Service, ServiceArgs};
 use roved_sim::{init_python, Env, MetaWorld};
@@ -102,7 +103,7 @@ async fn main() -> anyhow::Result<()> {
 
     let steps = Arc::new(AtomicU64::new(0));
     let s = steps.clone();
-    svc.spawn_heartbeat(move || (vec![("env_steps".into(), s.load(Ordering::Relaxed) as f64)], false));
+    svc.spawn_heartbeat(&[], move || (vec![("env_steps".into(), s.load(Ordering::Relaxed) as f64)], false));
 
     // Start once the learner is there and has granted steps.
     tracing::info!("waiting for the learner's run control");
@@ -124,7 +125,9 @@ async fn main() -> anyhow::Result<()> {
         let (mut env, mut eval_env) = (env, eval_env);
         let is_down = || shutdown.is_triggered();
         let mut actor = Actor::new(&cfg, actor_id, META_WORLD_OBS_DIM, META_WORLD_ACTION_DIM, &controls, &is_down)?;
+        let metrics = ActorMetrics::new(&svc.metrics);
         let mut out = |o: Outgoing| {
+            metrics.observe(&o);
             let r = match &o {
                 Outgoing::Transitions(b) => {
                     steps.store(b.transitions.last().map(|t| t.seq + 1).unwrap_or(0), Ordering::Relaxed);

@@ -9,6 +9,7 @@ pub mod rollouts;
 
 use roved_proto::{Floats, FrameEmbeddings, FrameJob};
 use roved_runtime::config::RunConfig;
+use roved_runtime::metrics::Export;
 use roved_sim::{Camera, EnvError, MetaWorld, SimSnapshot};
 use roved_vle::preprocess::Rgb8;
 use roved_vle::{Backbone, BackboneSpec};
@@ -33,6 +34,14 @@ pub fn camera(cfg: &RunConfig) -> Camera {
     let side = cfg.vle.frame_size();
     Camera { name: cfg.vle.camera.clone(), width: side, height: side }
 }
+
+/// The replica's heartbeat figures on `/metrics` (its frames are counted
+/// by backbone as each job is answered: `roved_labeller_frames_total`).
+pub const EXPORTS: &[Export] = &[
+    Export::counter("jobs", "labeller_jobs_total", "Frame jobs rendered and embedded"),
+    Export::counter("render_s", "labeller_render_seconds_total", "Time spent rendering frames from their simulator states"),
+    Export::counter("embed_s", "labeller_embed_seconds_total", "Time spent embedding frames with the image tower"),
+];
 
 /// Time spent, for the heartbeat and the throughput report.
 #[derive(Debug, Default, Clone, Copy)]
@@ -94,6 +103,28 @@ impl Worker {
             data: Floats(data),
             replica: self.instance.clone(),
             backbone: self.backbone.name().to_string(),
+            learner_epoch: job.learner_epoch,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use roved_runtime::metrics::{FigureExport, Metrics};
+
+    #[test]
+    fn the_replicas_figures_register_under_their_metric_names() {
+        let m = Metrics::new("labeller");
+        let mut e = FigureExport::new(&m, EXPORTS).unwrap();
+        e.update(&[("jobs".into(), 4.0), ("render_s".into(), 0.5), ("embed_s".into(), 1.25)]);
+        let text = m.render();
+        for want in [
+            "roved_labeller_jobs_total{service=\"labeller\"} 4",
+            "roved_labeller_render_seconds_total{service=\"labeller\"} 0.5",
+            "roved_labeller_embed_seconds_total{service=\"labeller\"} 1.25",
+        ] {
+            assert!(text.contains(want), "{want} not in\n{text}");
+        }
     }
 }

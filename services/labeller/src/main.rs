@@ -8,7 +8,7 @@
 
 use anyhow::Context;
 use clap::Parser;
-use roved_labeller::{backbone_spec, camera, Worker};
+use roved_labeller::{backbone_spec, camera, Worker, EXPORTS};
 use roved_proto::{Floats, FrameJob, TextEmbeddings, TextRequest};
 use roved_runtime::{Service, ServiceArgs};
 use roved_sim::init_python;
@@ -47,6 +47,12 @@ async fn main() -> anyhow::Result<()> {
     let (ready_tx, ready_rx) = tokio::sync::oneshot::channel::<anyhow::Result<(usize, &'static str)>>();
     let time = Arc::new(Mutex::new(roved_labeller::WorkTime::default()));
     let (t, instance) = (time.clone(), svc.instance.clone());
+    let job_seconds = svc.metrics.histogram_vec(
+        "labeller_job_seconds",
+        "Time one frame job took, by phase (rendering the frames from their states, embedding them)",
+        &["phase"],
+        vec![0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0],
+    );
     std::thread::spawn(move || {
         let made = (|| -> anyhow::Result<Worker> {
             let backbone = roved_vle::load(&backbone_spec(&cfg))
@@ -67,7 +73,10 @@ async fn main() -> anyhow::Result<()> {
         for work in inbox {
             match work {
                 Work::Frames(job, reply) => {
+                    let before = worker.time;
                     let r = worker.embed(&job).map_err(|e| e.to_string());
+                    job_seconds.with_label_values(&["render"]).observe((worker.time.render - before.render).as_secs_f64());
+                    job_seconds.with_label_values(&["embed"]).observe((worker.time.embed - before.embed).as_secs_f64());
                     *t.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = worker.time;
                     let _ = reply.send(r);
                 }
@@ -94,7 +103,7 @@ async fn main() -> anyhow::Result<()> {
         svc.session.liveliness().declare_token(svc.keys.labeller_ready(&svc.instance)).await.map_err(|e| anyhow::anyhow!("declare readiness token: {e}"))?;
     tracing::info!(backbone, dim, frame_size = svc.config.vle.frame_size(), "serving frame jobs");
     let t = time.clone();
-    svc.spawn_heartbeat(move || {
+    svc.spawn_heartbeat(EXPORTS, move || {
         let w = *t.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let v = vec![
             ("frames".to_string(), w.frames as f64),

@@ -33,7 +33,7 @@ fn a_jobs_embeddings_are_those_of_the_frames_the_actor_saw() {
         frames.push(FrameState { seq: 100 + i, state: Doubles(actor.snapshot().unwrap().state) });
         actor.step(&[0.9, -0.4, (i as f32 * 0.5).cos(), 1.0]).unwrap();
     }
-    let job = FrameJob { job_id: 5, actor: 0, episode: 0, scene: Doubles(scene), frames };
+    let job = FrameJob { job_id: 5, actor: 0, episode: 0, scene: Doubles(scene), frames, learner_epoch: 0 };
     let rendered: Vec<Rgb8> = worker.render(&job).unwrap();
     let e = worker.embed(&job).unwrap();
     assert_eq!((e.job_id, e.dim, e.seqs.clone()), (5, 16, (100..112).collect::<Vec<_>>()));

@@ -102,7 +102,7 @@ mod tests {
         let transitions = seqs
             .map(|seq| Transition { seq, obs: Floats(vec![0.0; 3]), next_obs: Floats(vec![0.0; 3]), action: Floats(vec![0.0; 2]), ..Default::default() })
             .collect();
-        TransitionBatch { actor, transitions }
+        TransitionBatch { actor, transitions, learner_epoch: 0 }
     }
 
     #[test]
@@ -131,6 +131,7 @@ mod tests {
             dim,
             replica: "r".into(),
             backbone: "b".into(),
+            learner_epoch: 0,
         };
         assert_eq!(a.embeddings(&e(4, vec![1, 2])), Ok(()));
         assert_eq!(a.embeddings(&e(100_000, vec![1])), Err("wrong_size"));

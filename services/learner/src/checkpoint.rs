@@ -56,6 +56,10 @@ struct State {
     /// ROVED's records, filter statistics and counters.
     #[serde(default)]
     roved: crate::roved::RovedState,
+    /// The learner epoch of each step (a checkpoint written before epochs
+    /// has none: its steps are taken as this learner's own).
+    #[serde(default)]
+    epochs: crate::epochs::Epochs,
 }
 
 /// A new directory beside `dir` for the next checkpoint of that name.
@@ -131,6 +135,7 @@ impl Learner {
             sac_updates: self.sac.updates(),
             entropy: (self.entropy_stats.mean, self.entropy_stats.var, self.entropy_stats.count),
             roved: self.roved.state.clone(),
+            epochs: self.epochs.clone(),
         };
         let state_file = tmp.join("state.json");
         std::fs::write(&state_file, serde_json::to_string_pretty(&state).expect("state serialises")).map_err(io(&state_file))?;
@@ -184,6 +189,7 @@ impl Learner {
             return Err(bad("buffers.safetensors: the preference buffer's columns disagree in length".into()));
         }
         self.roved.state = s.roved;
+        self.epochs = s.epochs;
         self.received = s.received;
         self.processed = s.processed;
         self.reward_trained = s.reward_trained;

@@ -29,6 +29,9 @@ pub trait Outbox {
     fn ask_labels(&mut self, request: &LabelRequest);
     /// The heartbeat's figures and whether the run is finished.
     fn figures(&mut self, figures: Vec<(String, f64)>, finished: bool);
+    /// A round's labels were trained on, `waited` after the round was
+    /// first asked (its attempts included).
+    fn round_taken(&mut self, _batch: &LabelBatch, _waited: Duration) {}
 }
 
 /// The answer to one label request.
@@ -64,6 +67,8 @@ struct Asking {
     attempts: u32,
     /// When to send it again after a failed attempt.
     retry_at: Option<Instant>,
+    /// When its first attempt was sent.
+    first_asked: Instant,
 }
 
 /// How long after a failed attempt a request is sent again.
@@ -81,17 +86,8 @@ pub struct Driver<'a> {
     stale_answers: u64,
     started: Instant,
     last_control: Option<Instant>,
-    /// This process's name in its run controls.
-    epoch: u64,
     finished: bool,
     journal: Option<Journal>,
-}
-
-/// A learner process's epoch: the wall clock in nanoseconds at its start
-/// mixed with its pid, never 0 (which an actor reads as "none seen yet").
-fn new_epoch() -> u64 {
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
-    (nanos ^ (u64::from(std::process::id()) << 32)).max(1)
 }
 
 impl<'a> Driver<'a> {
@@ -110,7 +106,6 @@ impl<'a> Driver<'a> {
             stale_answers: 0,
             started: Instant::now(),
             last_control: None,
-            epoch: new_epoch(),
             finished: false,
             journal: None,
         }
@@ -217,12 +212,12 @@ impl<'a> Driver<'a> {
     }
 
     fn ask(&mut self, req: &LabelRequest, out: &mut dyn Outbox) {
-        let attempts = match &self.asking {
-            Some(a) if a.request_id == req.request_id => a.attempts + 1,
-            _ => 1,
+        let (attempts, first_asked) = match &self.asking {
+            Some(a) if a.request_id == req.request_id => (a.attempts + 1, a.first_asked),
+            _ => (1, Instant::now()),
         };
         out.ask_labels(req);
-        self.asking = Some(Asking { request_id: req.request_id, attempts, retry_at: None });
+        self.asking = Some(Asking { request_id: req.request_id, attempts, retry_at: None, first_asked });
     }
 
     /// Applies arrived answers; schedules or sends a repeat after a failure.
@@ -231,7 +226,9 @@ impl<'a> Driver<'a> {
             match answer {
                 LabelAnswer::Labels(batch) => match self.journal_then_apply(&batch)? {
                     Some(stats) => {
-                        self.asking = None;
+                        if let Some(a) = self.asking.take() {
+                            out.round_taken(&batch, a.first_asked.elapsed());
+                        }
                         tracing::info!(
                             labelled = batch.labels.iter().filter(|l| l.preference.is_some()).count(),
                             oracle_used = batch.oracle_used,
@@ -279,8 +276,13 @@ impl<'a> Driver<'a> {
         let now = Instant::now();
         if self.last_control.is_none_or(|t| now.duration_since(t) > Duration::from_millis(100)) {
             let (start_seq, start_episode) = (self.learner.received(), self.learner.next_episode());
-            let control =
-                RunControl { allowed_env_steps: self.learner.allowed_env_steps(), start_seq, start_episode, stop: self.finished, learner_epoch: self.epoch };
+            let control = RunControl {
+                allowed_env_steps: self.learner.allowed_env_steps(),
+                start_seq,
+                start_episode,
+                stop: self.finished,
+                learner_epoch: self.learner.epoch(),
+            };
             out.control(&control);
             self.clock.publish += now.elapsed();
             self.last_control = Some(now);

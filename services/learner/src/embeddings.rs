@@ -3,8 +3,10 @@
 //! arrive before its transition; it waits here until the transition does,
 //! if it is of the buffer's size, of one of the run's actors and at most
 //! `ahead` steps beyond the newest transition received: the waiting room
-//! is bounded by `actors x ahead` embeddings, whatever a peer sends.
+//! is bounded by `actors x ahead` embeddings, whatever a peer sends. An
+//! embedding made for another learner epoch than its step's is dropped.
 
+use crate::epochs::Epochs;
 use crate::replay::{EmbeddingOutcome, ReplayBuffer};
 use roved_proto::FrameEmbeddings;
 use std::collections::HashMap;
@@ -22,6 +24,9 @@ pub struct EmbeddingCounts {
     /// For a step too far ahead of the transitions received, or of an
     /// actor not in the run.
     pub out_of_range: u64,
+    /// Of a step made for another learner than the one that took it
+    /// ([`crate::epochs`]).
+    pub foreign_epoch: u64,
 }
 
 pub struct EmbeddingJoin {
@@ -51,7 +56,7 @@ impl EmbeddingJoin {
     /// Stores `e`'s embeddings with their transitions; those of transitions
     /// not received yet (`seq >= received`) wait for them. Each transition
     /// keeps the first embedding it gets.
-    pub fn offer(&mut self, e: &FrameEmbeddings, received: u64, replay: &mut ReplayBuffer) {
+    pub fn offer(&mut self, e: &FrameEmbeddings, received: u64, epochs: &Epochs, replay: &mut ReplayBuffer) {
         if !e.is_consistent() || e.dim as usize != replay.emb_dim() {
             self.counts.malformed += 1;
             return;
@@ -63,7 +68,9 @@ impl EmbeddingJoin {
         let d = e.dim as usize;
         for (k, &seq) in e.seqs.iter().enumerate() {
             let v = &e.data.0[k * d..(k + 1) * d];
-            if seq >= received.saturating_add(self.ahead) {
+            if epochs.of(seq) != e.learner_epoch {
+                self.counts.foreign_epoch += 1;
+            } else if seq >= received.saturating_add(self.ahead) {
                 self.counts.out_of_range += 1;
             } else if seq >= received {
                 if self.early.insert((e.actor, seq), v.to_vec()).is_some() {
@@ -108,6 +115,7 @@ impl EmbeddingJoin {
             ("embedding_unknown".into(), c.unknown as f64),
             ("embedding_malformed".into(), c.malformed as f64),
             ("embedding_out_of_range".into(), c.out_of_range as f64),
+            ("embedding_foreign_epoch".into(), c.foreign_epoch as f64),
             ("embeddings_waiting".into(), self.early.len() as f64),
             ("embedding_dim".into(), replay.emb_dim() as f64),
         ]

@@ -271,6 +271,7 @@ mod tests {
                     ..Default::default()
                 })
                 .collect(),
+            learner_epoch: 0,
         };
         for t in &b.transitions {
             r.push(0, t, 0.0);

@@ -23,6 +23,7 @@
 
 use crate::embeddings::EmbeddingJoin;
 use crate::entropy::{intrinsic_reward, RunningMeanStd};
+use crate::epochs::Epochs;
 use crate::feedback::Feedback;
 use crate::pairs;
 use crate::replay::{ReplayBuffer, Segment};
@@ -75,6 +76,8 @@ pub struct Learner {
     pub(crate) feedback: Feedback,
     pub(crate) roved: Roved,
     embeddings: EmbeddingJoin,
+    /// The learner epoch each step was made for.
+    pub(crate) epochs: Epochs,
     stats: Stats,
     /// Since when a due ROVED round waits for frame embeddings.
     frame_wait: Option<Instant>,
@@ -103,6 +106,7 @@ impl Learner {
             feedback: Feedback::new(&cfg.feedback, cfg.oracle.budget),
             roved: Roved::new(cfg.run.method, &cfg.filter, &cfg.adapt),
             embeddings: EmbeddingJoin::new(cfg.actor.count, embeddings_ahead(cfg)),
+            epochs: Epochs::default(),
             stats: Stats::default(),
             frame_wait: None,
             cfg: cfg.clone(),
@@ -217,6 +221,12 @@ impl Learner {
     /// PEBBLE stores the learned reward (0 until the model is trained).
     /// Transitions out of order or of the wrong size are counted and dropped.
     pub fn add_transitions(&mut self, batch: &TransitionBatch) -> Result<()> {
+        // Steps made for another learner (an actor that has not seen this
+        // one take over yet) are not this learner's steps of those numbers.
+        if batch.learner_epoch != self.epochs.current() {
+            self.stats.foreign_epoch_steps += batch.transitions.len() as u64;
+            return Ok(());
+        }
         let mut accepted = Vec::with_capacity(batch.transitions.len());
         let (o, a) = (self.replay.obs_dim(), self.replay.row_dim() - self.replay.obs_dim());
         let fits = |t: &roved_proto::Transition| t.obs.0.len() == o && t.next_obs.0.len() == o && t.action.0.len() == a;
@@ -258,12 +268,28 @@ impl Learner {
     /// Stores a labeller's frame embeddings F_I(o_t) with their transitions
     /// ([`EmbeddingJoin::offer`]).
     pub fn add_embeddings(&mut self, e: &FrameEmbeddings) {
-        self.embeddings.offer(e, self.received, &mut self.replay);
+        self.embeddings.offer(e, self.received, &self.epochs, &mut self.replay);
     }
 
-    /// Stored transitions still waiting for their frame embedding.
+    /// Names this learner process: steps from the next one on are taken
+    /// only with `epoch` ([`crate::epochs`]). Called once at start, after
+    /// a checkpoint is loaded.
+    pub fn begin_epoch(&mut self, epoch: u64) {
+        let oldest = self.replay.oldest_seq().unwrap_or(self.received);
+        self.epochs.begin(self.received, epoch, oldest);
+    }
+
+    /// This learner's epoch (0 until [`Learner::begin_epoch`]).
+    pub fn epoch(&self) -> u64 {
+        self.epochs.current()
+    }
+
+    /// Stored transitions of this learner's epoch still waiting for their
+    /// frame embedding. Steps a resumed learner took from its checkpoint
+    /// are not waited for: their frames may have been lost with a router
+    /// that stopped too, and they are stored whenever they still come.
     pub fn missing_embeddings(&self) -> usize {
-        self.replay.len() - self.replay.embedded()
+        self.replay.missing_embeddings_from(self.epochs.current_from())
     }
 
     fn warmup_end(&self) -> u64 {
@@ -604,6 +630,10 @@ impl Learner {
         }
         v.extend(self.stats.figures());
         v.extend(self.embeddings.figures(&self.replay));
+        // Frames of the checkpoint's steps that never came (lost with a
+        // router stopped with the learner): rounds do not wait for them.
+        let before_resume = self.replay.len() - self.replay.embedded() - self.missing_embeddings();
+        v.push(("embedding_missing_before_resume".into(), before_resume as f64));
         v
     }
 
@@ -775,7 +805,7 @@ mod tests {
         l.expect_frame_embeddings(2).unwrap();
         let emb = |seqs: Vec<u64>| {
             let data = seqs.iter().flat_map(|&s| [s as f32, 1.0]).collect();
-            FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into() }
+            FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into(), learner_epoch: 0 }
         };
         feed(&mut l, 0, 10);
         // Steps 8..12: two stored now, two wait for their transitions.
@@ -790,9 +820,51 @@ mod tests {
         assert_eq!(l.replay.embedding(l.replay.slot_of(0, 9).unwrap()), Some(&[9.0, 1.0][..]));
         // Inconsistent sizes are refused whole.
         l.add_embeddings(&FrameEmbeddings { dim: 3, ..emb(vec![0, 1]) });
-        assert_eq!(l.embeddings().counts(), EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1, out_of_range: 0 });
+        assert_eq!(l.embeddings().counts(), EmbeddingCounts { stored: 4, duplicates: 1, unknown: 0, malformed: 1, out_of_range: 0, foreign_epoch: 0 });
         l.add_embeddings(&emb((0..8).collect()));
         assert_eq!(l.missing_embeddings(), 0);
+    }
+
+    #[test]
+    fn a_resumed_learner_takes_steps_of_its_own_epoch_and_late_embeddings_of_its_checkpoints_steps() {
+        let c = cfg(Method::SacGt);
+        let mut l = Learner::new(&c, 3, 2).unwrap();
+        l.expect_frame_embeddings(2).unwrap();
+        l.begin_epoch(100);
+        let stamped = |from, to, epoch| TransitionBatch { learner_epoch: epoch, ..steps(from, to) };
+        let emb = |seqs: Vec<u64>, epoch| {
+            let data = seqs.iter().flat_map(|&s| [s as f32, 1.0]).collect();
+            FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into(), learner_epoch: epoch }
+        };
+        l.add_transitions(&stamped(0, 20, 100)).unwrap();
+        l.add_embeddings(&emb((0..10).collect(), 100));
+        let root = std::env::temp_dir().join(format!("roved-epoch-test-{}", std::process::id()));
+        l.save_checkpoint(&root.join("latest")).unwrap();
+        // The old learner went on to step 30 before it died; its actor's
+        // steps 20..30 and their frames are still on their way.
+        let mut back = Learner::new(&c, 3, 2).unwrap();
+        back.expect_frame_embeddings(2).unwrap();
+        back.load_checkpoint(&root.join("latest")).unwrap();
+        back.begin_epoch(200);
+        assert_eq!((back.epoch(), back.received()), (200, 20));
+        back.add_transitions(&stamped(20, 30, 100)).unwrap();
+        assert_eq!(back.received(), 20, "the old actor's steps are not the new one's");
+        // The checkpoint's steps 10..20 lack frames, which a stopped router
+        // may have lost: no round waits for them ...
+        assert_eq!(back.missing_embeddings(), 0);
+        // ... and they are stored if they still come; the old actor's
+        // frames of steps the new learner takes again are not.
+        back.add_embeddings(&emb((15..25).collect(), 100));
+        assert_eq!(back.replay.embedded(), 15);
+        assert_eq!(back.embeddings().counts().foreign_epoch, 5);
+        back.add_transitions(&stamped(20, 30, 200)).unwrap();
+        assert_eq!((back.received(), back.missing_embeddings()), (30, 10));
+        back.add_embeddings(&emb((20..30).collect(), 200));
+        assert_eq!((back.replay.embedded(), back.missing_embeddings()), (25, 0));
+        let i = back.replay.slot_of(0, 22).unwrap();
+        assert_eq!(back.replay.embedding(i), Some(&[22.0, 1.0][..]));
+        assert_eq!(back.figures().iter().find(|(n, _)| n == "foreign_epoch_steps").map(|f| f.1), Some(10.0));
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]
@@ -817,7 +889,7 @@ mod tests {
         feed(&mut l, 0, 10);
         let emb = |actor: u32, seqs: Vec<u64>| {
             let data = seqs.iter().flat_map(|&s| [s as f32, 1.0]).collect();
-            FrameEmbeddings { job_id: 0, actor, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into() }
+            FrameEmbeddings { job_id: 0, actor, seqs, dim: 2, data: Floats(data), replica: "r".into(), backbone: "b".into(), learner_epoch: 0 }
         };
         // The far future, an actor not in the run, and a huge size.
         l.add_embeddings(&emb(0, vec![u64::MAX, 1_000_000]));
@@ -835,8 +907,16 @@ mod tests {
     fn without_an_expected_size_no_frame_embedding_is_stored() {
         let mut l = Learner::new(&cfg(Method::SacGt), 3, 2).unwrap();
         feed(&mut l, 0, 10);
-        let e =
-            FrameEmbeddings { job_id: 0, actor: 0, seqs: vec![1], dim: 100_000, data: Floats(vec![0.0; 100_000]), replica: "r".into(), backbone: "b".into() };
+        let e = FrameEmbeddings {
+            job_id: 0,
+            actor: 0,
+            seqs: vec![1],
+            dim: 100_000,
+            data: Floats(vec![0.0; 100_000]),
+            replica: "r".into(),
+            backbone: "b".into(),
+            learner_epoch: 0,
+        };
         l.add_embeddings(&e);
         assert_eq!((l.replay.emb_dim(), l.replay.embedded(), l.embeddings().counts().malformed), (0, 0, 1));
         assert!(l.expect_frame_embeddings(100_000).is_err(), "beyond any backbone's size");

@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::Parser;
 use roved_learner::admit::Admission;
 use roved_learner::journal::Journal;
+use roved_learner::metrics::RoundMetrics;
 use roved_learner::{Driver, Inbox, LabelAnswer, Learner, Outbox};
 use roved_proto::{
     encode, FrameEmbeddings, LabelBatch, LabelRequest, RunControl, TextEmbeddings, TextRequest, TransitionBatch, WeightSnapshot, META_WORLD_ACTION_DIM,
@@ -88,7 +89,7 @@ async fn main() -> anyhow::Result<()> {
 
     let figures: Figures = Arc::new(Mutex::new((vec![], false)));
     let f = figures.clone();
-    svc.spawn_heartbeat(move || f.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone());
+    svc.spawn_heartbeat(roved_learner::metrics::EXPORTS, move || f.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone());
 
     if svc.config.run.method.needs_oracle() && !svc.wait_for_services(&["router", "oracle"]).await {
         svc.close().await;
@@ -129,6 +130,9 @@ async fn main() -> anyhow::Result<()> {
     } else {
         journal.clear().with_context(|| format!("label journal {}", journal_path.display()))?;
     }
+    // From here on this process takes steps only with its own epoch.
+    learner.begin_epoch(roved_learner::epochs::new_epoch());
+    tracing::info!(epoch = learner.epoch(), from_step = learner.received(), "learner epoch");
     let mut out = ZenohOutbox {
         session: svc.session.clone(),
         keys: keys.clone(),
@@ -138,6 +142,7 @@ async fn main() -> anyhow::Result<()> {
         labels: ltx,
         figures,
         transition_bytes: svc.metrics.received_bytes.with_label_values(&[&keys.transitions()]),
+        rounds: RoundMetrics::new(&svc.metrics),
     };
     let inbox = Inbox { transitions, embeddings, labels };
     let shutdown = svc.shutdown.clone();
@@ -195,6 +200,7 @@ struct ZenohOutbox {
     figures: Figures,
     /// Payload bytes received on the transitions key.
     transition_bytes: prometheus::IntCounter,
+    rounds: RoundMetrics,
 }
 
 impl ZenohOutbox {
@@ -228,5 +234,9 @@ impl Outbox for ZenohOutbox {
     fn figures(&mut self, mut figures: Vec<(String, f64)>, finished: bool) {
         figures.push(("transition_bytes_received".into(), self.transition_bytes.get() as f64));
         *self.figures.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = (figures, finished);
+    }
+
+    fn round_taken(&mut self, batch: &LabelBatch, waited: Duration) {
+        self.rounds.round(batch, waited);
     }
 }

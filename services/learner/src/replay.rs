@@ -159,6 +159,21 @@ impl ReplayBuffer {
         self.embedded
     }
 
+    /// Stored transitions from step `from_seq` on without their frame
+    /// embedding (counted from the newest back, so it costs the steps
+    /// stored since `from_seq`, nothing when every stored step is newer).
+    pub fn missing_embeddings_from(&self, from_seq: u64) -> usize {
+        if self.oldest_seq().is_none_or(|oldest| oldest >= from_seq) {
+            return self.len - self.embedded;
+        }
+        (0..self.len).rev().map(|k| self.pos(k)).take_while(|&i| self.seq[i] >= from_seq).filter(|&i| !self.has_emb[i]).count()
+    }
+
+    /// The oldest stored step's seq.
+    pub fn oldest_seq(&self) -> Option<u64> {
+        (self.len > 0).then(|| self.seq[self.pos(0)])
+    }
+
     pub fn emb_dim(&self) -> usize {
         self.emb_dim
     }

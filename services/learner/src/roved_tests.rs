@@ -26,7 +26,7 @@ fn cfg(method: Method) -> RunConfig {
 fn frames(from: u64, to: u64) -> FrameEmbeddings {
     let seqs: Vec<u64> = (from..to).collect();
     let data = seqs.iter().flat_map(|&s| [(s % 50) as f32 / 50.0, 1.0, 0.5, -0.5]).collect();
-    FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 4, data: roved_proto::Floats(data), replica: "r".into(), backbone: "test".into() }
+    FrameEmbeddings { job_id: 0, actor: 0, seqs, dim: 4, data: roved_proto::Floats(data), replica: "r".into(), backbone: "test".into(), learner_epoch: 0 }
 }
 
 /// The oracle: the later segment of the two wins.

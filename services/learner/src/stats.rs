@@ -31,6 +31,8 @@ pub struct Stats {
     pub(crate) reward_history: Vec<RewardTrainStats>,
     pub(crate) last_update: UpdateStats,
     pub(crate) rejected_transitions: u64,
+    /// Steps of batches made for another learner epoch (dropped).
+    pub(crate) foreign_epoch_steps: u64,
     /// Pairs the VLE labelled (with their evidence).
     pub(crate) vle_pairs_labelled: u64,
 }
@@ -62,6 +64,7 @@ impl Stats {
             ("critic_loss".into(), self.last_update.critic_loss as f64),
             ("alpha".into(), self.last_update.alpha as f64),
             ("rejected_transitions".into(), self.rejected_transitions as f64),
+            ("foreign_epoch_steps".into(), self.foreign_epoch_steps as f64),
             ("sac_s".into(), t.sac.as_secs_f64()),
             ("entropy_s".into(), t.entropy.as_secs_f64()),
             ("reward_train_s".into(), t.reward_train.as_secs_f64()),

@@ -45,5 +45,5 @@ pub(crate) fn steps(from: u64, to: u64) -> TransitionBatch {
             ..Default::default()
         })
         .collect();
-    TransitionBatch { actor: 0, transitions }
+    TransitionBatch { actor: 0, transitions, learner_epoch: 0 }
 }

@@ -266,7 +266,7 @@ mod tests {
 
     fn batch(actor: u32, episode: u64, seqs: std::ops::Range<u64>) -> StateBatch {
         let frames = seqs.map(|s| FrameState { seq: s, state: Doubles(vec![s as f64, 0.0, 1.0]) }).collect();
-        StateBatch { actor, episode, scene: Doubles(vec![episode as f64, 7.0]), frames }
+        StateBatch { actor, episode, scene: Doubles(vec![episode as f64, 7.0]), frames, learner_epoch: 0 }
     }
 
     #[test]

@@ -26,11 +26,21 @@ use roved_proto::StateBatch;
 use roved_proto::{
     GtLogReply, GtLogRequest, OracleAnswer, OracleOutcome, OracleReply, OracleRequest, TransitionBatch, TruthReply, TruthRequest, MAX_GT_LOG_STEPS,
 };
+use roved_runtime::metrics::Export;
 use roved_sim::SimSnapshot;
 use std::collections::HashSet;
 use std::sync::Arc;
 use store::{GtStore, Refusal};
 use teacher::ScriptedTeacher;
+
+/// Answers oracle requests within the budget, recording every query.
+/// The gateway's heartbeat figures on `/metrics` (its queries, budget and
+/// latency are counted as they happen).
+pub const EXPORTS: &[Export] = &[
+    Export::counter("unavailable", "oracle_unavailable_pairs_total", "Pairs not asked because a segment's ground truth is unknown (free)"),
+    Export::gauge("exhausted", "oracle_exhausted", "1 once the oracle can answer nothing more (a per-day quota spent)"),
+    Export::gauge("frames_held", "oracle_frames_held", "Simulator states held for rendering the oracle's frames"),
+];
 
 /// Answers oracle requests within the budget, recording every query.
 pub struct Gateway {

@@ -110,7 +110,7 @@ async fn main() -> anyhow::Result<()> {
     let g = gateway.clone();
     let limit_wait = svc.metrics.counter("oracle_limit_wait_seconds_total", "Time queries waited for the rate and concurrency limits");
     let waited = limit_wait.clone();
-    svc.spawn_heartbeat(move || {
+    svc.spawn_heartbeat(roved_oracle::EXPORTS, move || {
         let mut figures = lock(&g).figures();
         figures.push(("limit_wait_s".into(), waited.get()));
         (figures, false)

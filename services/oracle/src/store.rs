@@ -41,6 +41,10 @@ pub enum Refusal {
     /// An actor's log reply for other steps than were asked.
     ReplyMismatch,
     NonFiniteReward,
+    /// Made for an older learner than a batch of the same actor seen
+    /// before (an actor stepping on after a new learner took over): its
+    /// steps would overwrite the new actor's of the same numbers.
+    StaleEpoch,
 }
 
 impl Refusal {
@@ -50,6 +54,7 @@ impl Refusal {
             Refusal::SeqBeyondHorizon => "seq_beyond_horizon",
             Refusal::ReplyMismatch => "reply_mismatch",
             Refusal::NonFiniteReward => "non_finite_reward",
+            Refusal::StaleEpoch => "stale_epoch",
         }
     }
 }
@@ -60,6 +65,8 @@ struct ActorLog {
     rewards: Vec<f32>,
     episode_return: f64,
     file: Option<File>,
+    /// The newest learner epoch of the actor's batches.
+    epoch: u64,
 }
 
 impl ActorLog {
@@ -136,6 +143,9 @@ impl GtStore {
         if batch.transitions.iter().any(|t| t.seq >= self.limits.horizon) {
             return Err(Refusal::SeqBeyondHorizon);
         }
+        if self.actors.get(&batch.actor).is_some_and(|log| batch.learner_epoch < log.epoch) {
+            return Err(Refusal::StaleEpoch);
+        }
         Ok(())
     }
 
@@ -152,6 +162,7 @@ impl GtStore {
         self.check(batch)?;
         let mut finished = Vec::new();
         let log = self.log(batch.actor);
+        log.epoch = batch.learner_epoch;
         let mut bytes = Vec::with_capacity(batch.transitions.len() * RECORD);
         for t in &batch.transitions {
             set(&mut log.rewards, t.seq as usize, t.gt_reward);

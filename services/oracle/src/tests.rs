@@ -97,6 +97,7 @@ fn steps(seqs: std::ops::Range<u64>) -> TransitionBatch {
         transitions: seqs
             .map(|seq| Transition { seq, episode: seq / 10, t: (seq % 10) as u32, truncated: seq % 10 == 9, gt_reward: seq as f32, ..Default::default() })
             .collect(),
+        learner_epoch: 0,
     }
 }
 
@@ -267,6 +268,22 @@ fn a_batch_from_an_unknown_actor_or_beyond_the_horizon_is_refused_whole() {
 }
 
 #[test]
+fn steps_an_actor_sent_for_an_older_learner_do_not_overwrite_the_new_actors() {
+    let mut s = GtStore::new(LIMITS);
+    let stamped = |seqs, epoch, reward: f32| {
+        let mut b = TransitionBatch { learner_epoch: epoch, ..steps(seqs) };
+        b.transitions.iter_mut().for_each(|t| t.gt_reward = reward);
+        b
+    };
+    s.observe(&stamped(0..10, 100, 1.0)).unwrap();
+    // A new learner resumed at step 5: its actor takes steps 5.. again.
+    s.observe(&stamped(5..10, 200, 2.0)).unwrap();
+    // The old actor's last batch arrives late.
+    assert_eq!(s.observe(&stamped(8..10, 100, 9.0)), Err(Refusal::StaleEpoch));
+    assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 3, len: 7 }), Some(vec![1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0]));
+}
+
+#[test]
 fn after_a_restart_steps_never_seen_stay_unknown() {
     let dir = tmp("gaps").parent().unwrap().join("gt");
     {
@@ -390,6 +407,7 @@ fn an_image_oracle_is_asked_with_each_segments_last_frame_and_a_pair_without_fra
         episode: 0,
         scene: Doubles(vec![9.0]),
         frames: (0..30).map(|s| FrameState { seq: s, state: Doubles(vec![s as f64]) }).collect(),
+        learner_epoch: 0,
     };
     g.observe_states(&states).unwrap();
     let seen = SegmentPair { pair_id: 0, left: SegmentRef { actor: 0, start_seq: 20, len: 5 }, right: SegmentRef { actor: 0, start_seq: 3, len: 5 } };
@@ -429,4 +447,17 @@ fn a_pair_asked_again_while_it_is_being_judged_is_neither_judged_nor_charged_twi
     let later = g.answer(&OracleRequest { request_id: 3, pairs: pairs(0, 2) }).unwrap();
     assert!(later.reply.answers.iter().all(|a| a.outcome == OracleOutcome::Answered(Preference::Left)), "answered from the ledger");
     assert_eq!(later.reply.used, 3);
+}
+
+#[test]
+fn every_exported_figure_is_one_the_gateway_reports_and_the_table_registers() {
+    let g = Gateway::new(teacher("oracle"), Ledger::open(&tmp("exports")).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    let figures = g.figures();
+    for e in EXPORTS {
+        assert!(figures.iter().any(|(n, _)| n == e.figure), "{} is exported but the gateway has no such figure", e.figure);
+    }
+    let m = roved_runtime::metrics::Metrics::new("oracle");
+    let mut export = roved_runtime::metrics::FigureExport::new(&m, EXPORTS).unwrap();
+    export.update(&figures);
+    assert!(m.render().contains("roved_oracle_exhausted{service=\"oracle\"} 0"), "{}", m.render());
 }

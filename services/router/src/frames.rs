@@ -26,7 +26,14 @@ pub fn jobs_of(batch: &StateBatch, per_job: usize, next_id: &mut u64) -> Vec<Fra
         .map(|frames| {
             let job_id = *next_id;
             *next_id += 1;
-            FrameJob { job_id, actor: batch.actor, episode: batch.episode, scene: batch.scene.clone(), frames: frames.to_vec() }
+            FrameJob {
+                job_id,
+                actor: batch.actor,
+                episode: batch.episode,
+                scene: batch.scene.clone(),
+                frames: frames.to_vec(),
+                learner_epoch: batch.learner_epoch,
+            }
         })
         .collect()
 }
@@ -36,6 +43,7 @@ pub fn answers(job: &FrameJob, e: &FrameEmbeddings) -> bool {
     e.is_consistent()
         && e.job_id == job.job_id
         && e.actor == job.actor
+        && e.learner_epoch == job.learner_epoch
         && e.seqs.len() == job.frames.len()
         && e.seqs.iter().zip(&job.frames).all(|(s, f)| *s == f.seq)
 }
@@ -86,6 +94,7 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
     let frames_total = m.counter_vec("router_frames_embedded_total", "Frames embedded and passed to the learner, by replica", &["replica"]);
     let replicas_gauge = m.gauge("router_labeller_replicas", "Live labeller replicas");
     let queued_gauge = m.gauge("router_frame_jobs_queued", "Frame jobs waiting for a replica");
+    let in_flight_gauge = m.gauge_vec("router_frame_jobs_in_flight", "Frame jobs sent to a replica and not answered yet, by replica", &["replica"]);
 
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Event>();
     let t = tx.clone();
@@ -129,6 +138,7 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
             }
             Event::Leave(r) => {
                 let n = pool.leave(&r);
+                let _ = in_flight_gauge.remove_label_values(&[&r]);
                 jobs_total.with_label_values(&["resent"]).inc_by(n as u64);
                 figures.jobs_resent.fetch_add(n as u64, Ordering::Relaxed);
                 tracing::warn!(replica = %r, resent = n, "labeller replica left; its jobs go to the others");
@@ -182,6 +192,9 @@ pub async fn run(svc: &Service, figures: Arc<FrameFigures>) -> anyhow::Result<()
         }
         replicas_gauge.set(pool.replicas() as f64);
         queued_gauge.set(pool.queued() as f64);
+        for (replica, jobs) in pool.loads() {
+            in_flight_gauge.with_label_values(&[replica]).set(jobs as f64);
+        }
         figures.replicas.store(pool.replicas() as u64, Ordering::Relaxed);
         figures.queued.store(pool.queued() as u64, Ordering::Relaxed);
     }
@@ -195,7 +208,7 @@ mod tests {
 
     fn states(actor: u32, episode: u64, seqs: std::ops::Range<u64>) -> StateBatch {
         let frames = seqs.map(|seq| FrameState { seq, state: Doubles(vec![seq as f64]) }).collect();
-        StateBatch { actor, episode, scene: Doubles(vec![episode as f64; 2]), frames }
+        StateBatch { actor, episode, scene: Doubles(vec![episode as f64; 2]), frames, learner_epoch: 0 }
     }
 
     #[test]
@@ -205,7 +218,9 @@ mod tests {
         let shape: Vec<(u64, u64, Vec<u64>)> = jobs.iter().map(|j| (j.job_id, j.episode, j.frames.iter().map(|f| f.seq).collect())).collect();
         assert_eq!(shape, [(10, 1, vec![0, 1]), (11, 1, vec![2, 3]), (12, 1, vec![4])]);
         assert_eq!(id, 13);
-        assert!(jobs.iter().all(|j| j.actor == 2 && j.scene == Doubles(vec![1.0; 2])));
+        assert!(jobs.iter().all(|j| j.actor == 2 && j.scene == Doubles(vec![1.0; 2]) && j.learner_epoch == 0));
+        let stamped = StateBatch { learner_epoch: 42, ..states(2, 1, 0..3) };
+        assert!(jobs_of(&stamped, 2, &mut 0).iter().all(|j| j.learner_epoch == 42), "jobs carry their steps' learner epoch");
         assert_eq!(jobs[0].frames[1].state, Doubles(vec![1.0]));
         assert!(jobs_of(&states(0, 0, 0..0), 2, &mut id).is_empty());
         assert_eq!(id, 13, "no ids used for an empty batch");
@@ -222,10 +237,12 @@ mod tests {
             data: Floats(vec![1.0, 0.0, 0.0, 1.0]),
             replica: "r".into(),
             backbone: "roved".into(),
+            learner_epoch: 0,
         };
         assert!(answers(&job, &ok));
         assert!(!answers(&job, &FrameEmbeddings { seqs: vec![5, 4], ..ok.clone() }));
         assert!(!answers(&job, &FrameEmbeddings { job_id: 4, ..ok.clone() }));
+        assert!(!answers(&job, &FrameEmbeddings { learner_epoch: 1, ..ok.clone() }), "made for another learner");
         assert!(!answers(&job, &FrameEmbeddings { data: Floats(vec![1.0; 3]), ..ok }));
     }
 }

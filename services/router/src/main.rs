@@ -103,7 +103,9 @@ async fn main() -> anyhow::Result<()> {
     let figures = Arc::new(FrameFigures::default());
     let (f, r) = (figures.clone(), routing.clone());
     let state_bytes = svc.metrics.received_bytes.with_label_values(&[&svc.keys.states()]);
-    svc.spawn_heartbeat(move || {
+    // The router's own families (pairs by decision, frame jobs) are counted
+    // where they happen; its figures stay on the heartbeat.
+    svc.spawn_heartbeat(&[], move || {
         let mut v = f.figures();
         v.push(("state_bytes_received".into(), state_bytes.get() as f64));
         let r = r.lock().unwrap_or_else(std::sync::PoisonError::into_inner);

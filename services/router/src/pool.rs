@@ -119,6 +119,11 @@ impl<J: Clone> Pool<J> {
     pub fn outstanding(&self, replica: &str) -> usize {
         self.replicas.get(replica).map_or(0, |j| j.len())
     }
+
+    /// Every live replica with its jobs in flight, by name.
+    pub fn loads(&self) -> impl Iterator<Item = (&str, usize)> {
+        self.replicas.iter().map(|(name, jobs)| (name.as_str(), jobs.len()))
+    }
 }
 
 #[cfg(test)]
@@ -143,6 +148,7 @@ mod tests {
         assert_eq!(p.complete(3), Some(3));
         assert_eq!(drain(&mut p), [("b".into(), 4)]);
         assert_eq!((p.outstanding("a"), p.outstanding("b")), (2, 2));
+        assert_eq!(p.loads().collect::<Vec<_>>(), [("a", 2), ("b", 2)]);
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Prometheus metrics and the `/metrics` + `/healthz` HTTP endpoint.
 
 use crate::StartError;
-use prometheus::{Encoder, IntCounterVec, Opts, Registry, TextEncoder};
+use prometheus::{CounterVec, Encoder, GaugeVec, IntCounterVec, Opts, Registry, TextEncoder};
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -12,7 +12,11 @@ use tokio::net::TcpListener;
 /// A service's metrics registry with the counters every service has.
 #[derive(Clone)]
 pub struct Metrics {
+    /// The service's own metrics, named `roved_*`, labelled with `service`.
     pub registry: Registry,
+    /// The process collector's `process_*` metrics (CPU seconds, resident
+    /// memory, open files, threads), unprefixed as Prometheus names them.
+    process: Registry,
     /// Messages that could not be decoded, by topic.
     pub malformed: IntCounterVec,
     /// Payload bytes received on subscriptions, by topic.
@@ -68,12 +72,21 @@ impl Metrics {
                 .unwrap();
         registry.register(Box::new(counter.clone())).unwrap();
         let rejected = Rejections { counter, logged: Arc::default() };
-        Metrics { registry, malformed, received_bytes, rejected }
+        let process = Registry::new_custom(None, Some([("service".to_string(), service.to_string())].into())).expect("valid registry labels");
+        process.register(Box::new(prometheus::process_collector::ProcessCollector::for_self())).expect("process collector registered once");
+        Metrics { registry, process, malformed, received_bytes, rejected }
     }
 
     /// Registers a counter family and returns it.
     pub fn counter_vec(&self, name: &str, help: &str, labels: &[&str]) -> IntCounterVec {
         let c = IntCounterVec::new(Opts::new(name, help), labels).expect("valid metric");
+        self.registry.register(Box::new(c.clone())).expect("metric registered once");
+        c
+    }
+
+    /// Registers a counter of events and returns it.
+    pub fn int_counter(&self, name: &str, help: &str) -> prometheus::IntCounter {
+        let c = prometheus::IntCounter::new(name, help).expect("valid metric");
         self.registry.register(Box::new(c.clone())).expect("metric registered once");
         c
     }
@@ -88,6 +101,13 @@ impl Metrics {
     /// Registers a histogram family with `buckets` and returns it.
     pub fn histogram_vec(&self, name: &str, help: &str, labels: &[&str], buckets: Vec<f64>) -> prometheus::HistogramVec {
         let h = prometheus::HistogramVec::new(prometheus::HistogramOpts::new(name, help).buckets(buckets), labels).expect("valid metric");
+        self.registry.register(Box::new(h.clone())).expect("metric registered once");
+        h
+    }
+
+    /// Registers a histogram with `buckets` and returns it.
+    pub fn histogram(&self, name: &str, help: &str, buckets: Vec<f64>) -> prometheus::Histogram {
+        let h = prometheus::Histogram::with_opts(prometheus::HistogramOpts::new(name, help).buckets(buckets)).expect("valid metric");
         self.registry.register(Box::new(h.clone())).expect("metric registered once");
         h
     }
@@ -109,7 +129,9 @@ impl Metrics {
     /// The text exposition of every metric.
     pub fn render(&self) -> String {
         let mut buf = Vec::new();
-        TextEncoder::new().encode(&self.registry.gather(), &mut buf).expect("text encoding");
+        let mut families = self.registry.gather();
+        families.extend(self.process.gather());
+        TextEncoder::new().encode(&families, &mut buf).expect("text encoding");
         String::from_utf8(buf).expect("utf-8 exposition")
     }
 
@@ -147,6 +169,136 @@ impl Metrics {
     }
 }
 
+/// Whether a figure is a running total (exported as a `_total` counter) or
+/// a current value (a gauge).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Counter,
+    Gauge,
+}
+
+/// How one heartbeat figure appears on `/metrics`: the heartbeat's figures
+/// are what a service counts about its work, and each service lists which
+/// of them an operator watches and under which Prometheus name.
+#[derive(Debug, Clone, Copy)]
+pub struct Export {
+    /// The figure's name in the heartbeat.
+    pub figure: &'static str,
+    /// The metric's name without the `roved_` prefix.
+    pub metric: &'static str,
+    pub kind: Kind,
+    /// One label of a family (e.g. `("part", "sac")`): figures that share a
+    /// metric name share the label's name and differ in its value.
+    pub label: Option<(&'static str, &'static str)>,
+    pub help: &'static str,
+}
+
+impl Export {
+    /// A running total, exported as a counter (`metric` ends in `_total`).
+    pub const fn counter(figure: &'static str, metric: &'static str, help: &'static str) -> Self {
+        Export { figure, metric, kind: Kind::Counter, label: None, help }
+    }
+
+    /// A current value, exported as a gauge.
+    pub const fn gauge(figure: &'static str, metric: &'static str, help: &'static str) -> Self {
+        Export { figure, metric, kind: Kind::Gauge, label: None, help }
+    }
+
+    /// The member `value` of the family labelled `name`.
+    pub const fn label(self, name: &'static str, value: &'static str) -> Self {
+        Export { label: Some((name, value)), ..self }
+    }
+}
+
+/// Brings a service's heartbeat figures onto `/metrics` after a table of
+/// [`Export`]s. Counters follow the running totals (a figure that went
+/// down, as after a restart of what it counts, leaves its counter where it
+/// is); gauges take the value. Figures that are not finite are skipped.
+pub struct FigureExport {
+    targets: Vec<(Export, Target)>,
+}
+
+enum Target {
+    Counter(prometheus::Counter, f64),
+    Gauge(prometheus::Gauge),
+}
+
+impl FigureExport {
+    /// Registers the table's metrics in `metrics`. Fails when two entries
+    /// name one metric with different kinds or label names, or when a
+    /// counter's name does not end in `_total`.
+    pub fn new(metrics: &Metrics, table: &[Export]) -> Result<Self, prometheus::Error> {
+        let mut counters: HashMap<&str, (CounterVec, Option<&str>)> = HashMap::new();
+        let mut gauges: HashMap<&str, (GaugeVec, Option<&str>)> = HashMap::new();
+        let mut targets = Vec::with_capacity(table.len());
+        for e in table {
+            let label_name = e.label.map(|(n, _)| n);
+            let names: Vec<&str> = label_name.into_iter().collect();
+            let values: Vec<&str> = e.label.map(|(_, v)| v).into_iter().collect();
+            let clash = || prometheus::Error::Msg(format!("metric {} is exported with two kinds or label names", e.metric));
+            let target = match e.kind {
+                Kind::Counter => {
+                    if !e.metric.ends_with("_total") || gauges.contains_key(e.metric) {
+                        return Err(prometheus::Error::Msg(format!("counter {} must end in _total and be no gauge", e.metric)));
+                    }
+                    let (family, labelled) = match counters.get(e.metric) {
+                        Some(f) => f.clone(),
+                        None => {
+                            let f = CounterVec::new(Opts::new(e.metric, e.help), &names)?;
+                            metrics.registry.register(Box::new(f.clone()))?;
+                            counters.insert(e.metric, (f.clone(), label_name));
+                            (f, label_name)
+                        }
+                    };
+                    if labelled != label_name {
+                        return Err(clash());
+                    }
+                    Target::Counter(family.get_metric_with_label_values(&values)?, 0.0)
+                }
+                Kind::Gauge => {
+                    if counters.contains_key(e.metric) {
+                        return Err(clash());
+                    }
+                    let (family, labelled) = match gauges.get(e.metric) {
+                        Some(f) => f.clone(),
+                        None => {
+                            let f = GaugeVec::new(Opts::new(e.metric, e.help), &names)?;
+                            metrics.registry.register(Box::new(f.clone()))?;
+                            gauges.insert(e.metric, (f.clone(), label_name));
+                            (f, label_name)
+                        }
+                    };
+                    if labelled != label_name {
+                        return Err(clash());
+                    }
+                    Target::Gauge(family.get_metric_with_label_values(&values)?)
+                }
+            };
+            targets.push((*e, target));
+        }
+        Ok(FigureExport { targets })
+    }
+
+    /// Takes the newest figures.
+    pub fn update(&mut self, figures: &[(String, f64)]) {
+        for (export, target) in &mut self.targets {
+            let Some(&(_, value)) = figures.iter().find(|(name, _)| name == export.figure) else { continue };
+            if !value.is_finite() {
+                continue;
+            }
+            match target {
+                Target::Counter(c, last) => {
+                    if value > *last {
+                        c.inc_by(value - *last);
+                        *last = value;
+                    }
+                }
+                Target::Gauge(g) => g.set(value),
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -161,6 +313,54 @@ mod tests {
         assert_eq!(m.rejected.count("transitions", "seq_beyond_horizon"), 3);
         assert_eq!(m.rejected.count("transitions", "unknown_actor"), 1);
         assert!(m.render().contains("roved_rejected_messages_total{reason=\"seq_beyond_horizon\",topic=\"transitions\",service=\"test\"} 3"), "{}", m.render());
+    }
+
+    const TABLE: &[Export] = &[
+        Export::counter("env_steps", "test_env_steps_total", "Steps"),
+        Export::counter("sac_s", "test_compute_seconds_total", "Compute").label("part", "sac"),
+        Export::counter("reward_s", "test_compute_seconds_total", "Compute").label("part", "reward"),
+        Export::gauge("loss", "test_loss", "Loss"),
+    ];
+
+    fn figures(v: &[(&str, f64)]) -> Vec<(String, f64)> {
+        v.iter().map(|(n, x)| (n.to_string(), *x)).collect()
+    }
+
+    #[test]
+    fn figures_become_counters_that_follow_their_totals_and_gauges_that_take_their_values() {
+        let m = Metrics::new("test");
+        let mut e = FigureExport::new(&m, TABLE).unwrap();
+        e.update(&figures(&[("env_steps", 100.0), ("sac_s", 1.5), ("loss", 0.7)]));
+        e.update(&figures(&[("env_steps", 250.0), ("sac_s", 2.0), ("reward_s", 0.25), ("loss", f64::NAN)]));
+        // A total that goes down (what it counts restarted) leaves the counter.
+        e.update(&figures(&[("env_steps", 10.0), ("loss", 0.5)]));
+        let text = m.render();
+        for want in [
+            "roved_test_env_steps_total{service=\"test\"} 250",
+            "roved_test_compute_seconds_total{part=\"sac\",service=\"test\"} 2",
+            "roved_test_compute_seconds_total{part=\"reward\",service=\"test\"} 0.25",
+            "roved_test_loss{service=\"test\"} 0.5",
+        ] {
+            assert!(text.contains(want), "{want} not in\n{text}");
+        }
+    }
+
+    #[test]
+    fn a_table_that_names_a_counter_without_total_or_one_metric_two_ways_is_refused() {
+        let m = Metrics::new("test");
+        assert!(FigureExport::new(&m, &[Export::counter("a", "test_a", "A")]).is_err());
+        let m = Metrics::new("test");
+        assert!(FigureExport::new(&m, &[Export::gauge("a", "test_a", "A"), Export::gauge("b", "test_a", "A").label("x", "y")]).is_err());
+        let m = Metrics::new("test");
+        assert!(FigureExport::new(&m, &[Export::gauge("a", "test_a_total", "A"), Export::counter("b", "test_a_total", "A")]).is_err());
+    }
+
+    #[test]
+    fn the_process_collector_is_on_metrics_unprefixed() {
+        let text = Metrics::new("test").render();
+        for want in ["process_cpu_seconds_total{service=\"test\"}", "process_resident_memory_bytes{service=\"test\"}", "process_open_fds{service=\"test\"}"] {
+            assert!(text.contains(want), "{want} not in\n{text}");
+        }
     }
 
     #[tokio::test]

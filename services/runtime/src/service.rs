@@ -5,7 +5,8 @@
 //! malformed, reply) and [`Client::ask`] (typed request, timeout, typed reply
 //! or typed error).
 
-use crate::{args::session_config, metrics::Metrics, RunConfig, ServiceArgs, Shutdown, StartError};
+use crate::metrics::{Export, FigureExport, Metrics};
+use crate::{args::session_config, RunConfig, ServiceArgs, Shutdown, StartError};
 use prometheus::IntCounterVec;
 use roved_proto::{DecodeError, ErrorReply, Heartbeat, Keys};
 use serde::{de::DeserializeOwned, Serialize};
@@ -291,19 +292,27 @@ impl Service {
     }
 
     /// Publishes a [`Heartbeat`] every second with the figures `f` returns
-    /// (and whether the service is finished), until shutdown.
-    pub fn spawn_heartbeat<F>(&self, f: F)
+    /// (and whether the service is finished), until shutdown, and brings
+    /// the figures that `exports` lists onto `/metrics`.
+    pub fn spawn_heartbeat<F>(&self, exports: &'static [Export], f: F)
     where
         F: Fn() -> (Vec<(String, f64)>, bool) + Send + 'static,
     {
         let session = self.session.clone();
         let key = self.keys.status(self.name);
         let (service, instance, started, shutdown) = (self.name.to_string(), self.instance.clone(), self.started, self.shutdown.clone());
+        // The tables are constants, each registered by its service's tests.
+        let mut export = FigureExport::new(&self.metrics, exports).expect("a service's export table registers");
+        let beat = self.metrics.gauge("heartbeat_timestamp_seconds", "Unix time of the service's latest heartbeat");
+        let done = self.metrics.gauge("finished", "1 once the service has finished its part of the run");
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs(1));
             while !shutdown.is_triggered() {
                 tokio::select! { _ = tick.tick() => {}, _ = shutdown.wait() => break }
                 let (figures, finished) = f();
+                export.update(&figures);
+                beat.set(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64()));
+                done.set(f64::from(u8::from(finished)));
                 let hb = Heartbeat { service: service.clone(), instance: instance.clone(), uptime_s: started.elapsed().as_secs_f64(), figures, finished };
                 if let Err(e) = session.put(&key, roved_proto::encode(&hb)).await {
                     tracing::debug!(error = %e, "heartbeat not sent");

@@ -180,10 +180,11 @@ fn a_snapshot_the_policy_cannot_load_is_dropped_and_the_actor_runs_on() {
 }
 
 #[test]
-fn with_frames_each_batch_is_followed_by_its_states_and_episode_scene() {
+fn with_frames_each_batch_is_followed_by_its_states_and_episode_scene_stamped_with_the_learners_epoch() {
     let mut cfg = cfg();
     cfg.run.total_env_steps = 12;
     let controls = unlimited();
+    controls.learner_epoch.store(77, Ordering::Relaxed);
     let run = |cfg: &RunConfig| {
         let mut actor = Actor::new(cfg, 0, 39, 4, &controls, &never).unwrap();
         let mut sent = vec![];
@@ -209,6 +210,7 @@ fn with_frames_each_batch_is_followed_by_its_states_and_episode_scene() {
         assert!(b.transitions.iter().all(|t| t.episode == e));
         let s = s.as_ref().expect("every batch has its states");
         assert_eq!((s.actor, s.episode, &s.scene), (b.actor, e, &Doubles(vec![(e + 1) as f64])));
+        assert_eq!((b.learner_epoch, s.learner_epoch), (77, 77), "both name the learner the actor steps for");
         let want: Vec<FrameState> = b.transitions.iter().map(|t| FrameState { seq: t.seq, state: Doubles(vec![t.t as f64]) }).collect();
         assert_eq!(s.frames, want);
     }

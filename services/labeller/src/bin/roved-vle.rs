@@ -486,7 +486,14 @@ fn throughput_worker(venv: &Path, backbone: &str, weights: &Path, frames: usize)
         .iter()
         .enumerate()
         .flat_map(|(e, (scene, states))| {
-            states.chunks(25).map(move |c| FrameJob { job_id: 0, actor: 0, episode: e as u64, scene: Doubles(scene.clone()), frames: c.to_vec() })
+            states.chunks(25).map(move |c| FrameJob {
+                job_id: 0,
+                actor: 0,
+                episode: e as u64,
+                scene: Doubles(scene.clone()),
+                frames: c.to_vec(),
+                learner_epoch: 0,
+            })
         })
         .collect();
     // Warm-up on the first few frames.
