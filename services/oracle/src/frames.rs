@@ -54,6 +54,9 @@ pub enum StateRefusal {
     WrongStateSize,
     WrongSceneSize,
     NonFinite,
+    /// Made for an older learner than a batch of the same actor seen
+    /// before: it would stand in for the new actor's states.
+    StaleEpoch,
 }
 
 impl StateRefusal {
@@ -64,6 +67,7 @@ impl StateRefusal {
             StateRefusal::WrongStateSize => "wrong_state_size",
             StateRefusal::WrongSceneSize => "wrong_scene_size",
             StateRefusal::NonFinite => "non_finite_state",
+            StateRefusal::StaleEpoch => "stale_epoch",
         }
     }
 }
@@ -74,6 +78,8 @@ struct ActorStates {
     steps: BTreeMap<u64, (u64, Vec<f64>)>,
     /// episode -> (scene, steps of it held).
     scenes: HashMap<u64, (Arc<Vec<f64>>, u64)>,
+    /// The newest learner epoch of the actor's batches.
+    epoch: u64,
     /// Where new steps and scenes are appended (with a directory).
     files: Option<(File, File)>,
 }
@@ -186,11 +192,15 @@ impl FrameStore {
         if !b.scene.0.iter().chain(b.frames.iter().flat_map(|f| f.state.0.iter())).all(|v| v.is_finite()) {
             return Err(StateRefusal::NonFinite);
         }
+        if self.actors.get(&b.actor).is_some_and(|a| b.learner_epoch < a.epoch) {
+            return Err(StateRefusal::StaleEpoch);
+        }
         if b.frames.is_empty() {
             return Ok(());
         }
         let dir = self.dir.clone();
         let a = self.actors.entry(b.actor).or_insert_with(|| ActorStates { files: dir.as_deref().and_then(|d| Self::files(d, b.actor)), ..Default::default() });
+        a.epoch = b.learner_epoch;
         let (mut state_bytes, mut scene_bytes) = (Vec::new(), Vec::new());
         let known = a.scenes.contains_key(&b.episode);
         let held = &mut a.scenes.entry(b.episode).or_insert_with(|| (Arc::new(b.scene.0.clone()), 0)).1;
@@ -339,8 +349,11 @@ mod tests {
         let mut b = batch(0, 1, 2..4);
         b.frames[0].state.0[1] = f64::NAN;
         assert_eq!(f.observe(&b), Err(StateRefusal::NonFinite));
-        assert_eq!(f.held(), 2, "nothing of the refused batches kept");
-        let mut again = batch(0, 9, 0..2);
+        let old = |seqs| StateBatch { learner_epoch: 0, ..batch(0, 1, seqs) };
+        f.observe(&StateBatch { learner_epoch: 5, ..batch(0, 1, 2..3) }).unwrap();
+        assert_eq!(f.observe(&old(3..4)), Err(StateRefusal::StaleEpoch), "made for an older learner than one seen");
+        assert_eq!(f.held(), 3, "nothing of the refused batches kept");
+        let mut again = StateBatch { learner_epoch: 5, ..batch(0, 9, 0..2) };
         again.frames[0].state.0[0] = 42.0;
         f.observe(&again).unwrap();
         assert_eq!(f.snapshot(0, 0).unwrap(), SimSnapshot { scene: vec![1.0, 7.0], state: vec![0.0, 0.0, 1.0] });
