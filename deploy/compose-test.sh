@@ -53,6 +53,10 @@ count_at_least() { # EXPR N: EXPR returns at least N series, each > 0
   python3 -c 'import sys; n,*v=sys.argv[2].split(); sys.exit(not (int(n) >= int(sys.argv[1]) and all(float(x) > 0 for x in v)))' "$2" "$out"
 }
 
+# Prometheus's own checks of its config and rules, in its image.
+docker run --rm --entrypoint promtool roved-prometheus:latest check config /etc/prometheus/prometheus.yml >/dev/null \
+  || fail "promtool check config deploy/prometheus/prometheus.yml"
+
 compose down -v >/dev/null 2>&1 || true
 started=$(date +%s)
 compose up -d --scale labeller=2 >/dev/null 2>&1 || fail "docker-compose up"
@@ -89,24 +93,6 @@ echo "compose-test: crashed the oracle gateway, restarted by its policy ($(( $(d
 at=$(actor_steps)
 wait_for 120 "steps go on after the restart" steps_beyond "$at"
 
-# The learner's process crashes: its container's policy starts it again, it
-# resumes from its checkpoint, and the actor, seeing a new learner, stops
-# (exit 75) and is started again at the checkpoint's step.
-crash learner
-wait_for 90 "the crashed learner resumes from its checkpoint" log_count learner "a checkpoint is saved: resuming" 1
-wait_for 90 "the actor stops for the new learner" log_count actor "a new learner has taken over" 1
-at=$(actor_steps)
-wait_for 120 "steps go on with the resumed learner" steps_beyond "$at"
-echo "compose-test: crashed the learner, resumed from its checkpoint ($(( $(date +%s) - started )) s)"
-
-# `down` and `up` again on the same volume: the run resumes.
-compose down >/dev/null 2>&1 || fail "docker-compose down"
-compose up -d --scale labeller=2 >/dev/null 2>&1 || fail "docker-compose up again"
-wait_for 120 "the learner brought up again resumes" log_count learner "a checkpoint is saved: resuming" 1
-at=$(actor_steps)
-wait_for 120 "steps go on after down and up" steps_beyond "$at"
-echo "compose-test: down and up again, resumed ($(( $(date +%s) - started )) s)"
-
 # Every recording rule returns data.
 returns_data() { local out; out=$(query "$1") && [ "${out%% *}" -ge 1 ]; }
 for rule in $(python3 -c 'import re,sys; print(" ".join(re.findall(r"record: (\S+)", open(sys.argv[1]).read())))' deploy/prometheus/roved-rules.yml); do
@@ -129,6 +115,24 @@ else
 fi
 [ -z "$(compose ps -q grafana 2>/dev/null)" ] || fail "grafana started without its profile"
 
+# The learner's process crashes: its container's policy starts it again, it
+# resumes from its checkpoint, and the actor, seeing a new learner, stops
+# (exit 75) and is started again at the checkpoint's step.
+crash learner
+wait_for 90 "the crashed learner resumes from its checkpoint" log_count learner "a checkpoint is saved: resuming" 1
+wait_for 90 "the actor stops for the new learner" log_count actor "a new learner has taken over" 1
+at=$(actor_steps)
+wait_for 120 "steps go on with the resumed learner" steps_beyond "$at"
+echo "compose-test: crashed the learner, resumed from its checkpoint ($(( $(date +%s) - started )) s)"
+
+# `down` and `up` again on the same volume: the run resumes.
+compose down >/dev/null 2>&1 || fail "docker-compose down"
+compose up -d --scale labeller=2 >/dev/null 2>&1 || fail "docker-compose up again"
+wait_for 120 "the learner brought up again resumes" log_count learner "a checkpoint is saved: resuming" 1
+at=$(actor_steps)
+wait_for 120 "steps go on after down and up" steps_beyond "$at"
+echo "compose-test: down and up again, resumed ($(( $(date +%s) - started )) s)"
+
 monitor=$(compose ps -q monitor)
 code=$(timeout 600 docker wait "$monitor") || fail "the run did not end within 10 minutes"
 [ "$code" = 0 ] || fail "the monitor exited with $code"
@@ -137,14 +141,14 @@ echo "compose-test: the run ended ($(( $(date +%s) - started )) s)"
 # The run volume: every frame embedded once, the budget held, the files the
 # monitor writes.
 docker run -i --rm -v "${project}_runs:/runs:ro" --entrypoint python3 roved:latest - <<'PY' || fail "the run's files"
-import json, sys
+import json, sys, tomllib
 run = "/runs/compose-test"
 s = json.load(open(f"{run}/summary.json"))["services"]
 def comparison(r):  # both segments, either order, with what they held when judged
     k, ret = r["key"], r.get("returns") or [None, None]
     return tuple(sorted([(json.dumps(k["left"], sort_keys=True), ret[0]), (json.dumps(k["right"], sort_keys=True), ret[1])], key=str))
 ledger = [comparison(json.loads(line)) for line in open(f"{run}/oracle-ledger.jsonl")]
-learner, steps = s["learner"]["figures"], 8000
+learner, steps = s["learner"]["figures"], tomllib.load(open("/opt/roved/deploy/compose-test.toml", "rb"))["run"]["total_env_steps"]
 checks = {
     "learner finished": s["learner"]["finished"],
     "every step received": learner["received"] == steps,
@@ -159,7 +163,8 @@ checks = {
     "one ledger record per label used": len(ledger) == s["oracle"]["figures"]["oracle_used"] == learner["oracle_used"],
     "metrics.csv has the evaluations": sum(1 for _ in open(f"{run}/metrics.csv")) >= 1 + steps // 1000,
     "success.png written": open(f"{run}/success.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n",
-    "labeller replicas seen": sum(1 for v in s if v not in ("learner", "actor", "router", "oracle")) >= 3,
+    # The summary is the monitor's since the last `up` (2 replicas).
+    "labeller replicas seen": sum(1 for v in s if v not in ("learner", "actor", "router", "oracle")) >= 2,
 }
 bad = [k for k, ok in checks.items() if not ok]
 print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", {k: learner.get(k) for k in ("received", "embedded", "embedding_missing_before_resume", "embedding_duplicates", "frame_wait_s", "oracle_used")})
