@@ -129,6 +129,7 @@ echo "compose-test: crashed the learner, resumed from its checkpoint ($(( $(date
 compose down >/dev/null 2>&1 || fail "docker-compose down"
 compose up -d --scale labeller=2 >/dev/null 2>&1 || fail "docker-compose up again"
 wait_for 120 "the learner brought up again resumes" log_count learner "a checkpoint is saved: resuming" 1
+wait_for 120 "the actor brought up again reports" actor_steps
 at=$(actor_steps)
 wait_for 120 "steps go on after down and up" steps_beyond "$at"
 echo "compose-test: down and up again, resumed ($(( $(date +%s) - started )) s)"
