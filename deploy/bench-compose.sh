@@ -23,7 +23,7 @@ export ROVED_PROMETHEUS_PORT=${ROVED_PROMETHEUS_PORT:-19091} ROVED_ZENOHD_PORT=$
 report() { # SUMMARY_JSON WHERE REPLICAS
   python3 - "$@" <<'PY'
 import json, sys
-s = json.load(open(sys.argv[1]) if sys.argv[1] != "-" else sys.stdin)["services"]
+s = json.load(open(sys.argv[1]))["services"]
 r, l = s["router"]["figures"], s["learner"]["figures"]
 print(json.dumps({"where": sys.argv[2], "replicas": int(sys.argv[3]), "frames": r["frames_published"],
                   "frames_per_s": round(r["frames_published"] / max(r["embedding_busy_s"], 1e-9), 1),
@@ -38,7 +38,10 @@ for n in "${replicas[@]}"; do
   docker-compose -p "$project" up -d --scale labeller="$n" >/dev/null 2>&1
   code=$(timeout 900 docker wait "$(docker-compose -p "$project" ps -q monitor)")
   [ "$code" = 0 ] || { echo "bench-compose: the compose run with $n replicas ended with $code" >&2; exit 1; }
-  docker run --rm -v "${project}_runs:/runs:ro" --entrypoint cat roved:latest /runs/bench-labeller/summary.json | report - compose "$n"
+  summary=$(mktemp)
+  docker run --rm -v "${project}_runs:/runs:ro" --entrypoint cat roved:latest /runs/bench-labeller/summary.json > "$summary"
+  report "$summary" compose "$n"
+  rm -f "$summary"
   docker-compose -p "$project" down -v >/dev/null 2>&1
 
   name="bench-labeller-embedded-$n"

@@ -50,6 +50,24 @@ impl Controls {
     }
 }
 
+impl Controls {
+    /// Waits until a run control shows that the learner has received
+    /// `steps` steps, or the run has stopped, or `shutdown` says so, for at
+    /// most `timeout`: an actor whose session closed on batches still
+    /// queued for sending would leave the learner short of its last steps.
+    /// Returns whether the learner has them.
+    pub fn wait_received(&self, steps: u64, timeout: Duration, shutdown: &dyn Fn() -> bool) -> bool {
+        let end = std::time::Instant::now() + timeout;
+        loop {
+            let received = self.start_seq.load(Ordering::Relaxed) >= steps;
+            if received || self.stop.load(Ordering::Relaxed) || shutdown() || std::time::Instant::now() >= end {
+                return received;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
 /// What [`Controls::take`] did with a run control.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Take {

@@ -23,6 +23,10 @@ use zenoh::Wait;
 /// supervisor (the launcher, a container's restart policy) starts it again.
 const SUPERSEDED_EXIT: i32 = 75;
 
+/// How long a finished actor waits for the learner to confirm its last
+/// steps before it closes its session.
+const LAST_STEPS_TIMEOUT: Duration = Duration::from_secs(30);
+
 #[derive(Parser)]
 #[command(about = "roved actor: real Meta-World with the current policy")]
 struct Args {
@@ -142,7 +146,11 @@ async fn main() -> anyhow::Result<()> {
                 tracing::warn!(error = %e, "publish failed");
             }
         };
-        Ok(actor.run(&mut env, &mut eval_env, &mut out)?)
+        let total = actor.run(&mut env, &mut eval_env, &mut out)?;
+        if !controls.wait_received(total, LAST_STEPS_TIMEOUT, &is_down) {
+            tracing::warn!(steps = total, learner_has = controls.start_seq.load(Ordering::Relaxed), "the learner has not confirmed the last steps");
+        }
+        Ok(total)
     })?;
     tracing::info!(steps = total, "actor done");
     tokio::time::sleep(Duration::from_millis(200)).await;

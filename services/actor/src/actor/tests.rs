@@ -245,3 +245,21 @@ fn a_control_from_a_new_learner_stops_the_actor_and_changes_nothing_else() {
     assert!(c.stop.load(Ordering::Relaxed) && c.superseded.load(Ordering::Relaxed));
     assert_eq!((c.allowed_env_steps.load(Ordering::Relaxed), c.start_seq.load(Ordering::Relaxed)), (900, 400), "the old learner's grant stands");
 }
+
+#[test]
+fn a_finished_actor_waits_for_the_learner_to_confirm_its_last_steps() {
+    let c = std::sync::Arc::new(Controls::default());
+    let control = RunControl { allowed_env_steps: 1000, start_seq: 950, start_episode: 1, stop: false, learner_epoch: 7 };
+    c.take(&control);
+    assert!(!c.wait_received(1000, Duration::from_millis(100), &never), "950 of 1000 confirmed: it gives up after the timeout");
+    let (c2, later) = (c.clone(), RunControl { start_seq: 1000, ..control });
+    let confirm = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(100));
+        c2.take(&later);
+    });
+    assert!(c.wait_received(1000, Duration::from_secs(10), &never));
+    confirm.join().unwrap();
+    let stopped = Controls::default();
+    stopped.stop.store(true, Ordering::Relaxed);
+    assert!(!stopped.wait_received(1000, Duration::from_secs(10), &never), "a stopped run ends the wait at once");
+}
