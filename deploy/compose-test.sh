@@ -157,7 +157,9 @@ checks = {
     # are lost; every other step has its embedding.
     "every frame embedded but those lost with down": learner["embedded"] + learner["embedding_missing_before_resume"] == steps
     and learner["embedding_missing"] == learner["embedding_missing_before_resume"] < steps // 20,
-    "no round waited for lost frames": learner["frame_wait_s"] < 60,
+    # Rounds wait for the newest steps' frames (18-34 s in all here); one
+    # round waiting for lost frames alone would take vle.drain_timeout_s.
+    "no round waited for lost frames": learner["frame_wait_s"] < 120,
     "no frame embedded twice": learner["embedding_duplicates"] == 0,
     "budget held": 0 < learner["oracle_used"] <= 60,
     "no comparison charged twice": len(ledger) == len(set(ledger)),

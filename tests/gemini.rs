@@ -38,14 +38,17 @@ fn sha(bytes: &[u8]) -> [u8; 32] {
     Sha256::digest(bytes).into()
 }
 
-/// The reward of the step a base64 PNG shows, waiting up to 20 s for the
-/// test's renderer to catch up with the actor.
+/// The reward of the step a base64 PNG shows, waiting up to 50 s (the
+/// gateway's HTTP timeout is 60 s) for the test's renderer to catch up
+/// with the actor: it renders every state of both tests' runs on one
+/// thread, and at 20 s it fell behind once under load, when the stand-in
+/// answered "unsure" for frames it had not rendered yet.
 fn reward_of(truth: &Shared, image: &str) -> Option<f32> {
     let png = base64::engine::general_purpose::STANDARD.decode(image).ok()?;
     let h = sha(&png);
     let (lock, cv) = &**truth;
     let (t, _) =
-        cv.wait_timeout_while(lock.lock().unwrap(), Duration::from_secs(20), |t| !t.frames.get(&h).is_some_and(|s| t.rewards.contains_key(s))).unwrap();
+        cv.wait_timeout_while(lock.lock().unwrap(), Duration::from_secs(50), |t| !t.frames.get(&h).is_some_and(|s| t.rewards.contains_key(s))).unwrap();
     t.frames.get(&h).and_then(|s| t.rewards.get(s)).copied()
 }
 
