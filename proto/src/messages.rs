@@ -467,6 +467,19 @@ pub struct RunControl {
     pub learner_epoch: u64,
 }
 
+/// How far past the receiver's clock a learner epoch may be (clocks of
+/// machines disagree a little); a later one is from the future, as no
+/// learner can have started then.
+pub const EPOCH_CLOCK_SLACK_NS: u64 = 3_600_000_000_000;
+
+/// Whether `epoch` (a learner's start in Unix nanoseconds) lies past this
+/// machine's clock by more than [`EPOCH_CLOCK_SLACK_NS`]: a receiver that
+/// ordered epochs by such a one would refuse every real batch after it.
+pub fn epoch_from_the_future(epoch: u64) -> bool {
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    epoch > now.saturating_add(EPOCH_CLOCK_SLACK_NS)
+}
+
 /// Periodic status of a service, for the launcher's progress line and logs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Heartbeat {

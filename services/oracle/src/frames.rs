@@ -57,6 +57,8 @@ pub enum StateRefusal {
     /// Made for an older learner than a batch of the same actor seen
     /// before: it would stand in for the new actor's states.
     StaleEpoch,
+    /// Names a learner that cannot have started yet.
+    EpochFromTheFuture,
 }
 
 impl StateRefusal {
@@ -68,6 +70,7 @@ impl StateRefusal {
             StateRefusal::WrongSceneSize => "wrong_scene_size",
             StateRefusal::NonFinite => "non_finite_state",
             StateRefusal::StaleEpoch => "stale_epoch",
+            StateRefusal::EpochFromTheFuture => "epoch_from_the_future",
         }
     }
 }
@@ -191,6 +194,9 @@ impl FrameStore {
         }
         if !b.scene.0.iter().chain(b.frames.iter().flat_map(|f| f.state.0.iter())).all(|v| v.is_finite()) {
             return Err(StateRefusal::NonFinite);
+        }
+        if roved_proto::epoch_from_the_future(b.learner_epoch) {
+            return Err(StateRefusal::EpochFromTheFuture);
         }
         if self.actors.get(&b.actor).is_some_and(|a| b.learner_epoch < a.epoch) {
             return Err(StateRefusal::StaleEpoch);
@@ -352,6 +358,7 @@ mod tests {
         let old = |seqs| StateBatch { learner_epoch: 0, ..batch(0, 1, seqs) };
         f.observe(&StateBatch { learner_epoch: 5, ..batch(0, 1, 2..3) }).unwrap();
         assert_eq!(f.observe(&old(3..4)), Err(StateRefusal::StaleEpoch), "made for an older learner than one seen");
+        assert_eq!(f.observe(&StateBatch { learner_epoch: u64::MAX, ..batch(0, 1, 3..4) }), Err(StateRefusal::EpochFromTheFuture));
         assert_eq!(f.held(), 3, "nothing of the refused batches kept");
         let mut again = StateBatch { learner_epoch: 5, ..batch(0, 9, 0..2) };
         again.frames[0].state.0[0] = 42.0;

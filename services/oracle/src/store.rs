@@ -45,6 +45,9 @@ pub enum Refusal {
     /// before (an actor stepping on after a new learner took over): its
     /// steps would overwrite the new actor's of the same numbers.
     StaleEpoch,
+    /// Names a learner that cannot have started yet
+    /// ([`roved_proto::epoch_from_the_future`]).
+    EpochFromTheFuture,
 }
 
 impl Refusal {
@@ -55,6 +58,7 @@ impl Refusal {
             Refusal::ReplyMismatch => "reply_mismatch",
             Refusal::NonFiniteReward => "non_finite_reward",
             Refusal::StaleEpoch => "stale_epoch",
+            Refusal::EpochFromTheFuture => "epoch_from_the_future",
         }
     }
 }
@@ -142,6 +146,9 @@ impl GtStore {
         }
         if batch.transitions.iter().any(|t| t.seq >= self.limits.horizon) {
             return Err(Refusal::SeqBeyondHorizon);
+        }
+        if roved_proto::epoch_from_the_future(batch.learner_epoch) {
+            return Err(Refusal::EpochFromTheFuture);
         }
         if self.actors.get(&batch.actor).is_some_and(|log| batch.learner_epoch < log.epoch) {
             return Err(Refusal::StaleEpoch);

@@ -280,6 +280,10 @@ fn steps_an_actor_sent_for_an_older_learner_do_not_overwrite_the_new_actors() {
     s.observe(&stamped(5..10, 200, 2.0)).unwrap();
     // The old actor's last batch arrives late.
     assert_eq!(s.observe(&stamped(8..10, 100, 9.0)), Err(Refusal::StaleEpoch));
+    // A hostile batch naming a learner from the far future would make
+    // every real batch stale after it: refused.
+    assert_eq!(s.observe(&stamped(8..10, u64::MAX, 9.0)), Err(Refusal::EpochFromTheFuture));
+    s.observe(&stamped(8..10, 200, 2.0)).unwrap();
     assert_eq!(s.segment(&SegmentRef { actor: 0, start_seq: 3, len: 7 }), Some(vec![1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0]));
 }
 
