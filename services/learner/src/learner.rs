@@ -277,6 +277,7 @@ impl Learner {
     pub fn begin_epoch(&mut self, epoch: u64) {
         let oldest = self.replay.oldest_seq().unwrap_or(self.received);
         self.epochs.begin(self.received, epoch, oldest);
+        self.replay.waive_missing_embeddings();
     }
 
     /// This learner's epoch (0 until [`Learner::begin_epoch`]).
@@ -289,7 +290,7 @@ impl Learner {
     /// are not waited for: their frames may have been lost with a router
     /// that stopped too, and they are stored whenever they still come.
     pub fn missing_embeddings(&self) -> usize {
-        self.replay.missing_embeddings_from(self.epochs.current_from())
+        self.replay.awaited_embeddings()
     }
 
     fn warmup_end(&self) -> u64 {
@@ -632,8 +633,7 @@ impl Learner {
         v.extend(self.embeddings.figures(&self.replay));
         // Frames of the checkpoint's steps that never came (lost with a
         // router stopped with the learner): rounds do not wait for them.
-        let before_resume = self.replay.len() - self.replay.embedded() - self.missing_embeddings();
-        v.push(("embedding_missing_before_resume".into(), before_resume as f64));
+        v.push(("embedding_missing_before_resume".into(), self.replay.waived_embeddings() as f64));
         v
     }
 

@@ -23,6 +23,9 @@ pub struct ReplayBuffer {
     emb_dim: usize,
     has_emb: Vec<bool>,
     embedded: usize,
+    /// Slots whose embedding no one waits for ([`ReplayBuffer::waive_missing_embeddings`]).
+    waived: Vec<bool>,
+    n_waived: usize,
     len: usize,
     next: usize,
 }
@@ -98,6 +101,8 @@ impl ReplayBuffer {
             emb_dim: 0,
             has_emb: vec![false; capacity],
             embedded: 0,
+            waived: vec![false; capacity],
+            n_waived: 0,
             len: 0,
             next: 0,
         }
@@ -144,6 +149,7 @@ impl ReplayBuffer {
             return EmbeddingOutcome::Duplicate;
         }
         self.emb[i * self.emb_dim..(i + 1) * self.emb_dim].copy_from_slice(e);
+        self.unwaive(i);
         self.has_emb[i] = true;
         self.embedded += 1;
         EmbeddingOutcome::Stored
@@ -159,14 +165,34 @@ impl ReplayBuffer {
         self.embedded
     }
 
-    /// Stored transitions from step `from_seq` on without their frame
-    /// embedding (counted from the newest back, so it costs the steps
-    /// stored since `from_seq`, nothing when every stored step is newer).
-    pub fn missing_embeddings_from(&self, from_seq: u64) -> usize {
-        if self.oldest_seq().is_none_or(|oldest| oldest >= from_seq) {
-            return self.len - self.embedded;
+    /// Marks every stored transition without its frame embedding as one no
+    /// one waits for (a resumed learner's steps whose frames may have been
+    /// lost); one still stored if it comes. Costs one pass, once.
+    pub fn waive_missing_embeddings(&mut self) {
+        for k in 0..self.len {
+            let i = self.pos(k);
+            if !self.has_emb[i] && !self.waived[i] {
+                self.waived[i] = true;
+                self.n_waived += 1;
+            }
         }
-        (0..self.len).rev().map(|k| self.pos(k)).take_while(|&i| self.seq[i] >= from_seq).filter(|&i| !self.has_emb[i]).count()
+    }
+
+    /// Stored transitions without their frame embedding that are waited for.
+    pub fn awaited_embeddings(&self) -> usize {
+        self.len - self.embedded - self.n_waived
+    }
+
+    /// Stored transitions without their frame embedding that no one waits for.
+    pub fn waived_embeddings(&self) -> usize {
+        self.n_waived
+    }
+
+    fn unwaive(&mut self, i: usize) {
+        if self.waived[i] {
+            self.waived[i] = false;
+            self.n_waived -= 1;
+        }
     }
 
     /// The oldest stored step's seq.
@@ -211,6 +237,7 @@ impl ReplayBuffer {
         self.episode[i] = t.episode;
         self.seq[i] = t.seq;
         self.clear_embedding(i);
+        self.unwaive(i);
         self.next = (i + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
         true
@@ -437,6 +464,7 @@ impl ReplayBuffer {
             self.episode[i] = c.episode[k];
             self.seq[i] = c.seq[k];
             self.clear_embedding(i);
+            self.unwaive(i);
             self.next = (i + 1) % self.capacity;
             self.len = (self.len + 1).min(self.capacity);
             if c.emb_dim > 0 && c.embedded[k] == 1 {
@@ -566,6 +594,27 @@ mod tests {
         }
         b.relabel(2, |rows, n| Ok((0..n).map(|i| rows[i * 3] + rows[i * 3 + 2] * 10.0).collect())).unwrap();
         assert_eq!(b.rewards(), &[0.0, -9.0, -18.0, -27.0, -36.0]);
+    }
+
+    #[test]
+    fn waived_embeddings_are_not_awaited_are_stored_if_they_come_and_leave_with_their_steps() {
+        let mut b = ReplayBuffer::new(2, 1, 4);
+        assert!(b.fix_emb_dim(2));
+        for s in 0..3 {
+            b.push(0, &tr(s, 0), 0.0);
+        }
+        b.set_embedding(0, 0, &[1.0, 2.0]);
+        b.waive_missing_embeddings();
+        assert_eq!((b.awaited_embeddings(), b.waived_embeddings()), (0, 2));
+        b.push(0, &tr(3, 0), 0.0);
+        assert_eq!((b.awaited_embeddings(), b.waived_embeddings()), (1, 2), "a new step is awaited");
+        assert_eq!(b.set_embedding(0, 1, &[3.0, 4.0]), EmbeddingOutcome::Stored, "a late one is still stored");
+        assert_eq!((b.awaited_embeddings(), b.waived_embeddings()), (1, 1));
+        // The ring wraps over steps 0 and 1, then 2 (waived): it leaves.
+        for s in 4..7 {
+            b.push(0, &tr(s, 0), 0.0);
+        }
+        assert_eq!((b.awaited_embeddings(), b.waived_embeddings(), b.embedded()), (4, 0, 0));
     }
 
     #[test]

@@ -228,49 +228,43 @@ impl FigureExport {
     /// name one metric with different kinds or label names, or when a
     /// counter's name does not end in `_total`.
     pub fn new(metrics: &Metrics, table: &[Export]) -> Result<Self, prometheus::Error> {
-        let mut counters: HashMap<&str, (CounterVec, Option<&str>)> = HashMap::new();
-        let mut gauges: HashMap<&str, (GaugeVec, Option<&str>)> = HashMap::new();
+        // Each metric's kind and label name, as its first entry set them.
+        let mut shapes: HashMap<&str, (Kind, Option<&str>)> = HashMap::new();
+        let mut counters: HashMap<&str, CounterVec> = HashMap::new();
+        let mut gauges: HashMap<&str, GaugeVec> = HashMap::new();
         let mut targets = Vec::with_capacity(table.len());
         for e in table {
             let label_name = e.label.map(|(n, _)| n);
+            if e.kind == Kind::Counter && !e.metric.ends_with("_total") {
+                return Err(prometheus::Error::Msg(format!("counter {} must end in _total", e.metric)));
+            }
+            if *shapes.entry(e.metric).or_insert((e.kind, label_name)) != (e.kind, label_name) {
+                return Err(prometheus::Error::Msg(format!("metric {} is exported with two kinds or label names", e.metric)));
+            }
             let names: Vec<&str> = label_name.into_iter().collect();
             let values: Vec<&str> = e.label.map(|(_, v)| v).into_iter().collect();
-            let clash = || prometheus::Error::Msg(format!("metric {} is exported with two kinds or label names", e.metric));
+            let opts = || Opts::new(e.metric, e.help);
             let target = match e.kind {
                 Kind::Counter => {
-                    if !e.metric.ends_with("_total") || gauges.contains_key(e.metric) {
-                        return Err(prometheus::Error::Msg(format!("counter {} must end in _total and be no gauge", e.metric)));
-                    }
-                    let (family, labelled) = match counters.get(e.metric) {
+                    let family = match counters.get(e.metric) {
                         Some(f) => f.clone(),
                         None => {
-                            let f = CounterVec::new(Opts::new(e.metric, e.help), &names)?;
+                            let f = CounterVec::new(opts(), &names)?;
                             metrics.registry.register(Box::new(f.clone()))?;
-                            counters.insert(e.metric, (f.clone(), label_name));
-                            (f, label_name)
+                            counters.entry(e.metric).or_insert(f).clone()
                         }
                     };
-                    if labelled != label_name {
-                        return Err(clash());
-                    }
                     Target::Counter(family.get_metric_with_label_values(&values)?, 0.0)
                 }
                 Kind::Gauge => {
-                    if counters.contains_key(e.metric) {
-                        return Err(clash());
-                    }
-                    let (family, labelled) = match gauges.get(e.metric) {
+                    let family = match gauges.get(e.metric) {
                         Some(f) => f.clone(),
                         None => {
-                            let f = GaugeVec::new(Opts::new(e.metric, e.help), &names)?;
+                            let f = GaugeVec::new(opts(), &names)?;
                             metrics.registry.register(Box::new(f.clone()))?;
-                            gauges.insert(e.metric, (f.clone(), label_name));
-                            (f, label_name)
+                            gauges.entry(e.metric).or_insert(f).clone()
                         }
                     };
-                    if labelled != label_name {
-                        return Err(clash());
-                    }
                     Target::Gauge(family.get_metric_with_label_values(&values)?)
                 }
             };
