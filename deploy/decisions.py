@@ -2,14 +2,20 @@
 (with the scripted teacher's free ground truth) the accuracy of the VLE's
 labels, the precision of the trusted and flipped labels, and how often the
 reward model's P_theta ranks the pair as the ground truth does. Pairs whose
-true returns tie are not scored.
+true returns tie are not scored. With the run's last checkpoint, also the
+preference buffer as it was at the end: of the VLE-labelled pairs, how many
+were trained on, and how many of those with the ground truth's label
+(after every re-filtering, flip and relabelling).
 
 Usage: .venv/bin/python deploy/decisions.py runs/<name> [runs/<name> ...]
 """
 import collections
 import json
 import os
+import struct
 import sys
+
+import numpy as np
 
 
 def rate(hits):
@@ -39,5 +45,53 @@ def summary(run):
         )
 
 
+def tensors(path):
+    """The tensors of a safetensors file, as numpy arrays."""
+    with open(path, "rb") as f:
+        n = struct.unpack("<Q", f.read(8))[0]
+        header = json.loads(f.read(n))
+        data = f.read()
+    kinds = {"F32": np.float32, "F64": np.float64, "U8": np.uint8, "U32": np.uint32, "I64": np.int64, "U64": np.uint64}
+    out = {}
+    for k, v in header.items():
+        if k == "__metadata__":
+            continue
+        a, b = v["data_offsets"]
+        out[k] = np.frombuffer(data[a:b], dtype=kinds[v["dtype"]]).reshape(v["shape"])
+    return out
+
+
+def buffer_at_end(run):
+    """The VLE pairs of the final preference buffer against the ground
+    truth. The buffer holds, in the log's order, the answered pairs of the
+    first (oracle) round and every pair of each later round."""
+    path = os.path.join(run, "checkpoints", "latest", "buffers.safetensors")
+    if not os.path.exists(path):
+        return
+    t = tensors(path)
+    mass, active = t["pref_right_mass"], t["pref_active"]
+    order = []
+    with open(os.path.join(run, "decisions.jsonl")) as f:
+        for line in f:
+            r = json.loads(line)
+            if r["round"] is None and r["label"] is None:
+                continue
+            order.append(r)
+    if len(order) != len(mass):
+        print(f"buffer at the end: {len(mass)} pairs, the log accounts for {len(order)}; not scored")
+        return
+    vle = [(i, r) for i, r in enumerate(order) if r["round"] is not None and not (r["decision"] == "oracle" and r["label"] is not None)]
+    scored = [(i, r) for i, r in vle if r["truth_label"] is not None and r["truth_label"] != 0.5]
+    on = [(i, r) for i, r in scored if active[i]]
+    right = sum(1 for i, r in on if float(mass[i]) == r["truth_label"])
+    print(
+        f"buffer at the end: {len(vle)} VLE pairs, {sum(int(active[i]) for i, _ in vle)} trained on; "
+        f"of the {len(scored)} scored, {len(on)} trained on, {right} of them with the true label "
+        f"(precision {right / max(len(on), 1):.2f}); left out: {len(scored) - len(on)}, "
+        f"of which wrongly labelled by the VLE: {sum(1 for i, r in scored if not active[i] and r['vle_label'] != r['truth_label'])}"
+    )
+
+
 for run in sys.argv[1:]:
     summary(run)
+    buffer_at_end(run)

@@ -32,6 +32,10 @@ fn roved_sets(run: &Run, extra: &[String]) -> Vec<String> {
         "filter.beta_min=0.0".into(),
         "filter.beta_max=0.0".into(),
         "filter.momentum=1.0".into(),
+        // One filtering a round, before the update, so that the buffer at
+        // the end holds exactly the labels the router logged (re-filtering
+        // during the update is the learner's own, tested there).
+        "filter.refilter_every=0".into(),
     ];
     sets.extend(extra.iter().cloned());
     let _ = run;

@@ -527,9 +527,8 @@ impl Learner {
             }
         }
         let start = Instant::now();
-        let stats = self.reward.train(&self.prefs, self.cfg.reward.steps_per_update, &mut self.rng)?;
+        let stats = self.train_reward()?;
         self.stats.timing.reward_train += start.elapsed();
-        self.roved.reward_trained(self.cfg.reward.steps_per_update);
         self.reward_trained = !self.prefs.is_empty();
         self.stats.reward_history.push(stats);
         if self.cfg.run.method.trains_adapters() {
@@ -547,6 +546,19 @@ impl Learner {
             }
         }
         Ok(Some(stats))
+    }
+
+    /// The round's reward update (Eq. 2), `reward.steps_per_update` steps;
+    /// with VLE labels re-filtering the buffer as it goes
+    /// ([`crate::roved::Roved::train_reward`]).
+    fn train_reward(&mut self) -> Result<RewardTrainStats> {
+        let steps = self.cfg.reward.steps_per_update;
+        if self.cfg.run.method.vle_labels() {
+            return self.roved.train_reward(&mut self.prefs, &mut self.reward, steps, self.cfg.filter.refilter_every, &mut self.rng);
+        }
+        let stats = self.reward.train(&self.prefs, steps, &mut self.rng)?;
+        self.roved.reward_trained(steps);
+        Ok(stats)
     }
 
     /// Stores a ROVED round's labels: each pair the router labelled from the

@@ -20,6 +20,7 @@ use std::sync::Mutex;
 
 /// Labelled pairs kept for reward training. Segment rows are copied in, so
 /// a pair outlives the replay entries it was drawn from.
+#[derive(Clone)]
 pub struct PreferenceBuffer {
     row_dim: usize,
     seg_len: usize,

@@ -5,19 +5,21 @@
 //!
 //! Choices where the paper is silent (those of the adapters are the
 //! `[adapt]` config fields):
-//! - The filter (RIME) is evaluated once per round, before the reward
-//!   update, on every VLE-labelled pair in the buffer with the thresholds
-//!   of that round; a pair uncertain this round is left out of this
-//!   round's training and judged again in the next. Only the round's new
-//!   pairs are candidates for the oracle. Oracle-labelled pairs are never
-//!   filtered.
+//! - The filter (RIME) is evaluated on every VLE-labelled pair in the
+//!   buffer before the reward update, with the thresholds of that round
+//!   (the round's new pairs as the router decided), and again every
+//!   `filter.refilter_every` steps of the update against the model as it
+//!   is then (RIME re-filters before every pass over its buffer): a pair
+//!   uncertain at one filtering is left out of training until the next.
+//!   Only the round's new pairs are candidates for the oracle.
+//!   Oracle-labelled pairs are never filtered.
 //! - t of beta_t counts the reward model's gradient steps.
 //! - After each adapter update the VLE labels in the buffer are recomputed
 //!   with the new adapters (`adapt.relabel_buffer`), where the replay
 //!   buffer still holds their frames.
 
 use crate::replay::ReplayBuffer;
-use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
+use crate::reward_model::{PreferenceBuffer, RewardEnsemble, RewardTrainStats};
 use crate::LearnerError;
 use rand::Rng;
 use roved_pref::filter::{self, Bounds, FilterParams, LossStats, Verdict};
@@ -270,6 +272,40 @@ impl Roved {
         self.state.stats.update(&self.params, &trusted_losses);
         (self.state.counts.buffer_trusted, self.state.counts.buffer_flipped, self.state.counts.buffer_uncertain) = (counts[0], counts[1], counts[2]);
         Ok(())
+    }
+
+    /// A reward update (Eq. 2) of `steps` steps on `prefs`. Every `every`
+    /// steps (0: never) every VLE pair is filtered again (Eq. 7-9) against
+    /// the model as it is then, with the thresholds of the filter's
+    /// statistics then, as RIME re-filters before each pass over its
+    /// buffer: a label the model does not come to fit leaves training, one
+    /// it contradicts with certainty is flipped. The first part trains with
+    /// the buffer as the round's filtering left it.
+    pub fn train_reward(
+        &mut self,
+        prefs: &mut PreferenceBuffer,
+        reward: &mut RewardEnsemble,
+        steps: usize,
+        every: usize,
+        rng: &mut impl Rng,
+    ) -> Result<RewardTrainStats> {
+        let every = if every == 0 { steps.max(1) } else { every };
+        let (mut done, mut stats) = (0, None::<RewardTrainStats>);
+        while done < steps {
+            if done > 0 {
+                let t = thresholds(&self.bounds());
+                self.refilter(prefs, reward, &t, &HashMap::new())?;
+            }
+            let n = every.min(steps - done);
+            let part = reward.train(prefs, n, rng)?;
+            self.reward_trained(n);
+            stats = Some(match stats {
+                Some(first) => RewardTrainStats { first_loss: first.first_loss, ..part },
+                None => part,
+            });
+            done += n;
+        }
+        Ok(stats.unwrap_or_default())
     }
 
     /// Records `steps` reward-model gradient steps (the t of beta_t).

@@ -234,3 +234,55 @@ fn frame_embeddings_of_another_size_than_the_sentence_are_refused_and_the_run_go
     let run = drive(&mut l, &RULE);
     assert_eq!(run.rounds.len(), 3);
 }
+
+#[test]
+fn wrong_vle_labels_the_reward_model_does_not_fit_leave_training_when_it_refilters_during_the_update() {
+    use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
+    use crate::roved::{Roved, VlePair};
+    use rand::Rng;
+    use roved_proto::SegmentRef;
+    use roved_runtime::config::{AdaptConfig, ComputeSection, FilterConfig, RewardConfig};
+    // 300 pairs whose truth is the sum of the first feature: 200 oracle
+    // pairs and 100 VLE pairs, 30 of them with the wrong label.
+    let (row, len) = (3usize, 5usize);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut prefs = PreferenceBuffer::new(row, len);
+    let (mut vle, mut wrong) = (Vec::new(), std::collections::HashSet::new());
+    for i in 0..300 {
+        let l: Vec<f32> = (0..row * len).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let r: Vec<f32> = (0..row * len).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let ret = |s: &[f32]| s.chunks(row).map(|c| c[0]).sum::<f32>();
+        let truth = if ret(&r) > ret(&l) { 1.0 } else { 0.0 };
+        let label = if i >= 200 && i % 10 < 3 { 1.0 - truth } else { truth };
+        if label != truth {
+            wrong.insert(i);
+        }
+        if i >= 200 {
+            let seg = SegmentRef { actor: 0, start_seq: i as u64, len: len as u32 };
+            vle.push(VlePair { pref: i, left: seg, right: seg, label });
+        }
+        prefs.push(&l, &r, label);
+    }
+    let cfg = RewardConfig { hidden: 32, segment_len: len as u32, batch_size: 32, ..Default::default() };
+    // (refilter_every, wrong labels still trained on, right labels trained on)
+    let mut outcome = Vec::new();
+    for every in [300, 20] {
+        let mut roved = Roved::new(Method::Roved, &FilterConfig::default(), &AdaptConfig::default());
+        for v in &vle {
+            roved.add_vle_pair(*v);
+        }
+        let mut p = prefs.clone();
+        let mut ens = RewardEnsemble::new(&cfg, &ComputeSection::default(), row).unwrap();
+        // Every label trained on as it came, as the first round's filtering
+        // (rho = 0) leaves them.
+        assert_eq!(p.active(), 300);
+        roved.train_reward(&mut p, &mut ens, 300, every, &mut rng).unwrap();
+        let trained_with =
+            |wrong_one: bool| vle.iter().filter(|v| wrong.contains(&v.pref) == wrong_one && p.active[v.pref] && p.right_mass(v.pref) == v.label).count();
+        outcome.push((every, trained_with(true), trained_with(false)));
+    }
+    let [(_, wrong_once, right_once), (_, wrong_refiltered, right_refiltered)] = outcome[..] else { unreachable!() };
+    assert_eq!((wrong_once, right_once), (30, 70), "not re-filtered during the update: every label trained on as it came");
+    assert!(wrong_refiltered <= 15, "re-filtered every 20 steps, at least half the wrong labels leave training (or are flipped): {outcome:?}");
+    assert!(right_refiltered >= 60, "and most right ones stay: {outcome:?}");
+}

@@ -124,6 +124,11 @@ pub struct FilterConfig {
     pub selection: Selection,
     /// Preferences of the run in all, VLE and oracle (paper: 30K).
     pub total_prefs: usize,
+    /// Reward-model steps between re-filterings of the buffer's VLE pairs
+    /// during a round's reward update (RIME re-filters before every pass
+    /// over its buffer, so that labels the model will not fit drop out of
+    /// training); 0: once a round, before the update.
+    pub refilter_every: usize,
 }
 
 /// The rule by which the router picks the oracle's pairs of a round.
@@ -151,6 +156,7 @@ impl Default for FilterConfig {
             oracle_fraction: 0.25,
             selection: Selection::LargestLoss,
             total_prefs: 30_000,
+            refilter_every: 20,
         }
     }
 }
