@@ -6,6 +6,9 @@
 //! - `report`: on the 8 evaluation tasks, Spearman of VLE reward with time
 //!   along expert trajectories, agreement of VLE labels (Eq. 4) with the
 //!   scripted oracle, and Fig. 8-style plots.
+//! - `probe`: how well the adapters G_L, G_I alone (Bradley-Terry on the
+//!   VLE returns, Eq. 1-2 and 5) learn a task's ranking from K labelled
+//!   pairs of one seed's report rollouts, measured on other seeds' pairs.
 //! - `throughput`: frames rendered and embedded per second, 1 or more
 //!   replica processes at once.
 //!
@@ -119,6 +122,37 @@ enum Cmd {
         #[arg(long)]
         run: Option<PathBuf>,
     },
+    /// Train fresh adapters (preference loss only) on `labels` oracle-labelled
+    /// segment pairs of the report rollouts of `train-seed`; print the label
+    /// accuracy on the pairs of `eval-seeds` as training goes.
+    Probe {
+        #[arg(long, default_value = ".venv")]
+        venv: PathBuf,
+        #[arg(long, default_value = "services/vle/weights/roved-vle.safetensors")]
+        weights: PathBuf,
+        #[arg(long, default_value = "runs/vle-report-data")]
+        data: PathBuf,
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 6)]
+        train_seed: u64,
+        #[arg(long, value_delimiter = ',', default_value = "7,8,9")]
+        eval_seeds: Vec<u64>,
+        /// Labelled pairs to train on (ties left out).
+        #[arg(long, default_value_t = 250)]
+        labels: usize,
+        /// Adapter steps in all; accuracy is printed 5 times on the way.
+        #[arg(long, default_value_t = 1000)]
+        steps: usize,
+        #[arg(long, default_value_t = 32)]
+        pair_batch: usize,
+        #[arg(long, default_value_t = 1.0)]
+        temperature: f64,
+        #[arg(long, default_value_t = 3e-4)]
+        lr: f64,
+        #[arg(long, default_value_t = 1000)]
+        pairs: usize,
+    },
     /// Frames rendered and embedded per second by `replicas` processes at once.
     Throughput {
         #[arg(long, default_value = ".venv")]
@@ -163,6 +197,13 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             run_report(&ReportArgs { venv: &venv, weights: &weights, data: &data, out: &out, pairs, jobs, run: run.as_deref() }, &list, &seeds)
+        }
+        Cmd::Probe { venv, weights, data, task, train_seed, eval_seeds, labels, steps, pair_batch, temperature, lr, pairs } => {
+            let params = roved_vle::adapters::AdapterParams { lr, temperature, ..Default::default() };
+            probe(
+                &ProbeArgs { venv: &venv, weights: &weights, data: &data, task: &task, train_seed, eval_seeds: &eval_seeds, labels, steps, pair_batch, pairs },
+                &params,
+            )
         }
         Cmd::Throughput { venv, backbone, weights, frames, replicas, worker } => {
             if worker {
@@ -303,6 +344,104 @@ fn run_pretrain(venv: &Path, data: &Path, out: &Path, cfg: &PretrainConfig, jobs
     });
     std::fs::write(out.with_extension("log.json"), serde_json::to_string(&meta)?)?;
     println!("weights: {} ({:.0} s of training)", out.display(), started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// What `roved-vle probe` works on.
+struct ProbeArgs<'a> {
+    venv: &'a Path,
+    weights: &'a Path,
+    data: &'a Path,
+    task: &'a str,
+    train_seed: u64,
+    eval_seeds: &'a [u64],
+    labels: usize,
+    steps: usize,
+    pair_batch: usize,
+    pairs: usize,
+}
+
+/// One seed's report rollouts of a task: frozen frame embeddings and
+/// ground-truth rewards per episode.
+fn embedded_rollouts(a: &ProbeArgs, vle: &dyn Backbone, seed: u64) -> anyhow::Result<(Vec<Vec<f32>>, Vec<Vec<f32>>)> {
+    let data = a.data.join(format!("seed-{seed}"));
+    collect_all(a.venv, &data, &[a.task], "report", 2, seed)?;
+    let mut frames = Vec::new();
+    let mut gt = Vec::new();
+    for e in episodes::load(&data, a.task)? {
+        frames.push(vle.embed_frames(&e.frames)?);
+        gt.push(e.gt_rewards);
+    }
+    Ok((frames, gt))
+}
+
+fn probe(a: &ProbeArgs, params: &roved_vle::adapters::AdapterParams) -> anyhow::Result<()> {
+    use rand::Rng;
+    const LEN: usize = 50;
+    let vle = roved_vle::load(&BackboneSpec::Roved { weights: a.weights.to_path_buf(), venv: a.venv.to_path_buf() })?;
+    let text_row = vle.embed_sentences(&[sentence(a.task).with_context(|| format!("--task {}: not a Meta-World task", a.task))?])?;
+    let dim = vle.embed_dim();
+    let (frames, gt) = embedded_rollouts(a, vle.as_ref(), a.train_seed)?;
+    let ret = |e: usize, s: usize| -> f32 { gt[e][s..s + LEN].iter().sum() };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.train_seed);
+    let lengths: Vec<usize> = frames.iter().map(|f| f.len() / dim).collect();
+    // Labelled pairs: segment frames (left, then right) and y(1).
+    let (mut pair_frames, mut right_mass) = (Vec::new(), Vec::new());
+    for (l, r) in segment_pairs(&lengths, LEN, 4 * a.labels, &mut rng) {
+        if right_mass.len() == a.labels {
+            break;
+        }
+        let (gl, gr) = (ret(l.episode, l.start), ret(r.episode, r.start));
+        if gl == gr {
+            continue;
+        }
+        let seg = |s: &roved_labeller::report::Seg| frames[s.episode][s.start * dim..(s.start + LEN) * dim].to_vec();
+        pair_frames.push([seg(&l), seg(&r)].concat());
+        right_mass.push(if gr > gl { 1.0 } else { 0.0 });
+    }
+    let evals: Vec<_> = a.eval_seeds.iter().map(|&s| embedded_rollouts(a, vle.as_ref(), s)).collect::<anyhow::Result<_>>()?;
+    let eval_pairs: Vec<Vec<_>> = evals
+        .iter()
+        .zip(a.eval_seeds)
+        .map(|((f, _), &s)| segment_pairs(&f.iter().map(|f| f.len() / dim).collect::<Vec<_>>(), LEN, a.pairs, &mut rand_chacha::ChaCha8Rng::seed_from_u64(s)))
+        .collect();
+    let accuracy = |reward: &dyn Fn(&[f32]) -> anyhow::Result<Vec<f32>>| -> anyhow::Result<Vec<f64>> {
+        let mut out = Vec::new();
+        for (((f, gt), p), _) in evals.iter().zip(&eval_pairs).zip(a.eval_seeds) {
+            let r: Vec<Vec<f32>> = f.iter().map(|e| reward(e)).collect::<anyhow::Result<_>>()?;
+            out.push(label_agreement(p, gt, &r).0);
+        }
+        Ok(out)
+    };
+    let fmt = |v: &[f64]| {
+        let (m, sd) = mean_sd(v);
+        format!("{m:.3} +- {sd:.3}")
+    };
+    let frozen = accuracy(&|e: &[f32]| Ok(roved_pref::vle::rewards(e, &text_row).context("embedding sizes")?))?;
+    println!("{}: {} labelled pairs of seed {}, eval seeds {:?}; frozen label accuracy {}", a.task, right_mass.len(), a.train_seed, a.eval_seeds, fmt(&frozen));
+    let shape = roved_vle::adapters::AdapterShape {
+        backbone: vle.name().to_string(),
+        text_dim: text_row.len(),
+        image_dim: dim,
+        act_dim: 4,
+        hidden: 256,
+        out: 64,
+        invdyn_hidden: 64,
+    };
+    let mut ad = Adapters::new(params, shape)?;
+    for step in 1..=a.steps {
+        let (mut f, mut y) = (Vec::new(), Vec::new());
+        for _ in 0..a.pair_batch.min(right_mass.len()) {
+            let i = rng.gen_range(0..right_mass.len());
+            f.extend_from_slice(&pair_frames[i]);
+            y.push(right_mass[i]);
+        }
+        let st = ad.step(&text_row, Some(&roved_vle::adapters::PairBatch { frames: &f, right_mass: &y, seg_len: LEN }), None)?;
+        if step % (a.steps / 5).max(1) == 0 {
+            let acc = accuracy(&|e: &[f32]| Ok(ad.rewards(e, &text_row)?))?;
+            println!("  step {step:>5}: preference loss {:.3}, adapted label accuracy {}", st.pref_loss, fmt(&acc));
+        }
+    }
     Ok(())
 }
 
