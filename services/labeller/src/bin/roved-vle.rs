@@ -361,9 +361,15 @@ struct ProbeArgs<'a> {
     pairs: usize,
 }
 
-/// One seed's report rollouts of a task: frozen frame embeddings and
-/// ground-truth rewards per episode.
-fn embedded_rollouts(a: &ProbeArgs, vle: &dyn Backbone, seed: u64) -> anyhow::Result<(Vec<Vec<f32>>, Vec<Vec<f32>>)> {
+/// Per episode: frozen frame embeddings (`steps x dim`), and the
+/// ground-truth reward of every step.
+struct Embedded {
+    frames: Vec<Vec<f32>>,
+    gt: Vec<Vec<f32>>,
+}
+
+/// One seed's report rollouts of a task, embedded.
+fn embedded_rollouts(a: &ProbeArgs, vle: &dyn Backbone, seed: u64) -> anyhow::Result<Embedded> {
     let data = a.data.join(format!("seed-{seed}"));
     collect_all(a.venv, &data, &[a.task], "report", 2, seed)?;
     let mut frames = Vec::new();
@@ -372,7 +378,7 @@ fn embedded_rollouts(a: &ProbeArgs, vle: &dyn Backbone, seed: u64) -> anyhow::Re
         frames.push(vle.embed_frames(&e.frames)?);
         gt.push(e.gt_rewards);
     }
-    Ok((frames, gt))
+    Ok(Embedded { frames, gt })
 }
 
 fn probe(a: &ProbeArgs, params: &roved_vle::adapters::AdapterParams) -> anyhow::Result<()> {
@@ -381,7 +387,7 @@ fn probe(a: &ProbeArgs, params: &roved_vle::adapters::AdapterParams) -> anyhow::
     let vle = roved_vle::load(&BackboneSpec::Roved { weights: a.weights.to_path_buf(), venv: a.venv.to_path_buf() })?;
     let text_row = vle.embed_sentences(&[sentence(a.task).with_context(|| format!("--task {}: not a Meta-World task", a.task))?])?;
     let dim = vle.embed_dim();
-    let (frames, gt) = embedded_rollouts(a, vle.as_ref(), a.train_seed)?;
+    let Embedded { frames, gt } = embedded_rollouts(a, vle.as_ref(), a.train_seed)?;
     let ret = |e: usize, s: usize| -> f32 { gt[e][s..s + LEN].iter().sum() };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.train_seed);
     let lengths: Vec<usize> = frames.iter().map(|f| f.len() / dim).collect();
@@ -403,13 +409,13 @@ fn probe(a: &ProbeArgs, params: &roved_vle::adapters::AdapterParams) -> anyhow::
     let eval_pairs: Vec<Vec<_>> = evals
         .iter()
         .zip(a.eval_seeds)
-        .map(|((f, _), &s)| segment_pairs(&f.iter().map(|f| f.len() / dim).collect::<Vec<_>>(), LEN, a.pairs, &mut rand_chacha::ChaCha8Rng::seed_from_u64(s)))
+        .map(|(e, &s)| segment_pairs(&e.frames.iter().map(|f| f.len() / dim).collect::<Vec<_>>(), LEN, a.pairs, &mut rand_chacha::ChaCha8Rng::seed_from_u64(s)))
         .collect();
     let accuracy = |reward: &dyn Fn(&[f32]) -> anyhow::Result<Vec<f32>>| -> anyhow::Result<Vec<f64>> {
         let mut out = Vec::new();
-        for (((f, gt), p), _) in evals.iter().zip(&eval_pairs).zip(a.eval_seeds) {
-            let r: Vec<Vec<f32>> = f.iter().map(|e| reward(e)).collect::<anyhow::Result<_>>()?;
-            out.push(label_agreement(p, gt, &r).0);
+        for (e, p) in evals.iter().zip(&eval_pairs) {
+            let r: Vec<Vec<f32>> = e.frames.iter().map(|f| reward(f)).collect::<anyhow::Result<_>>()?;
+            out.push(label_agreement(p, &e.gt, &r).0);
         }
         Ok(out)
     };
@@ -417,7 +423,7 @@ fn probe(a: &ProbeArgs, params: &roved_vle::adapters::AdapterParams) -> anyhow::
         let (m, sd) = mean_sd(v);
         format!("{m:.3} +- {sd:.3}")
     };
-    let frozen = accuracy(&|e: &[f32]| Ok(roved_pref::vle::rewards(e, &text_row).context("embedding sizes")?))?;
+    let frozen = accuracy(&|e: &[f32]| roved_pref::vle::rewards(e, &text_row).context("embedding sizes"))?;
     println!("{}: {} labelled pairs of seed {}, eval seeds {:?}; frozen label accuracy {}", a.task, right_mass.len(), a.train_seed, a.eval_seeds, fmt(&frozen));
     let shape = roved_vle::adapters::AdapterShape {
         backbone: vle.name().to_string(),
