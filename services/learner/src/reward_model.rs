@@ -475,7 +475,9 @@ mod tests {
     /// Same weights, same batches: the fused and candle engines give the
     /// same losses at every step, the same probabilities and the same
     /// relabelled rewards after training. Bound: relative 1e-4 on losses,
-    /// 1e-3 on rewards after 20 Adam steps (f32, different summation order).
+    /// 1e-3 on rewards after 20 Adam steps, absolute for rewards below 1
+    /// (tanh outputs; f32 with another summation order: one full-suite run
+    /// in many found a reward near 0 off by more than 1e-4).
     #[test]
     fn fused_and_candle_engines_agree() {
         let cfg = RewardConfig { hidden: 48, segment_len: 6, batch_size: 16, ..Default::default() };
@@ -499,7 +501,7 @@ mod tests {
             let rows: Vec<f32> = (0..5000 * 5).map(|_| rng.gen_range(-1.0..1.0)).collect();
             let (pf, pc) = (f.predict(&rows, 5000).unwrap(), c.predict(&rows, 5000).unwrap());
             for (a, b) in pf.iter().zip(&pc) {
-                assert!((a - b).abs() < 1e-3 * b.abs().max(0.1), "{pf:?} vs {pc:?}");
+                assert!((a - b).abs() < 1e-3 * b.abs().max(1.0), "{a} vs {b}");
             }
             let seg = |k: usize| &prefs.data[k * 60..(k + 1) * 60];
             let pairs = [(&seg(0)[..30], &seg(0)[30..]), (&seg(1)[..30], &seg(1)[30..])];
