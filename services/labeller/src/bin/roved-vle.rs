@@ -57,6 +57,18 @@ enum TaskSet {
     Validation,
 }
 
+/// The venv, the VLE's weights and where report rollouts are kept
+/// (`report` and `probe`).
+#[derive(clap::Args)]
+struct RolloutFiles {
+    #[arg(long, default_value = ".venv")]
+    venv: PathBuf,
+    #[arg(long, default_value = "services/vle/weights/roved-vle.safetensors")]
+    weights: PathBuf,
+    #[arg(long, default_value = "runs/vle-report-data")]
+    data: PathBuf,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Collect the rollouts of one task (run by `pretrain` and `report`).
@@ -94,12 +106,8 @@ enum Cmd {
     },
     /// Measure the VLE on the evaluation tasks.
     Report {
-        #[arg(long, default_value = ".venv")]
-        venv: PathBuf,
-        #[arg(long, default_value = "services/vle/weights/roved-vle.safetensors")]
-        weights: PathBuf,
-        #[arg(long, default_value = "runs/vle-report-data")]
-        data: PathBuf,
+        #[command(flatten)]
+        files: RolloutFiles,
         #[arg(long, default_value = "docs/vle-report")]
         out: PathBuf,
         /// Segment pairs per task.
@@ -126,12 +134,8 @@ enum Cmd {
     /// segment pairs of the report rollouts of `train-seed`; print the label
     /// accuracy on the pairs of `eval-seeds` as training goes.
     Probe {
-        #[arg(long, default_value = ".venv")]
-        venv: PathBuf,
-        #[arg(long, default_value = "services/vle/weights/roved-vle.safetensors")]
-        weights: PathBuf,
-        #[arg(long, default_value = "runs/vle-report-data")]
-        data: PathBuf,
+        #[command(flatten)]
+        files: RolloutFiles,
         #[arg(long)]
         task: String,
         #[arg(long, default_value_t = 6)]
@@ -180,7 +184,7 @@ fn main() -> anyhow::Result<()> {
             let cfg = PretrainConfig { steps, seed, ..Default::default() };
             run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation)
         }
-        Cmd::Report { venv, weights, data, out, pairs, jobs, seeds, tasks, only, run } => {
+        Cmd::Report { files: RolloutFiles { venv, weights, data }, out, pairs, jobs, seeds, tasks, only, run } => {
             let mut list = match tasks {
                 TaskSet::Eval => EVAL_TASKS.to_vec(),
                 TaskSet::Validation => validation_tasks(),
@@ -198,7 +202,7 @@ fn main() -> anyhow::Result<()> {
             }
             run_report(&ReportArgs { venv: &venv, weights: &weights, data: &data, out: &out, pairs, jobs, run: run.as_deref() }, &list, &seeds)
         }
-        Cmd::Probe { venv, weights, data, task, train_seed, eval_seeds, labels, steps, pair_batch, temperature, lr, pairs } => {
+        Cmd::Probe { files: RolloutFiles { venv, weights, data }, task, train_seed, eval_seeds, labels, steps, pair_batch, temperature, lr, pairs } => {
             let params = roved_vle::adapters::AdapterParams { lr, temperature, ..Default::default() };
             probe(
                 &ProbeArgs { venv: &venv, weights: &weights, data: &data, task: &task, train_seed, eval_seeds: &eval_seeds, labels, steps, pair_batch, pairs },
