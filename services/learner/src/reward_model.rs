@@ -452,14 +452,35 @@ mod tests {
         }
         for engine in [Engine::Fused, Engine::Candle] {
             let mut ens = RewardEnsemble::new(&cfg, &ComputeSection { engine, ..Default::default() }, 3).unwrap();
-            // 300 steps: with candle's unseeded init, 150 left the loss at
-            // 0.50-0.51x its start in some runs, right at the bound.
-            let s = ens.train(&prefs, 300, &mut rng).unwrap();
+            // Seeded weights and batches: with candle's unseeded init the
+            // test failed about once in 26 runs.
+            seed_weights(&mut ens, 5);
+            let mut batches = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+            let s = ens.train(&prefs, 300, &mut batches).unwrap();
             assert!(s.last_loss < 0.5 * s.first_loss, "{engine:?}: {s:?}");
             assert!(s.accuracy > 0.85, "{engine:?}: {s:?}");
             let r = ens.predict(&[0.9, 0.0, 0.0, -0.9, 0.0, 0.0], 2).unwrap();
             assert!(r[0] > r[1], "{engine:?}");
         }
+    }
+
+    /// Sets every weight and bias of `ens` uniform in +-1/sqrt(fan_in), as a
+    /// linear layer's default init does, from a seeded generator (names in
+    /// sorted order, so the draw is the same for both engines).
+    fn seed_weights(ens: &mut RewardEnsemble, seed: u64) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let current = ens.tensors().unwrap();
+        let mut names: Vec<&String> = current.keys().filter(|k| k.starts_with("reward.")).collect();
+        names.sort();
+        let mut seeded = HashMap::new();
+        for name in names {
+            let t = &current[name];
+            let fan_in = if t.dims().len() == 2 { t.dims()[1] } else { t.elem_count() };
+            let bound = 1.0 / (fan_in as f32).sqrt();
+            let values: Vec<f32> = (0..t.elem_count()).map(|_| rng.gen_range(-bound..bound)).collect();
+            seeded.insert(name.clone(), Tensor::from_vec(values, t.dims(), &Device::Cpu).unwrap());
+        }
+        ens.set_tensors(&seeded).unwrap();
     }
 
     fn prefs_of(rng: &mut impl Rng, n: usize, row: usize, len: usize) -> PreferenceBuffer {
