@@ -38,17 +38,23 @@ fn sha(bytes: &[u8]) -> [u8; 32] {
     Sha256::digest(bytes).into()
 }
 
-/// The reward of the step a base64 PNG shows, waiting up to 50 s (the
-/// gateway's HTTP timeout is 60 s) for the test's renderer to catch up
-/// with the actor: it renders every state of both tests' runs on one
-/// thread, and at 20 s it fell behind once under load, when the stand-in
-/// answered "unsure" for frames it had not rendered yet.
+/// How long the stand-in waits for the test's renderer to catch up with
+/// the actor before it answers "unsure": the renderer renders every state
+/// of both tests' runs on one thread, and under load it fell behind by
+/// 20 s once and (at a 50 s wait) again. The runs' gateways wait
+/// [`GEMINI_TIMEOUT`] for an answer.
+const RENDER_WAIT: Duration = Duration::from_secs(180);
+const GEMINI_TIMEOUT: &str = "gemini.timeout_s=240.0";
+/// How long a run may take, answers that waited for the renderer included.
+const RUN_WAIT: Duration = Duration::from_secs(600);
+
+/// The reward of the step a base64 PNG shows, waiting up to
+/// [`RENDER_WAIT`] for the test's renderer.
 fn reward_of(truth: &Shared, image: &str) -> Option<f32> {
     let png = base64::engine::general_purpose::STANDARD.decode(image).ok()?;
     let h = sha(&png);
     let (lock, cv) = &**truth;
-    let (t, _) =
-        cv.wait_timeout_while(lock.lock().unwrap(), Duration::from_secs(50), |t| !t.frames.get(&h).is_some_and(|s| t.rewards.contains_key(s))).unwrap();
+    let (t, _) = cv.wait_timeout_while(lock.lock().unwrap(), RENDER_WAIT, |t| !t.frames.get(&h).is_some_and(|s| t.rewards.contains_key(s))).unwrap();
     t.frames.get(&h).and_then(|s| t.rewards.get(s)).copied()
 }
 
@@ -64,6 +70,9 @@ struct Script {
     storm: usize,
     quota_after: Option<usize>,
     latency: Duration,
+    /// "Unsure" answers: (frames the renderer had not rendered in time,
+    /// steps whose rewards tie).
+    unsure: Arc<Mutex<(usize, usize)>>,
 }
 
 const OVERLOADED: &str = r#"{"error":{"code":503,"message":"The model is overloaded. Please try again later.","status":"UNAVAILABLE"}}"#;
@@ -89,7 +98,14 @@ impl Script {
             let verdict = match (l, r) {
                 (Some(l), Some(r)) if l > r => "0",
                 (Some(l), Some(r)) if r > l => "1",
-                _ => "-1",
+                (Some(_), Some(_)) => {
+                    self.unsure.lock().unwrap().1 += 1;
+                    "-1"
+                }
+                _ => {
+                    self.unsure.lock().unwrap().0 += 1;
+                    "-1"
+                }
             };
             return Canned::text(&format!("Comparing the two images against the goal. VERDICT {verdict}")).slow(self.latency);
         }
@@ -129,13 +145,15 @@ struct Watch {
 
 impl Watch {
     /// Ends the view: the render thread ends once the subscribers are
-    /// gone, and is joined, so that no frame is being rendered while the
-    /// process exits.
+    /// gone, and is joined (waiting at most 120 s, so that a stuck
+    /// renderer fails the test instead of hanging it), so that no frame is
+    /// being rendered while the process exits.
     fn close(self) {
         for sub in self.subs {
             sub.undeclare().wait().unwrap();
         }
         self.session.close().wait().unwrap();
+        assert!(wait_until(Duration::from_secs(120), || self.render.is_finished()), "the test's render thread did not end within 120 s");
         self.render.join().unwrap();
     }
 }
@@ -219,13 +237,23 @@ fn key_nowhere(dir: &std::path::Path) {
 fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quota_and_the_budget() {
     let truth: Shared = Arc::default();
     let paused = Arc::new(AtomicBool::new(false));
-    let mut script =
-        Script { truth: truth.clone(), calls: 0, paid: 0, paused: paused.clone(), storm: STORM, quota_after: Some(PAID_BEFORE_QUOTA), latency: Duration::ZERO };
+    let unsure: Arc<Mutex<(usize, usize)>> = Arc::default();
+    let mut script = Script {
+        truth: truth.clone(),
+        calls: 0,
+        paid: 0,
+        paused: paused.clone(),
+        storm: STORM,
+        quota_after: Some(PAID_BEFORE_QUOTA),
+        latency: Duration::ZERO,
+        unsure: unsure.clone(),
+    };
     let standin = StandIn::serve(move |seen| script.respond(seen));
     let run = Run::new("gemini", 5);
     let (endpoint, rpm) = (format!("gemini.endpoint={:?}", standin.base), format!("oracle.requests_per_minute={RPM}"));
     let size = format!("gemini.image_size={IMAGE}");
-    let sets = ["oracle.backend=\"gemini\"", &endpoint, &size, &rpm, "reward.segment_len=1", "gemini.attempts=8", "feedback.label_timeout_s=300.0"];
+    let sets =
+        ["oracle.backend=\"gemini\"", &endpoint, &size, &rpm, "reward.segment_len=1", "gemini.attempts=8", GEMINI_TIMEOUT, "feedback.label_timeout_s=600.0"];
     let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", s]).collect();
     let child = train_with_env(&run, "gemini", &extra, &[("GEMINI_API_KEY", KEY)]);
     let watching = watch(&run, "gemini", truth.clone(), 5);
@@ -241,7 +269,7 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     unsafe { libc::kill(pid, libc::SIGKILL) };
     std::thread::sleep(Duration::from_millis(500));
     paused.store(false, Ordering::SeqCst);
-    finish(&run, child);
+    finish_within(&run, child, RUN_WAIT);
     watching.close();
     let s = summary(&run, "gemini");
     let dir = run.dir.0.join("runs/gemini");
@@ -292,7 +320,11 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     let (checked, _) = oracle_labels_agree(&dir, &truth);
     let preferences = lines.iter().filter(|l| l["answer"] == "left" || l["answer"] == "right").count();
     assert_eq!(checked, preferences, "every answered pair is in the decision log");
-    assert!(checked >= 7, "{checked} oracle labels checked");
+    let (unrendered, ties) = *unsure.lock().unwrap();
+    assert!(
+        checked >= 7,
+        "{checked} oracle labels checked; unsure answers: {unrendered} for frames not rendered within {RENDER_WAIT:?}, {ties} for tied rewards"
+    );
 
     key_nowhere(&dir);
 }
@@ -301,7 +333,16 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
 fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_answers() {
     let truth: Shared = Arc::default();
     // The per-day quota comes after the first round's 20 and one more.
-    let mut script = Script { truth: truth.clone(), calls: 0, paid: 0, paused: Arc::default(), storm: STORM, quota_after: Some(21), latency: Duration::ZERO };
+    let mut script = Script {
+        truth: truth.clone(),
+        calls: 0,
+        paid: 0,
+        paused: Arc::default(),
+        storm: STORM,
+        quota_after: Some(21),
+        latency: Duration::ZERO,
+        unsure: Arc::default(),
+    };
     let standin = StandIn::serve(move |seen| script.respond(seen));
     // labeller-0, oracle, router, learner, actor, launcher.
     let run = Run::new("gemini-roved", 6);
@@ -319,12 +360,13 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
         "vle.drain_timeout_s=240.0",
         "reward.segment_len=1",
         "feedback.pairs_per_round=24",
-        "feedback.label_timeout_s=300.0",
+        GEMINI_TIMEOUT,
+        "feedback.label_timeout_s=600.0",
     ];
     let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
     let child = train_with_env(&run, "gemini-roved", &extra, &[("GEMINI_API_KEY", KEY)]);
     let watching = watch(&run, "gemini-roved", truth.clone(), 6);
-    finish(&run, child);
+    finish_within(&run, child, RUN_WAIT);
     watching.close();
     let s = summary(&run, "gemini-roved");
     let dir = run.dir.0.join("runs/gemini-roved");
@@ -365,8 +407,16 @@ fn bench_wall_time_of_pebble_and_roved_at_five_seconds_a_comparison() {
     let weights = format!("vle.weights={:?}", weights.display().to_string());
     for (method, procs) in [("pebble", 5u16), ("roved", 6)] {
         let truth: Shared = Arc::default();
-        let mut script =
-            Script { truth: truth.clone(), calls: 0, paid: 0, paused: Arc::default(), storm: 0, quota_after: None, latency: Duration::from_millis(2500) };
+        let mut script = Script {
+            truth: truth.clone(),
+            calls: 0,
+            paid: 0,
+            paused: Arc::default(),
+            storm: 0,
+            quota_after: None,
+            latency: Duration::from_millis(2500),
+            unsure: Arc::default(),
+        };
         let standin = StandIn::serve(move |seen| script.respond(seen));
         let name = format!("latency-{method}");
         let run = Run::new(&name, procs);

@@ -151,11 +151,16 @@ pub fn wait_exit(child: &mut std::process::Child, timeout: Duration) -> Option<s
     status
 }
 
-/// Waits for `roved train` to end; returns its stdout.
-pub fn finish(run: &Run, mut child: std::process::Child) -> String {
-    let Some(status) = wait_exit(&mut child, Duration::from_secs(300)) else {
+/// Waits up to 300 s for `roved train` to end; returns its stdout.
+pub fn finish(run: &Run, child: std::process::Child) -> String {
+    finish_within(run, child, Duration::from_secs(300))
+}
+
+/// Waits up to `timeout` for `roved train` to end; returns its stdout.
+pub fn finish_within(run: &Run, mut child: std::process::Child, timeout: Duration) -> String {
+    let Some(status) = wait_exit(&mut child, timeout) else {
         let _ = child.kill();
-        panic!("run did not finish in 300 s; see {}", run.dir.0.display())
+        panic!("run did not finish in {timeout:?}; see {}", run.dir.0.display())
     };
     let mut outs: Vec<_> = std::fs::read_dir(&run.dir.0).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "out")).collect();
     outs.sort();

@@ -124,8 +124,9 @@ impl Roved {
                 image_dim: text.len(),
                 act_dim,
                 hidden: self.adapt.hidden,
-                out: self.adapt.out,
+                out: if self.adapt.residual { text.len() } else { self.adapt.out },
                 invdyn_hidden: self.adapt.invdyn_hidden,
+                residual: self.adapt.residual,
             };
             let params = AdapterParams { lr: self.adapt.lr, invdyn_weight: self.adapt.invdyn_weight, temperature: self.adapt.temperature };
             let mut a = Adapters::new(&params, shape)?;

@@ -149,6 +149,25 @@ fn a_label_contradicting_the_evidence_is_rejected() {
 }
 
 #[test]
+fn residual_adapters_take_the_sentence_size_start_at_the_frozen_reward_and_train() {
+    let mut c = cfg(Method::Roved);
+    c.adapt.residual = true;
+    let mut l = Learner::new(&c, 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    let shape = l.roved().adapters().unwrap().shape().clone();
+    assert!(shape.residual);
+    assert_eq!((shape.out, shape.image_dim), (4, 4), "adapt.out is the paper form's, not the residual one's");
+    let f = frames(0, 20).data.0;
+    let (adapted, frozen) = (l.roved().frame_rewards(&f).unwrap().unwrap(), roved_pref::vle::rewards(&f, &[1.0, 0.0, 0.0, 0.0]).unwrap());
+    for (a, z) in adapted.iter().zip(&frozen) {
+        assert!((a - z).abs() < 1e-6, "{adapted:?} vs frozen {frozen:?}");
+    }
+    let run = drive(&mut l, &RULE);
+    assert_eq!(run.rounds.len(), 3);
+    assert_eq!(l.roved().adapters().unwrap().steps(), 15);
+}
+
+#[test]
 fn the_frozen_ablation_labels_with_eq_3_and_trains_no_adapters() {
     let mut l = Learner::new(&cfg(Method::RovedFrozen), 3, 2).unwrap();
     l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();

@@ -204,6 +204,10 @@ pub struct AdaptConfig {
     /// A run directory whose adapters start this run's (transfer); empty:
     /// random initialisation.
     pub init_from: String,
+    /// G_L and G_I as `x + MLP(x)`, started at the identity (so at the
+    /// frozen VLE, Eq. 3) with the backbone's output size (`out` is not
+    /// used); false: the paper's randomly initialised MLPs.
+    pub residual: bool,
 }
 
 impl Default for AdaptConfig {
@@ -220,6 +224,7 @@ impl Default for AdaptConfig {
             temperature: 1.0,
             relabel_buffer: true,
             init_from: String::new(),
+            residual: false,
         }
     }
 }

@@ -12,6 +12,12 @@
 //! G_L and G_I are `in -> 256 -> 64` MLPs with ReLU, f is
 //! `128 -> 64 -> action` with ReLU (Sec. V-A); Adam, lr 3e-4. The frozen
 //! backbone is never touched: its embeddings are inputs.
+//!
+//! The residual form (`adapt.residual`, not in the paper) is
+//! `G(x) = x + MLP(x)` with the MLP's last layer started at zero, its
+//! output of the backbone's size: at the start the adapted reward (Eq. 5)
+//! is the frozen one (Eq. 3), and training moves it from there instead of
+//! from a random mapping.
 
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
@@ -32,6 +38,11 @@ pub struct AdapterShape {
     pub hidden: usize,
     pub out: usize,
     pub invdyn_hidden: usize,
+    /// `G(x) = x + MLP(x)`, started at the identity (then `out`,
+    /// `text_dim` and `image_dim` are equal). Absent in shapes saved
+    /// before the form existed: those are plain MLPs.
+    #[serde(default)]
+    pub residual: bool,
 }
 
 /// Oracle-labelled pairs for one step: frame embeddings `pairs x 2 x
@@ -99,6 +110,20 @@ impl Adapters {
         let g_l = Mlp::new(vb.pp("g_l"), shape.text_dim, shape.hidden, 1, shape.out, Activation::Relu, Activation::Identity)?;
         let g_i = Mlp::new(vb.pp("g_i"), shape.image_dim, shape.hidden, 1, shape.out, Activation::Relu, Activation::Identity)?;
         let f = Mlp::new(vb.pp("f"), 2 * shape.out, shape.invdyn_hidden, 1, shape.act_dim, Activation::Relu, Activation::Identity)?;
+        if shape.residual {
+            if shape.text_dim != shape.image_dim || shape.out != shape.image_dim {
+                return Err(candle_core::Error::Msg(format!(
+                    "residual adapters need equal text ({}), image ({}) and output ({}) sizes",
+                    shape.text_dim, shape.image_dim, shape.out
+                )));
+            }
+            // The last layers at zero: G_L and G_I start as the identity.
+            let data = vars.data().lock().map_err(|_| candle_core::Error::Msg("adapter variables poisoned".into()))?;
+            for name in ["g_l.l1.weight", "g_l.l1.bias", "g_i.l1.weight", "g_i.l1.bias"] {
+                let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no adapter variable {name}")))?;
+                var.set(&var.as_tensor().zeros_like()?)?;
+            }
+        }
         let opt = AdamW::new(vars.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
         Ok(Adapters { shape, cfg: *cfg, device, vars, g_l, g_i, f, opt, steps: 0 })
     }
@@ -111,6 +136,16 @@ impl Adapters {
         self.steps
     }
 
+    /// G(x): the MLP's output, plus `x` in the residual form.
+    fn adapt(&self, net: &Mlp, x: &Tensor) -> Result<Tensor> {
+        let y = net.forward(x)?;
+        if self.shape.residual {
+            y + x
+        } else {
+            Ok(y)
+        }
+    }
+
     fn normalised(x: &Tensor) -> Result<Tensor> {
         let norm = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(1e-12, f64::MAX)?;
         x.broadcast_div(&norm)
@@ -119,8 +154,8 @@ impl Adapters {
     /// Eq. 5 as a tensor: the cosine of G_L(text) with G_I of each row of
     /// `frames` (`[n, image_dim]`), `[n]`.
     fn cosines(&self, frames: &Tensor, text: &Tensor) -> Result<Tensor> {
-        let t = Self::normalised(&self.g_l.forward(text)?)?;
-        let f = Self::normalised(&self.g_i.forward(frames)?)?;
+        let t = Self::normalised(&self.adapt(&self.g_l, text)?)?;
+        let f = Self::normalised(&self.adapt(&self.g_i, frames)?)?;
         f.matmul(&t.t()?)?.squeeze(1)
     }
 
@@ -156,8 +191,8 @@ impl Adapters {
         if let Some(t) = transitions.filter(|t| !t.actions.is_empty()) {
             let n = t.actions.len() / self.shape.act_dim;
             let d = self.shape.image_dim;
-            let now = self.g_i.forward(&Tensor::from_slice(t.now, (n, d), &self.device)?)?;
-            let next = self.g_i.forward(&Tensor::from_slice(t.next, (n, d), &self.device)?)?;
+            let now = self.adapt(&self.g_i, &Tensor::from_slice(t.now, (n, d), &self.device)?)?;
+            let next = self.adapt(&self.g_i, &Tensor::from_slice(t.next, (n, d), &self.device)?)?;
             let predicted = self.f.forward(&Tensor::cat(&[&now, &next], 1)?)?;
             let a = Tensor::from_slice(t.actions, (n, self.shape.act_dim), &self.device)?;
             let l = (predicted - a)?.sqr()?.sum(1)?.mean_all()?;
@@ -247,9 +282,9 @@ pub enum AdapterFileError {
     #[error("{path}: {message}")]
     Io { path: String, message: String },
     #[error(
-        "{path}: the adapters were trained for backbone {:?} ({} text, {} image dims, action {}, sizes {}/{}/{}), this run has backbone {:?} ({} text, {} image dims, action {}, sizes {}/{}/{}); start from a run with the same vle.backbone and adapt sizes, or clear adapt.init_from",
-        theirs.backbone, theirs.text_dim, theirs.image_dim, theirs.act_dim, theirs.hidden, theirs.out, theirs.invdyn_hidden,
-        ours.backbone, ours.text_dim, ours.image_dim, ours.act_dim, ours.hidden, ours.out, ours.invdyn_hidden
+        "{path}: the adapters were trained for backbone {:?} ({} text, {} image dims, action {}, sizes {}/{}/{}, residual {}), this run has backbone {:?} ({} text, {} image dims, action {}, sizes {}/{}/{}, residual {}); start from a run with the same vle.backbone and adapt sizes and form, or clear adapt.init_from",
+        theirs.backbone, theirs.text_dim, theirs.image_dim, theirs.act_dim, theirs.hidden, theirs.out, theirs.invdyn_hidden, theirs.residual,
+        ours.backbone, ours.text_dim, ours.image_dim, ours.act_dim, ours.hidden, ours.out, ours.invdyn_hidden, ours.residual
     )]
     Mismatch { path: String, ours: Box<AdapterShape>, theirs: Box<AdapterShape> },
 }
@@ -260,7 +295,11 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn shape() -> AdapterShape {
-        AdapterShape { backbone: "test".into(), text_dim: 6, image_dim: 5, act_dim: 2, hidden: 8, out: 4, invdyn_hidden: 3 }
+        AdapterShape { backbone: "test".into(), text_dim: 6, image_dim: 5, act_dim: 2, hidden: 8, out: 4, invdyn_hidden: 3, residual: false }
+    }
+
+    fn residual_shape() -> AdapterShape {
+        AdapterShape { text_dim: 5, out: 5, residual: true, ..shape() }
     }
 
     fn random(rng: &mut impl Rng, n: usize) -> Vec<f32> {
@@ -297,9 +336,16 @@ mod tests {
 
     #[test]
     fn the_gradients_of_both_losses_are_the_finite_differences() {
+        for (s, seed) in [(shape(), 2), (residual_shape(), 3)] {
+            gradients_match_finite_differences(s, seed);
+        }
+    }
+
+    fn gradients_match_finite_differences(s: AdapterShape, seed: u64) {
+        let (td, d, ad) = (s.text_dim, s.image_dim, s.act_dim);
         let cfg = AdapterParams { invdyn_weight: 0.7, temperature: 0.5, ..AdapterParams::default() };
-        let mut a = Adapters::new(&cfg, shape()).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut a = Adapters::new(&cfg, s).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         // Weights from a seeded generator (candle's own initialisation is
         // not seeded), so that no run meets a ReLU kink within the step.
         let sorted: std::collections::BTreeMap<String, Tensor> = a.tensors().unwrap().into_iter().collect();
@@ -311,15 +357,18 @@ mod tests {
             })
             .collect();
         a.set_tensors(&seeded).unwrap();
-        let text = random(&mut rng, 6);
-        let frames = random(&mut rng, 3 * 2 * 4 * 5);
+        let text = random(&mut rng, td);
+        let frames = random(&mut rng, 3 * 2 * 4 * d);
         let pairs = PairBatch { frames: &frames, right_mass: &[1.0, 0.0, 0.5], seg_len: 4 };
-        let (now, next, actions) = (random(&mut rng, 7 * 5), random(&mut rng, 7 * 5), random(&mut rng, 7 * 2));
+        let (now, next, actions) = (random(&mut rng, 7 * d), random(&mut rng, 7 * d), random(&mut rng, 7 * ad));
         let trans = TransitionBatch { now: &now, next: &next, actions: &actions };
         let (loss, _, _) = a.loss(&text, Some(&pairs), Some(&trans)).unwrap();
         let grads = loss.backward().unwrap();
         let vars = a.vars.data().lock().unwrap().clone();
-        let h = 1e-2f32;
+        // Small enough that no ReLU kink lies within the step here (at
+        // 1e-2 one did for the residual form: the differences of one hidden
+        // unit's weights changed with the step), large enough for f32.
+        let h = 1e-3f32;
         let mut checked = 0;
         for name in ["g_l.l0.weight", "g_l.l1.bias", "g_i.l0.weight", "g_i.l1.weight", "f.l0.weight", "f.l1.bias"] {
             let g = grads.get(vars[name].as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -327,7 +376,12 @@ mod tests {
                 let fd = (loss_with(&a, &format!("adapt.{name}"), index, h, &text, &pairs, &trans)
                     - loss_with(&a, &format!("adapt.{name}"), index, -h, &text, &pairs, &trans))
                     / (2.0 * h);
-                assert!((fd - g[index]).abs() < 2e-3 + 2e-2 * fd.abs(), "{name}[{index}]: autograd {} vs finite difference {fd}", g[index]);
+                assert!(
+                    (fd - g[index]).abs() < 2e-3 + 2e-2 * fd.abs(),
+                    "{name}[{index}] (residual {}): autograd {} vs finite difference {fd}",
+                    a.shape.residual,
+                    g[index]
+                );
                 checked += 1;
             }
         }
@@ -370,6 +424,39 @@ mod tests {
     }
 
     #[test]
+    fn residual_adapters_start_at_the_frozen_vle_and_move_from_it() {
+        let mut a = Adapters::new(&AdapterParams { lr: 1e-2, ..AdapterParams::default() }, residual_shape()).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let (text, frames) = (random(&mut rng, 5), random(&mut rng, 2 * 2 * 3 * 5));
+        let frozen = roved_pref::vle::rewards(&frames, &text).unwrap();
+        let start = a.rewards(&frames, &text).unwrap();
+        for (s, f) in start.iter().zip(&frozen) {
+            assert!((s - f).abs() < 1e-6, "{start:?} vs frozen {frozen:?}");
+        }
+        // Labels against the frozen ranking: training moves the rewards.
+        let returns: Vec<f32> = frozen.chunks(3).map(|c| c.iter().sum()).collect();
+        let y: Vec<f32> = returns.chunks(2).map(|r| if r[1] > r[0] { 0.0 } else { 1.0 }).collect();
+        let pairs = PairBatch { frames: &frames, right_mass: &y, seg_len: 3 };
+        let first = a.step(&text, Some(&pairs), None).unwrap();
+        let mut last = first;
+        for _ in 0..100 {
+            last = a.step(&text, Some(&pairs), None).unwrap();
+        }
+        assert!(last.pref_loss < first.pref_loss, "{first:?} -> {last:?}");
+        let moved = a.rewards(&frames, &text).unwrap();
+        assert!(moved.iter().zip(&frozen).any(|(m, f)| (m - f).abs() > 1e-3), "{moved:?} vs frozen {frozen:?}");
+    }
+
+    #[test]
+    fn residual_adapters_need_one_size_and_old_shapes_are_plain_mlps() {
+        let e = Adapters::new(&AdapterParams::default(), AdapterShape { residual: true, ..shape() }).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("residual adapters need equal text (6), image (5) and output (4) sizes"), "{e}");
+        let old = r#"{"backbone":"roved","text_dim":128,"image_dim":128,"act_dim":4,"hidden":256,"out":64,"invdyn_hidden":64}"#;
+        let s: AdapterShape = serde_json::from_str(old).unwrap();
+        assert!(!s.residual);
+    }
+
+    #[test]
     fn saved_adapters_load_and_another_backbone_is_refused() {
         let dir = std::env::temp_dir().join(format!("roved-adapters-{}", std::process::id()));
         let a = Adapters::new(&AdapterParams::default(), shape()).unwrap();
@@ -384,6 +471,9 @@ mod tests {
         let mut other = Adapters::new(&AdapterParams::default(), AdapterShape { backbone: "clip-rn50".into(), ..shape() }).unwrap();
         let e = other.load(&dir).unwrap_err().to_string();
         assert!(e.contains("adapters.json") && e.contains("\"test\"") && e.contains("\"clip-rn50\"") && e.contains("adapt.init_from"), "{e}");
+        let mut residual = Adapters::new(&AdapterParams::default(), residual_shape()).unwrap();
+        let e = residual.load(&dir).unwrap_err().to_string();
+        assert!(e.contains("residual false") && e.contains("residual true"), "{e}");
         let e = other.load(&dir.join("missing")).unwrap_err().to_string();
         assert!(e.contains("missing/adapters.json"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();

@@ -156,6 +156,9 @@ enum Cmd {
         lr: f64,
         #[arg(long, default_value_t = 1000)]
         pairs: usize,
+        /// Residual adapters, started at the frozen VLE (`adapt.residual`).
+        #[arg(long)]
+        residual: bool,
     },
     /// Frames rendered and embedded per second by `replicas` processes at once.
     Throughput {
@@ -202,10 +205,34 @@ fn main() -> anyhow::Result<()> {
             }
             run_report(&ReportArgs { venv: &venv, weights: &weights, data: &data, out: &out, pairs, jobs, run: run.as_deref() }, &list, &seeds)
         }
-        Cmd::Probe { files: RolloutFiles { venv, weights, data }, task, train_seed, eval_seeds, labels, steps, pair_batch, temperature, lr, pairs } => {
+        Cmd::Probe {
+            files: RolloutFiles { venv, weights, data },
+            task,
+            train_seed,
+            eval_seeds,
+            labels,
+            steps,
+            pair_batch,
+            temperature,
+            lr,
+            pairs,
+            residual,
+        } => {
             let params = roved_vle::adapters::AdapterParams { lr, temperature, ..Default::default() };
             probe(
-                &ProbeArgs { venv: &venv, weights: &weights, data: &data, task: &task, train_seed, eval_seeds: &eval_seeds, labels, steps, pair_batch, pairs },
+                &ProbeArgs {
+                    venv: &venv,
+                    weights: &weights,
+                    data: &data,
+                    task: &task,
+                    train_seed,
+                    eval_seeds: &eval_seeds,
+                    labels,
+                    steps,
+                    pair_batch,
+                    pairs,
+                    residual,
+                },
                 &params,
             )
         }
@@ -363,6 +390,7 @@ struct ProbeArgs<'a> {
     steps: usize,
     pair_batch: usize,
     pairs: usize,
+    residual: bool,
 }
 
 /// Per episode: frozen frame embeddings (`steps x dim`), and the
@@ -435,8 +463,9 @@ fn probe(a: &ProbeArgs, params: &roved_vle::adapters::AdapterParams) -> anyhow::
         image_dim: dim,
         act_dim: 4,
         hidden: 256,
-        out: 64,
+        out: if a.residual { dim } else { 64 },
         invdyn_hidden: 64,
+        residual: a.residual,
     };
     let mut ad = Adapters::new(params, shape)?;
     for step in 1..=a.steps {
