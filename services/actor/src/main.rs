@@ -13,7 +13,7 @@ use roved_proto::{encode, GtLogRequest, RunControl, WeightSnapshot, META_WORLD_A
 use roved_runtime::{Service, ServiceArgs};
 use roved_sim::{init_python, Env, MetaWorld};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::qos::CongestionControl;
@@ -106,8 +106,10 @@ async fn main() -> anyhow::Result<()> {
         .await?;
 
     let steps = Arc::new(AtomicU64::new(0));
-    let s = steps.clone();
-    svc.spawn_heartbeat(&[], move || (vec![("env_steps".into(), s.load(Ordering::Relaxed) as f64)], false));
+    // Set once the last step and the final evaluation are published.
+    let finished = Arc::new(AtomicBool::new(false));
+    let (s, f) = (steps.clone(), finished.clone());
+    svc.spawn_heartbeat(&[], move || (vec![("env_steps".into(), s.load(Ordering::Relaxed) as f64)], f.load(Ordering::Relaxed)));
 
     // Start once the learner is there and has granted steps.
     tracing::info!("waiting for the learner's run control");
@@ -147,13 +149,15 @@ async fn main() -> anyhow::Result<()> {
             }
         };
         let total = actor.run(&mut env, &mut eval_env, &mut out)?;
+        finished.store(total >= cfg.run.total_env_steps && !controls.superseded.load(Ordering::Relaxed), Ordering::Relaxed);
         if !controls.wait_received(total, LAST_STEPS_TIMEOUT, &is_down) {
             tracing::warn!(steps = total, learner_has = controls.start_seq.load(Ordering::Relaxed), "the learner has not confirmed the last steps");
         }
         Ok(total)
     })?;
     tracing::info!(steps = total, "actor done");
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    // Long enough for a heartbeat that says so (one a second).
+    tokio::time::sleep(Duration::from_millis(1200)).await;
     drop((p_tr, p_st, p_ep, p_ev));
     svc.close().await;
     if controls.superseded.load(Ordering::Relaxed) {

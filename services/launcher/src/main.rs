@@ -176,14 +176,27 @@ async fn follow(args: &roved_runtime::args::ServiceArgs, max_replicas: usize) ->
         run_dir.display()
     );
     let none = (BTreeMap::new(), BTreeMap::new());
+    // The run is over once the learner has finished and the actor has
+    // published its final evaluation (which can come after the learner's
+    // end); an actor that never says so is waited for ACTOR_GRACE.
+    let mut learner_done: Option<Instant> = None;
     let interrupted = mon
         .follow(|mon| {
             mon.write_summary(&none.0, &none.1)?;
-            let done = mon.summary().finished("learner");
-            if done {
+            let sm = mon.summary();
+            if learner_done.is_none() && sm.finished("learner") {
                 println!("the learner has finished");
+                learner_done = Some(Instant::now());
             }
-            Ok(done)
+            let Some(since) = learner_done else { return Ok(false) };
+            if sm.finished("actor") {
+                return Ok(true);
+            }
+            if since.elapsed() > ACTOR_GRACE {
+                println!("the actor has not said it finished within {} s of the learner; ending without its final evaluation", ACTOR_GRACE.as_secs());
+                return Ok(true);
+            }
+            Ok(false)
         })
         .await?;
     if interrupted {
@@ -406,6 +419,10 @@ fn spawn(bin_dir: &Path, p: &Proc, config: &Path, run_dir: &Path, resume: bool, 
 
 /// How long a service that exited 0 may precede the run's end.
 const LEFT_GRACE: Duration = Duration::from_secs(15);
+
+/// How long `roved monitor` waits, after the learner has finished, for the
+/// actor to say that its final evaluation is out.
+const ACTOR_GRACE: Duration = Duration::from_secs(120);
 
 /// A service that exited with a failure.
 struct Died {
