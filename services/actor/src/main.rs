@@ -156,8 +156,8 @@ async fn main() -> anyhow::Result<()> {
         Ok(total)
     })?;
     tracing::info!(steps = total, "actor done");
-    // Long enough for a heartbeat that says so (one a second).
-    tokio::time::sleep(Duration::from_millis(1200)).await;
+    // Long enough for a heartbeat that says so.
+    tokio::time::sleep(roved_runtime::service::HEARTBEAT_PERIOD + Duration::from_millis(200)).await;
     drop((p_tr, p_st, p_ep, p_ev));
     svc.close().await;
     if controls.superseded.load(Ordering::Relaxed) {

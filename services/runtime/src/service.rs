@@ -147,6 +147,9 @@ impl Client {
 /// The pause between asks of [`Client::ask_until_served`].
 const RETRY_PAUSE: Duration = Duration::from_secs(1);
 
+/// How often [`Service::spawn_heartbeat`] publishes a heartbeat.
+pub const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
+
 impl Service {
     /// Loads the config, sets up logs, opens the Zenoh session, serves
     /// metrics and declares this instance's liveliness token. Any failure
@@ -291,7 +294,7 @@ impl Service {
         }
     }
 
-    /// Publishes a [`Heartbeat`] every second with the figures `f` returns
+    /// Publishes a [`Heartbeat`] every [`HEARTBEAT_PERIOD`] with the figures `f` returns
     /// (and whether the service is finished), until shutdown, and brings
     /// the figures that `exports` lists onto `/metrics`.
     pub fn spawn_heartbeat<F>(&self, exports: &'static [Export], f: F)
@@ -306,7 +309,7 @@ impl Service {
         let beat = self.metrics.gauge("heartbeat_timestamp_seconds", "Unix time of the service's latest heartbeat");
         let done = self.metrics.gauge("finished", "1 once the service has finished its part of the run");
         tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            let mut tick = tokio::time::interval(HEARTBEAT_PERIOD);
             while !shutdown.is_triggered() {
                 tokio::select! { _ = tick.tick() => {}, _ = shutdown.wait() => break }
                 let (figures, finished) = f();
