@@ -1,9 +1,13 @@
 //! End to end with Gemini as the oracle: a tiny PEBBLE run over real Zenoh
 //! on real Meta-World whose gateway sends the segments' rendered frames to
 //! a local stand-in of Gemini's REST API (the product's client, unchanged).
-//! The stand-in answers from the run's ground truth: this test renders
-//! every state the actor sends, by the gateway's rules, and knows each
-//! frame's step and reward by its PNG's hash. It also throws a 429 storm,
+//! The stand-in answers as a model judging the two images would, from
+//! what they show: the frame whose gripper is nearer the drawer's handle
+//! wins. This test renders every state the actor sends, by the gateway's
+//! rules, and knows each frame's step, and so its observation, by its
+//! PNG's hash. (Not by the step's reward: drawer-close's reward is 0 at
+//! every step whose action opens the gripper, which no image shows, so
+//! about half the pairs of a young policy tie.) It also throws a 429 storm,
 //! a 503 and, after a number of paid comparisons, the per-day quota; and
 //! the gateway is SIGKILLed in the middle of the run.
 
@@ -24,18 +28,27 @@ const STORM: usize = 5;
 const PAID_BEFORE_QUOTA: usize = 14;
 const IMAGE: usize = 32;
 
-/// What the test knows of the run: each step's reward, and which step
-/// each rendered frame shows.
+/// What the test knows of the run: how good each step's observation looks
+/// ([`looks`]), and which steps each rendered frame shows (steps a few
+/// millimetres apart can render to the same 32x32 PNG).
 #[derive(Default)]
 struct Truth {
-    rewards: HashMap<(u32, u64), f32>,
-    frames: HashMap<[u8; 32], (u32, u64)>,
+    looks: HashMap<(u32, u64), f32>,
+    frames: HashMap<[u8; 32], Vec<(u32, u64)>>,
 }
 
 type Shared = Arc<(Mutex<Truth>, Condvar)>;
+type Unsure = Arc<Mutex<HashMap<&'static str, usize>>>;
 
 fn sha(bytes: &[u8]) -> [u8; 32] {
     Sha256::digest(bytes).into()
+}
+
+/// How good an observation looks: minus the distance from the gripper
+/// (obs 0..3) to the drawer's handle (obs 4..7), which the frame of the
+/// observation shows.
+fn looks(obs: &[f32]) -> f32 {
+    -obs[0..3].iter().zip(&obs[4..7]).map(|(h, o)| (h - o) * (h - o)).sum::<f32>().sqrt()
 }
 
 /// How long the stand-in waits for the test's renderer to catch up with
@@ -48,14 +61,21 @@ const GEMINI_TIMEOUT: &str = "gemini.timeout_s=240.0";
 /// How long a run may take, answers that waited for the renderer included.
 const RUN_WAIT: Duration = Duration::from_secs(600);
 
-/// The reward of the step a base64 PNG shows, waiting up to
-/// [`RENDER_WAIT`] for the test's renderer.
-fn reward_of(truth: &Shared, image: &str) -> Option<f32> {
-    let png = base64::engine::general_purpose::STANDARD.decode(image).ok()?;
+/// How good the step a base64 PNG shows looks, waiting up to
+/// [`RENDER_WAIT`] for the test's renderer; or why the stand-in cannot
+/// tell.
+fn looks_of(truth: &Shared, image: &str) -> Result<f32, &'static str> {
+    const UNRENDERED: &str = "frames not rendered within the wait";
+    let png = base64::engine::general_purpose::STANDARD.decode(image).map_err(|_| "images not in base64")?;
     let h = sha(&png);
     let (lock, cv) = &**truth;
-    let (t, _) = cv.wait_timeout_while(lock.lock().unwrap(), RENDER_WAIT, |t| !t.frames.get(&h).is_some_and(|s| t.rewards.contains_key(s))).unwrap();
-    t.frames.get(&h).and_then(|s| t.rewards.get(s)).copied()
+    let known = |t: &Truth| t.frames.get(&h).is_some_and(|steps| steps.iter().all(|s| t.looks.contains_key(s)));
+    let (t, _) = cv.wait_timeout_while(lock.lock().unwrap(), RENDER_WAIT, |t| !known(t)).unwrap();
+    let looks: Vec<f32> = t.frames.get(&h).ok_or(UNRENDERED)?.iter().map(|s| t.looks.get(s).copied().ok_or(UNRENDERED)).collect::<Result<_, _>>()?;
+    match looks[..] {
+        [first, ..] if looks.iter().all(|&l| l == first) => Ok(first),
+        _ => Err("frames shown by steps that look different"),
+    }
 }
 
 /// Gemini as the test plays it.
@@ -70,9 +90,8 @@ struct Script {
     storm: usize,
     quota_after: Option<usize>,
     latency: Duration,
-    /// "Unsure" answers: (frames the renderer had not rendered in time,
-    /// steps whose rewards tie).
-    unsure: Arc<Mutex<(usize, usize)>>,
+    /// "Unsure" answers, by why.
+    unsure: Unsure,
 }
 
 const OVERLOADED: &str = r#"{"error":{"code":503,"message":"The model is overloaded. Please try again later.","status":"UNAVAILABLE"}}"#;
@@ -94,16 +113,13 @@ impl Script {
         }
         let images = seen.images();
         if images.len() == 2 {
-            let (l, r) = (reward_of(&self.truth, &images[0]), reward_of(&self.truth, &images[1]));
+            let (l, r) = (looks_of(&self.truth, &images[0]), looks_of(&self.truth, &images[1]));
             let verdict = match (l, r) {
-                (Some(l), Some(r)) if l > r => "0",
-                (Some(l), Some(r)) if r > l => "1",
-                (Some(_), Some(_)) => {
-                    self.unsure.lock().unwrap().1 += 1;
-                    "-1"
-                }
-                _ => {
-                    self.unsure.lock().unwrap().0 += 1;
+                (Ok(l), Ok(r)) if l > r => "0",
+                (Ok(l), Ok(r)) if r > l => "1",
+                (l, r) => {
+                    let why = l.and(r).err().unwrap_or("steps that look equally good");
+                    *self.unsure.lock().unwrap().entry(why).or_default() += 1;
                     "-1"
                 }
             };
@@ -121,7 +137,7 @@ impl Script {
     }
 }
 
-/// Follows the run's transitions and states: rewards, and the frames the
+/// Follows the run's transitions and states: observations, and the frames the
 /// gateway will render, hashed.
 /// This process's one renderer, shared by its tests: Python and
 /// Meta-World run on one thread of a process, and a second rendering env
@@ -171,7 +187,7 @@ fn watch(run: &Run, name: &str, truth: Shared, procs: u16) -> Watch {
                 let (lock, cv) = &*t;
                 let mut t = lock.lock().unwrap();
                 for tr in &b.transitions {
-                    t.rewards.insert((b.actor, tr.seq), tr.gt_reward);
+                    t.looks.insert((b.actor, tr.seq), looks(&tr.obs.0));
                 }
                 cv.notify_all();
             }
@@ -197,7 +213,7 @@ fn watch(run: &Run, name: &str, truth: Shared, procs: u16) -> Watch {
             let (lock, cv) = &*truth;
             let mut t = lock.lock().unwrap();
             for (f, png) in b.frames.iter().zip(pngs) {
-                t.frames.insert(sha(&png), (b.actor, f.seq));
+                t.frames.entry(sha(&png)).or_default().push((b.actor, f.seq));
             }
             cv.notify_all();
         }
@@ -205,8 +221,8 @@ fn watch(run: &Run, name: &str, truth: Shared, procs: u16) -> Watch {
     Watch { session, subs: vec![transitions, states], render }
 }
 
-/// Every oracle label of the run's decision log against the ground truth
-/// of the segment's step (segments of one step): asserts they agree and
+/// Every oracle label of the run's decision log against how good the
+/// segment's step looks (segments of one step): asserts they agree and
 /// returns how many there were, and the largest oracle share of a round.
 fn oracle_labels_agree(dir: &std::path::Path, truth: &Shared) -> (usize, usize) {
     let t = truth.0.lock().unwrap();
@@ -217,7 +233,7 @@ fn oracle_labels_agree(dir: &std::path::Path, truth: &Shared) -> (usize, usize) 
             *rounds.entry(d["request_id"].as_u64().unwrap()).or_default() += 1;
         }
         let Some(label) = d["oracle_label"].as_f64() else { continue };
-        let step = |side: &str| t.rewards[&(d[side]["actor"].as_u64().unwrap() as u32, d[side]["start_seq"].as_u64().unwrap())];
+        let step = |side: &str| t.looks[&(d[side]["actor"].as_u64().unwrap() as u32, d[side]["start_seq"].as_u64().unwrap())];
         let want = if step("right") > step("left") { 1.0 } else { 0.0 };
         assert_eq!(label, want, "{d}");
         checked += 1;
@@ -237,7 +253,7 @@ fn key_nowhere(dir: &std::path::Path) {
 fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quota_and_the_budget() {
     let truth: Shared = Arc::default();
     let paused = Arc::new(AtomicBool::new(false));
-    let unsure: Arc<Mutex<(usize, usize)>> = Arc::default();
+    let unsure: Unsure = Arc::default();
     let mut script = Script {
         truth: truth.clone(),
         calls: 0,
@@ -320,11 +336,8 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     let (checked, _) = oracle_labels_agree(&dir, &truth);
     let preferences = lines.iter().filter(|l| l["answer"] == "left" || l["answer"] == "right").count();
     assert_eq!(checked, preferences, "every answered pair is in the decision log");
-    let (unrendered, ties) = *unsure.lock().unwrap();
-    assert!(
-        checked >= 7,
-        "{checked} oracle labels checked; unsure answers: {unrendered} for frames not rendered within {RENDER_WAIT:?}, {ties} for tied rewards"
-    );
+    println!("oracle labels checked {checked} of {paid} paid; unsure answers {:?}", unsure.lock().unwrap());
+    assert!(checked >= 7, "{checked} oracle labels checked; unsure answers (waiting {RENDER_WAIT:?} for frames): {:?}", unsure.lock().unwrap());
 
     key_nowhere(&dir);
 }
@@ -380,7 +393,7 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
         std::fs::read_to_string(dir.join("decisions.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let vle = rounds.iter().filter(|d| d["decision"] == "vle" || d["decision"] == "vle-flipped").count();
     // Every preference Gemini gave is in the decision log, equal to the
-    // truth (steps whose rewards tie are answered "-1": skipped).
+    // truth (steps that look equally good are answered "-1": skipped).
     let lines: Vec<serde_json::Value> =
         std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let preferences = lines.iter().filter(|l| l["answer"] == "left" || l["answer"] == "right").count();
