@@ -1,0 +1,43 @@
+"""How many of a run's oracle queries compared segments of equal true
+return, per round of its oracle ledger (`oracle-ledger.jsonl`, which holds
+both segments' true returns with every query). B-Pref's "oracle" teacher
+answers such a pair "left" (`teacher.eps_equal = 0`); with `eps_equal > 0`
+it answers "equal".
+
+Usage: .venv/bin/python deploy/oracle_ties.py runs/<name> [runs/<name> ...]
+"""
+import collections
+import json
+import os
+import sys
+
+
+def summary(run):
+    rounds = collections.OrderedDict()
+    with open(os.path.join(run, "oracle-ledger.jsonl")) as f:
+        for line in f:
+            r = json.loads(line)
+            rounds.setdefault(r["request_id"], []).append(r)
+    print(f"## {run}")
+    print("| round | queries | equal returns | both 0 | answered left / right / equal |")
+    print("| --- | --- | --- | --- | --- |")
+    total = collections.Counter()
+    for rid, recs in rounds.items():
+        returns = [r["returns"] for r in recs if r.get("returns")]
+        tied = sum(1 for a, b in returns if a == b)
+        zero = sum(1 for a, b in returns if a == 0 and b == 0)
+        answers = collections.Counter(
+            r["outcome"]["Answered"] for r in recs if isinstance(r.get("outcome"), dict) and "Answered" in r["outcome"]
+        )
+        total.update(queries=len(recs), tied=tied, zero=zero)
+        print(f"| {rid} | {len(recs)} | {tied} | {zero} | {answers['Left']} / {answers['Right']} / {answers['Equal']} |")
+    share = total["tied"] / total["queries"] if total["queries"] else 0.0
+    print(f"| all | {total['queries']} | {total['tied']} ({share:.2f}) | {total['zero']} | |")
+    print()
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        sys.exit(__doc__)
+    for run in sys.argv[1:]:
+        summary(run)
