@@ -22,12 +22,19 @@ def rate(hits):
     return f"{sum(hits) / len(hits):.2f} ({len(hits)})" if hits else "-"
 
 
-def summary(run):
+def rounds_of(path):
+    """The records of a JSON-lines log that carries `request_id` (the
+    decision log, the oracle ledger), grouped by round in file order."""
     rounds = collections.OrderedDict()
-    with open(os.path.join(run, "decisions.jsonl")) as f:
+    with open(path) as f:
         for line in f:
             r = json.loads(line)
             rounds.setdefault(r["request_id"], []).append(r)
+    return rounds
+
+
+def summary(run):
+    rounds = rounds_of(os.path.join(run, "decisions.jsonl"))
     print(f"## {run}")
     print("| round | pairs | vle | vle-flipped | uncertain | oracle | tau_lower | VLE label accuracy | trusted precision | flipped precision | reward-model accuracy |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")

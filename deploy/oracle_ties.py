@@ -10,17 +10,14 @@ than `eps_equal` times its margin "equal".
 Usage: .venv/bin/python deploy/oracle_ties.py runs/<name> [runs/<name> ...]
 """
 import collections
-import json
 import os
 import sys
 
+from decisions import rounds_of
+
 
 def summary(run):
-    rounds = collections.OrderedDict()
-    with open(os.path.join(run, "oracle-ledger.jsonl")) as f:
-        for line in f:
-            r = json.loads(line)
-            rounds.setdefault(r["request_id"], []).append(r)
+    rounds = rounds_of(os.path.join(run, "oracle-ledger.jsonl"))
     print(f"## {run}")
     print("| round | queries | equal returns | both 0 | within 1e-6 | answered left / right / equal |")
     print("| --- | --- | --- | --- | --- | --- |")
