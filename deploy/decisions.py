@@ -99,6 +99,7 @@ def buffer_at_end(run):
     )
 
 
-for run in sys.argv[1:]:
-    summary(run)
-    buffer_at_end(run)
+if __name__ == "__main__":
+    for run in sys.argv[1:]:
+        summary(run)
+        buffer_at_end(run)
