@@ -10,6 +10,7 @@ were trained on, and how many of those with the ground truth's label
 Usage: .venv/bin/python deploy/decisions.py runs/<name> [runs/<name> ...]
 """
 import collections
+import gzip
 import json
 import os
 import struct
@@ -22,14 +23,24 @@ def rate(hits):
     return f"{sum(hits) / len(hits):.2f} ({len(hits)})" if hits else "-"
 
 
+def records(path):
+    """The records of a JSON-lines log, in file order: `path` itself, or
+    `path.gz` where only the compressed copy exists (as in `results/`)."""
+    if not os.path.exists(path) and os.path.exists(path + ".gz"):
+        f = gzip.open(path + ".gz", "rt")
+    else:
+        f = open(path)
+    with f:
+        for line in f:
+            yield json.loads(line)
+
+
 def rounds_of(path):
     """The records of a JSON-lines log that carries `request_id` (the
     decision log, the oracle ledger), grouped by round in file order."""
     rounds = collections.OrderedDict()
-    with open(path) as f:
-        for line in f:
-            r = json.loads(line)
-            rounds.setdefault(r["request_id"], []).append(r)
+    for r in records(path):
+        rounds.setdefault(r["request_id"], []).append(r)
     return rounds
 
 
@@ -77,13 +88,9 @@ def buffer_at_end(run):
         return
     t = tensors(path)
     mass, active = t["pref_right_mass"], t["pref_active"]
-    order = []
-    with open(os.path.join(run, "decisions.jsonl")) as f:
-        for line in f:
-            r = json.loads(line)
-            if r["round"] is None and r["label"] is None:
-                continue
-            order.append(r)
+    order = [
+        r for r in records(os.path.join(run, "decisions.jsonl")) if not (r["round"] is None and r["label"] is None)
+    ]
     if len(order) != len(mass):
         print(f"buffer at the end: {len(mass)} pairs, the log accounts for {len(order)}; not scored")
         return
