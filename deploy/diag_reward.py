@@ -3,30 +3,24 @@
 usage: .venv/bin/python deploy/diag_reward.py runs/<name>
 
 Reads the learner's checkpoint (checkpoints/latest: replay buffer and reward
-ensemble, safetensors) and the oracle gateway's ground truth (oracle-gt/gt-steps-0.bin),
-recomputes the ensemble-mean reward of every stored (s, a) with numpy, and
-prints its correlation with the ground-truth reward, the check that it equals
-the relabelled rewards stored in the replay buffer, and how often it ranks
-random 50-step segment pairs of one episode the way the ground truth does.
-Needs only numpy (the safetensors format is parsed here).
+ensemble, safetensors) and the oracle gateway's ground truth
+(oracle-gt/gt-steps-0.bin), recomputes the ensemble-mean reward of every
+stored (s, a) with numpy, and prints its correlation with the ground-truth
+reward, the check that it equals the relabelled rewards stored in the replay
+buffer, and how often it ranks random 50-step segment pairs of one episode
+the way the ground truth does. Needs only numpy (safetensors files are read
+by `decisions.tensors`).
 """
-import json, struct, numpy as np, sys
+import numpy as np, sys
+from decisions import tensors as load
 run = sys.argv[1]
-def load(p):
-    b = open(p,'rb').read(); n = struct.unpack('<Q', b[:8])[0]; h = json.loads(b[8:8+n]); d = b[8+n:]
-    out = {}
-    for k, v in h.items():
-        if k == '__metadata__': continue
-        s, e = v['data_offsets']; dt = {'F32': np.float32, 'F64': np.float64, 'I64': np.int64, 'U64': np.uint64, 'U32': np.uint32, 'U8': np.uint8}[v['dtype']]
-        out[k] = np.frombuffer(d[s:e], dtype=dt).reshape(v['shape'])
-    return out
 buf = load(f'{run}/checkpoints/latest/buffers.safetensors')
 x = np.concatenate([buf['obs'], buf['actions']], 1)
 seq = buf['seq']
 # The gateway's ground truth: 12-byte records (little-endian u64 step, f32
 # reward) per step it saw, in oracle-gt/gt-steps-0.bin.
 rec = np.fromfile(f'{run}/oracle-gt/gt-steps-0.bin', dtype=np.dtype([('step', '<u8'), ('reward', '<f4')]))
-truth = np.full(int(rec['step'].max()) + 1, np.nan, dtype=np.float32)
+truth = np.full(int(max(rec['step'].max(), seq.max())) + 1, np.nan, dtype=np.float32)
 truth[rec['step']] = rec['reward']
 gt = truth[seq]
 if np.isnan(gt).any():
