@@ -8,10 +8,15 @@ ensemble, safetensors) and the oracle gateway's ground truth
 stored (s, a) with numpy, and prints its correlation with the ground-truth
 reward, the check that it equals the relabelled rewards stored in the replay
 buffer, and how often it ranks random 50-step segment pairs of one episode
-the way the ground truth does. Needs only numpy (safetensors files are read
+the way the ground truth does. Then the gripper: drawer-close's reward is
+zero unless the gripper action (the last action dimension) is positive or the
+drawer is shut, so it prints per quarter of the buffer how often the stored
+(sampled) actions and the deterministic policy tanh(mu) on the same states
+close the gripper, and the true and learned reward on either side (drawer-close-v3
+runs only). Needs only numpy (safetensors files are read
 by `decisions.tensors`).
 """
-import numpy as np, sys
+import numpy as np, sys, tomllib
 from decisions import tensors as load
 run = sys.argv[1]
 buf = load(f'{run}/checkpoints/latest/buffers.safetensors')
@@ -48,3 +53,28 @@ for _ in range(2000):
     n += 1; agree += (ga > gb) == (ra > rb)
 print('segment-pair agreement with GT', agree / n, 'of', n)
 print('gt mean by quarter of buffer', [round(float(q.mean()),3) for q in np.array_split(gt, 4)])
+
+# The gripper. Meta-World's drawer-close reward is the Hamacher product of
+# reaching (itself Hamacher-multiplied by max(0, min(a[-1], 1))) and the
+# drawer's place, or 10 at every step whose info['success'] is 1: a policy
+# whose gripper action is never positive earns 0 until it shuts the drawer.
+with open(f'{run}/config.toml', 'rb') as f:
+    task = tomllib.load(f)['env']['task']
+if task != 'drawer-close-v3':
+    sys.exit(0)
+actor = load(f'{run}/checkpoints/latest/actor.safetensors')
+h = buf['obs']
+L = len([k for k in actor if k.endswith('.weight')])
+for l in range(L):
+    h = h @ actor[f'l{l}.weight'].T + actor[f'l{l}.bias']
+    if l < L-1: h = np.maximum(h, 0)
+ad = buf['actions'].shape[1]
+mean_grip = np.tanh(h[:, ad-1])
+grip = buf['actions'][:, -1]
+shut = gt >= 10 - 1e-4  # info['success'] is 1: the reward is 10 whatever the gripper
+print('quarter: drawer shut | stored a[-1] > 0 | tanh(mu)[-1] > 0 (final policy) | drawer open: true reward a[-1] > 0 / <= 0 | learned a[-1] > 0 / <= 0')
+for q in np.array_split(np.arange(len(r)), 4):
+    g, m, o = grip[q] > 0, mean_grip[q] > 0, ~shut[q]
+    def mean(v, sel): return round(float(v[sel].mean()), 3) if sel.any() else float('nan')
+    print(' ', round(float(shut[q].mean()), 3), '|', round(float(g.mean()), 3), '|', round(float(m.mean()), 3),
+          '|', mean(gt[q], g & o), '/', mean(gt[q], ~g & o), '|', mean(r[q], g & o), '/', mean(r[q], ~g & o))
