@@ -73,8 +73,8 @@ mean_grip = np.tanh(h[:, ad-1])
 grip = buf['actions'][:, -1]
 shut = gt >= 10 - 1e-4  # info['success'] is 1: the reward is 10 whatever the gripper
 print('quarter: drawer shut | stored a[-1] > 0 | tanh(mu)[-1] > 0 (final policy) | drawer open: true reward a[-1] > 0 / <= 0 | learned a[-1] > 0 / <= 0')
+def mean(v, sel): return round(float(v[sel].mean()), 3) if sel.any() else float('nan')
 for q in np.array_split(np.arange(len(r)), 4):
     g, m, o = grip[q] > 0, mean_grip[q] > 0, ~shut[q]
-    def mean(v, sel): return round(float(v[sel].mean()), 3) if sel.any() else float('nan')
     print(' ', round(float(shut[q].mean()), 3), '|', round(float(g.mean()), 3), '|', round(float(m.mean()), 3),
           '|', mean(gt[q], g & o), '/', mean(gt[q], ~g & o), '|', mean(r[q], g & o), '/', mean(r[q], ~g & o))
