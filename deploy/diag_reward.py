@@ -12,9 +12,9 @@ the way the ground truth does. Then the gripper: drawer-close's reward is
 zero unless the gripper action (the last action dimension) is positive or the
 drawer is shut, so it prints per quarter of the buffer how often the stored
 (sampled) actions and the deterministic policy tanh(mu) on the same states
-close the gripper, and the true and learned reward on either side (drawer-close-v3
-runs only). Needs only numpy (safetensors files are read
-by `decisions.tensors`).
+close the gripper, and the true and learned reward on either side
+(drawer-close-v3 runs only). Needs only numpy (safetensors files are read by
+`decisions.tensors`).
 """
 import numpy as np, sys, tomllib
 from decisions import tensors as load
@@ -30,16 +30,15 @@ truth[rec['step']] = rec['reward']
 gt = truth[seq]
 if np.isnan(gt).any():
     sys.exit(f'{run}: {int(np.isnan(gt).sum())} replay steps have no ground truth in oracle-gt/gt-steps-0.bin')
-preds = []
-for i in range(3):
-    w = load(f'{run}/checkpoints/latest/reward-{i}.safetensors')
-    h = x
+def mlp(w, h, hidden, out):
+    """The forward pass of a checkpointed MLP (layers l0, l1, ...)."""
     L = len([k for k in w if k.endswith('.weight')])
     for l in range(L):
         h = h @ w[f'l{l}.weight'].T + w[f'l{l}.bias']
-        h = np.tanh(h) if l == L-1 else np.where(h > 0, h, 0.01*h)
-    preds.append(h[:, 0])
-r = np.mean(preds, 0)
+        h = out(h) if l == L-1 else hidden(h)
+    return h
+leaky = lambda h: np.where(h > 0, h, 0.01*h)
+r = np.mean([mlp(load(f'{run}/checkpoints/latest/reward-{i}.safetensors'), x, leaky, np.tanh)[:, 0] for i in range(3)], 0)
 def rank(a): return np.argsort(np.argsort(a))
 print('rows', len(r), 'pearson', np.corrcoef(r, gt)[0,1], 'spearman', np.corrcoef(rank(r), rank(gt))[0,1])
 print('stored reward vs recomputed max diff', np.abs(buf['rewards'] - r).max())
@@ -62,14 +61,9 @@ with open(f'{run}/config.toml', 'rb') as f:
     task = tomllib.load(f)['env']['task']
 if task != 'drawer-close-v3':
     sys.exit(0)
-actor = load(f'{run}/checkpoints/latest/actor.safetensors')
-h = buf['obs']
-L = len([k for k in actor if k.endswith('.weight')])
-for l in range(L):
-    h = h @ actor[f'l{l}.weight'].T + actor[f'l{l}.bias']
-    if l < L-1: h = np.maximum(h, 0)
-ad = buf['actions'].shape[1]
-mean_grip = np.tanh(h[:, ad-1])
+# The actor's output is [mu, raw log-std]; mu's last column is the gripper's.
+mu = mlp(load(f'{run}/checkpoints/latest/actor.safetensors'), buf['obs'], lambda h: np.maximum(h, 0), lambda h: h)
+mean_grip = np.tanh(mu[:, buf['actions'].shape[1] - 1])
 grip = buf['actions'][:, -1]
 shut = gt >= 10 - 1e-4  # info['success'] is 1: the reward is 10 whatever the gripper
 print('quarter: drawer shut | stored a[-1] > 0 | tanh(mu)[-1] > 0 (final policy) | drawer open: true reward a[-1] > 0 / <= 0 | learned a[-1] > 0 / <= 0')
