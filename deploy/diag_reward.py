@@ -40,6 +40,7 @@ def mlp(w, h, hidden, out):
 leaky = lambda h: np.where(h > 0, h, 0.01*h)
 r = np.mean([mlp(load(f'{run}/checkpoints/latest/reward-{i}.safetensors'), x, leaky, np.tanh)[:, 0] for i in range(3)], 0)
 def rank(a): return np.argsort(np.argsort(a))
+def r3(v): return round(float(v), 3)
 print('rows', len(r), 'pearson', np.corrcoef(r, gt)[0,1], 'spearman', np.corrcoef(rank(r), rank(gt))[0,1])
 print('stored reward vs recomputed max diff', np.abs(buf['rewards'] - r).max())
 # segment-level agreement on random 50-step segment pairs
@@ -51,7 +52,7 @@ for _ in range(2000):
     if ga == gb: continue
     n += 1; agree += (ga > gb) == (ra > rb)
 print('segment-pair agreement with GT', agree / n, 'of', n)
-print('gt mean by quarter of buffer', [round(float(q.mean()),3) for q in np.array_split(gt, 4)])
+print('gt mean by quarter of buffer', [r3(q.mean()) for q in np.array_split(gt, 4)])
 
 # The gripper. Meta-World's drawer-close reward is the Hamacher product of
 # reaching (itself Hamacher-multiplied by max(0, min(a[-1], 1))) and the
@@ -67,8 +68,8 @@ mean_grip = np.tanh(mu[:, buf['actions'].shape[1] - 1])
 grip = buf['actions'][:, -1]
 shut = gt >= 10 - 1e-4  # info['success'] is 1: the reward is 10 whatever the gripper
 print('quarter: drawer shut | stored a[-1] > 0 | tanh(mu)[-1] > 0 (final policy) | drawer open: true reward a[-1] > 0 / <= 0 | learned a[-1] > 0 / <= 0')
-def mean(v, sel): return round(float(v[sel].mean()), 3) if sel.any() else float('nan')
+def mean(v, sel): return r3(v[sel].mean()) if sel.any() else float('nan')
 for q in np.array_split(np.arange(len(r)), 4):
     g, m, o = grip[q] > 0, mean_grip[q] > 0, ~shut[q]
-    print(' ', round(float(shut[q].mean()), 3), '|', round(float(g.mean()), 3), '|', round(float(m.mean()), 3),
+    print(' ', r3(shut[q].mean()), '|', r3(g.mean()), '|', r3(m.mean()),
           '|', mean(gt[q], g & o), '/', mean(gt[q], ~g & o), '|', mean(r[q], g & o), '/', mean(r[q], ~g & o))
