@@ -2,21 +2,49 @@
 # The test suite: installs what the tests need (Debian packages, the venv),
 # checks formatting and lints, builds every service binary, then runs all
 # tests, the compose deployment's included.
+#
+# What the compose test needs that no roved binary goes into (the base and
+# runtime images: mostly downloads; zenohd: a cargo install) is made in the
+# background at nice 19 from the start, so that it takes the time the
+# downloads, the link steps and the tests' waits leave idle, not time of its
+# own. Each step is bounded, so that a hang fails with its output instead of
+# running into CI's limit (90 minutes; the whole script takes about 35 here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 deploy/setup.sh --no-build
 PYO3_PYTHON="$(.venv/bin/python -c 'import sys; print(sys._base_executable)')"
 export PYO3_PYTHON
+
+prepare_log=target/docker-prepare.log
+prepare_pid=
+if docker info >/dev/null 2>&1; then
+  mkdir -p target
+  echo "test.sh: preparing the compose test's images and zenohd in the background ($prepare_log)"
+  nice -n 19 timeout --kill-after=30 3000 deploy/docker/build.sh --prepare >"$prepare_log" 2>&1 &
+  prepare_pid=$!
+  # A failing step ends the script; the background build goes with it.
+  trap 'kill "$prepare_pid" 2>/dev/null || true' EXIT
+fi
+# bounded NAME SECONDS COMMAND...: runs COMMAND, failing with a message when it
+# has not ended within SECONDS.
+bounded() {
+  local name=$1 limit=$2; shift 2
+  timeout --kill-after=30 "$limit" "$@" \
+    || { local rc=$?; [ "$rc" -ge 124 ] && echo "test.sh: $name did not end within $limit s" >&2; exit "$rc"; }
+}
+
 cargo fmt --all --check
-cargo clippy --workspace --all-targets -- -D warnings
-cargo build --workspace --bins
-# Bounded, so that a hung test fails with its output instead of running
-# into CI's limit (the suite takes about 17 minutes here; each end-to-end
-# test bounds its own waits).
-timeout --kill-after=30 2400 cargo test --workspace \
-  || { rc=$?; [ "$rc" -ge 124 ] && echo "test.sh: cargo test did not end within 2400 s" >&2; exit "$rc"; }
+bounded "cargo clippy" 1500 cargo clippy --workspace --all-targets -- -D warnings
+bounded "cargo build" 1500 cargo build --workspace --bins
+# The suite takes about 17 minutes here; each end-to-end test bounds its own
+# waits.
+bounded "cargo test" 2400 cargo test --workspace
+
 # The compose deployment end to end (skipped where no Docker engine
-# answers), with the binaries just built; cold, about 22 minutes (15 of
-# them building zenohd).
-timeout --kill-after=30 2700 deploy/compose-test.sh --profile debug \
-  || { rc=$?; [ "$rc" -ge 124 ] && echo "test.sh: compose-test.sh did not end within 2700 s" >&2; exit "$rc"; }
+# answers), with the binaries just built: about 5 minutes once the images'
+# inputs are made.
+if [ -n "$prepare_pid" ]; then
+  echo "test.sh: waiting for the compose test's images and zenohd"
+  wait "$prepare_pid" || { rc=$?; tail -40 "$prepare_log" >&2; echo "test.sh: deploy/docker/build.sh --prepare failed ($rc)" >&2; exit 1; }
+fi
+bounded "compose-test.sh" 1200 deploy/compose-test.sh --profile debug

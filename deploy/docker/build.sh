@@ -22,15 +22,26 @@
 # builds whose layers Docker caches. A re-run with nothing changed takes
 # seconds. Images hold no secret and no run data.
 #
-# Usage: deploy/docker/build.sh [--profile release|debug]   (after that
-# profile's `cargo build --workspace --bins`; deploy/setup.sh builds release)
+# Usage: deploy/docker/build.sh [--profile release|debug] [--prepare]
+#   (after that profile's `cargo build --workspace --bins`; deploy/setup.sh
+#   builds release). --prepare builds only what needs no roved binary (the
+#   base and runtime images and zenohd), so that it can run beside the
+#   workspace's build; a later run without it finds them made.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+usage() { echo "usage: deploy/docker/build.sh [--profile release|debug] [--prepare]" >&2; exit 2; }
 # --profile debug puts target/debug's binaries in the image (this
 # workspace's dev profile is optimised; the test suite builds it anyway).
 profile=release
-if [ "${1:-}" = "--profile" ]; then profile=$2; fi
-case "$profile" in release|debug) ;; *) echo "usage: deploy/docker/build.sh [--profile release|debug]" >&2; exit 2 ;; esac
+prepare=false
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --profile) [ $# -ge 2 ] || usage; profile=$2; shift 2 ;;
+    --prepare) prepare=true; shift ;;
+    *) usage ;;
+  esac
+done
+case "$profile" in release|debug) ;; *) usage ;; esac
 root=$(pwd)
 work=target/docker
 mkdir -p "$work"
@@ -78,7 +89,26 @@ if ! docker image inspect "$runtime" >/dev/null 2>&1; then
   log "committed $runtime"
 fi
 
-# 3. The build contexts: binaries from the host's release build, stripped
+# 3. zenohd: the zenoh version roved links, with the features roved's
+#    zenoh is built with (the workspace's Cargo.toml), not zenohd's default
+#    set of every transport: the router speaks what the services speak, and
+#    the build is the part of a cold image build that takes longest.
+zenoh_version=$(awk '/^name = "zenoh"$/ {getline; gsub(/[^0-9.]/, ""); print; exit}' Cargo.lock)
+zenoh_features=$(python3 -c 'import tomllib; d = tomllib.load(open("Cargo.toml", "rb"))["workspace"]["dependencies"]["zenoh"]; print(" ".join("zenoh/" + f for f in d["features"]))')
+zenohd="$work/zenohd/bin/zenohd"
+zenohd_stamp="$work/zenohd/built-with"
+if [ ! -x "$zenohd" ] || [ "$(cat "$zenohd_stamp" 2>/dev/null)" != "$zenoh_version $zenoh_features" ]; then
+  log "cargo install zenohd $zenoh_version, features $zenoh_features (the zenoh roved links)"
+  cargo install zenohd --version "$zenoh_version" --locked --no-default-features --features "$zenoh_features" \
+    --root "$work/zenohd" --target-dir target/zenohd-build
+  echo "$zenoh_version $zenoh_features" >"$zenohd_stamp"
+fi
+if $prepare; then
+  log "prepared: the base and runtime images and zenohd"
+  exit 0
+fi
+
+# 4. The build contexts: binaries from the host's release build, stripped
 #    of debug info (pyo3 linked them against the host's Python 3.11; they
 #    load the image's libpython3.11, the same ABI).
 bins=(roved roved-actor roved-learner roved-router roved-oracle roved-labeller roved-vle)
@@ -101,19 +131,13 @@ mkdir -p "$ctx/weights" "$ctx/deploy"
 cp -a services/vle/weights/. "$ctx/weights/"
 cp -a deploy/*.toml "$ctx/deploy/"
 
-zenoh_version=$(awk '/^name = "zenoh"$/ {getline; gsub(/[^0-9.]/, ""); print; exit}' Cargo.lock)
-zenohd="$work/zenohd/bin/zenohd"
-if [ ! -x "$zenohd" ] || ! "$zenohd" --version 2>/dev/null | grep -q "v$zenoh_version"; then
-  log "cargo install zenohd $zenoh_version (the zenoh roved links)"
-  cargo install zenohd --version "$zenoh_version" --locked --root "$work/zenohd" --target-dir target/zenohd-build
-fi
 zctx="$work/context-zenohd"
 mkdir -p "$zctx"
 if [ ! -e "$zctx/zenohd" ] || [ "$zenohd" -nt "$zctx/zenohd" ]; then
   objcopy --strip-debug "$zenohd" "$zctx/zenohd"
 fi
 
-# 4. The images, with Docker's layer cache.
+# 5. The images, with Docker's layer cache.
 build() { # image dockerfile context
   log "docker build $1"
   # The legacy builder: this engine has no BuildKit client (buildx), and
