@@ -4,8 +4,8 @@
 # tests, the compose deployment's included.
 #
 # What the compose test needs that no roved binary goes into (the base and
-# runtime images: mostly downloads; zenohd: a cargo install) is made in the
-# background at nice 19 from the start, so that it takes the time the
+# runtime images: mostly downloads; zenohd: a cargo install, at nice 19) is
+# made in the background from the start, so that it takes the time the
 # downloads, the link steps and the tests' waits leave idle, not time of its
 # own. Each step is bounded, so that a hang fails with its output instead of
 # running into CI's limit (90 minutes; the whole script takes about 35 here).
@@ -20,7 +20,7 @@ prepare_pid=
 if docker info >/dev/null 2>&1; then
   mkdir -p target
   echo "test.sh: preparing the compose test's images and zenohd in the background ($prepare_log)"
-  nice -n 19 timeout --kill-after=30 3000 deploy/docker/build.sh --prepare >"$prepare_log" 2>&1 &
+  timeout --kill-after=30 3000 deploy/docker/build.sh --prepare >"$prepare_log" 2>&1 &
   prepare_pid=$!
   # A failing step ends the script; the background build goes with it.
   trap 'kill "$prepare_pid" 2>/dev/null || true' EXIT

@@ -25,8 +25,9 @@
 # Usage: deploy/docker/build.sh [--profile release|debug] [--prepare]
 #   (after that profile's `cargo build --workspace --bins`; deploy/setup.sh
 #   builds release). --prepare builds only what needs no roved binary (the
-#   base and runtime images and zenohd), so that it can run beside the
-#   workspace's build; a later run without it finds them made.
+#   base and runtime images and zenohd, the last at nice 19), so that it can
+#   run beside the workspace's build and tests; a later run without it finds
+#   them made.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 usage() { echo "usage: deploy/docker/build.sh [--profile release|debug] [--prepare]" >&2; exit 2; }
@@ -96,10 +97,12 @@ fi
 zenoh_version=$(awk '/^name = "zenoh"$/ {getline; gsub(/[^0-9.]/, ""); print; exit}' Cargo.lock)
 zenoh_features=$(python3 -c 'import tomllib; d = tomllib.load(open("Cargo.toml", "rb"))["workspace"]["dependencies"]["zenoh"]; print(" ".join("zenoh/" + f for f in d["features"]))')
 zenohd="$work/zenohd/bin/zenohd"
+zenohd_nice=""
+$prepare && zenohd_nice="nice -n 19"
 zenohd_stamp="$work/zenohd/built-with"
 if [ ! -x "$zenohd" ] || [ "$(cat "$zenohd_stamp" 2>/dev/null)" != "$zenoh_version $zenoh_features" ]; then
   log "cargo install zenohd $zenoh_version, features $zenoh_features (the zenoh roved links)"
-  cargo install zenohd --version "$zenoh_version" --locked --no-default-features --features "$zenoh_features" \
+  $zenohd_nice cargo install zenohd --version "$zenoh_version" --locked --no-default-features --features "$zenoh_features" \
     --root "$work/zenohd" --target-dir target/zenohd-build
   echo "$zenoh_version $zenoh_features" >"$zenohd_stamp"
 fi
