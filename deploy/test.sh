@@ -7,8 +7,8 @@
 # runtime images: mostly downloads; zenohd: a cargo install, at nice 19) is
 # made in the background from the start, so that it takes the time the
 # downloads, the link steps and the tests' waits leave idle, not time of its
-# own. Each step is bounded, so that a hang fails with its output instead of
-# running into CI's limit (90 minutes; the whole script takes about 35 here).
+# own. The tests and the background build are bounded, so that a hang fails
+# with its output instead of running into CI's limit (90 minutes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 deploy/setup.sh --no-build
@@ -34,8 +34,8 @@ bounded() {
 }
 
 cargo fmt --all --check
-bounded "cargo clippy" 1500 cargo clippy --workspace --all-targets -- -D warnings
-bounded "cargo build" 1500 cargo build --workspace --bins
+cargo clippy --workspace --all-targets -- -D warnings
+cargo build --workspace --bins
 # The suite takes about 17 minutes here; each end-to-end test bounds its own
 # waits.
 bounded "cargo test" 2400 cargo test --workspace
