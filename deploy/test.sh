@@ -20,7 +20,7 @@ prepare_pid=
 if docker info >/dev/null 2>&1; then
   mkdir -p target
   echo "test.sh: preparing the compose test's images and zenohd in the background ($prepare_log)"
-  timeout --kill-after=30 3000 deploy/docker/build.sh --prepare >"$prepare_log" 2>&1 &
+  timeout --kill-after=30 4200 deploy/docker/build.sh --prepare >"$prepare_log" 2>&1 &
   prepare_pid=$!
   # A failing step ends the script; the background build goes with it.
   trap 'kill "$prepare_pid" 2>/dev/null || true' EXIT
