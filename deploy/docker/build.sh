@@ -13,7 +13,7 @@
 #                         is no Rust toolchain in the image), the own VLE's
 #                         weights and the run configs.
 #   roved-zenohd:latest   the Zenoh router (`cargo install zenohd`, the
-#                         zenoh version roved links).
+#                         zenoh version and features roved links).
 #   roved-prometheus:latest  Debian's Prometheus with roved's scrape config,
 #                         rules, alerts and console templates.
 #
