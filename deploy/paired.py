@@ -1,0 +1,73 @@
+"""Two methods paired by seed: per seed the mean of the last three
+evaluations and the mean over the run's second half (evaluations after
+half the run's env steps), then the mean difference A - B with a paired
+t-test and a Wilcoxon signed-rank test (scipy's `ttest_rel` and
+`wilcoxon`, two-sided) on each figure.
+
+A run is a run directory (its name ends in -s<seed>, as bench-roved.sh
+writes it) or, for a run whose files are gone, `s<seed>=<last3>/<half>`
+with the figures recorded for it.
+
+Usage: .venv/bin/python deploy/paired.py --a runs/x-s1 runs/x-s2 ... --b runs/y-s1 ...
+"""
+import argparse
+import csv
+import os
+import re
+import sys
+
+from scipy import stats
+
+
+def figures(item):
+    """(seed, mean of last 3, mean of second half) of one run."""
+    literal = re.fullmatch(r"s(\d+)=([0-9.]+)/([0-9.]+)", item)
+    if literal:
+        return int(literal[1]), float(literal[2]), float(literal[3])
+    seed = re.search(r"-s(\d+)/?$", item)
+    if not seed:
+        sys.exit(f"{item}: neither a run directory named ...-s<seed> nor s<seed>=<last3>/<half>")
+    path = os.path.join(item, "metrics.csv")
+    if not os.path.exists(os.path.join(item, "summary.json")):
+        sys.exit(f"{item}: no summary.json, the run has not finished")
+    rows = list(csv.DictReader(open(path)))
+    succ = [float(r["eval_success_rate"]) for r in rows]
+    half = float(rows[-1]["env_steps"]) / 2
+    second = [x for x, r in zip(succ, rows) if float(r["env_steps"]) > half]
+    return int(seed[1]), sum(succ[-3:]) / len(succ[-3:]), sum(second) / len(second)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--a", nargs="+", required=True, help="runs of method A")
+    p.add_argument("--b", nargs="+", required=True, help="runs of method B")
+    args = p.parse_args()
+    a = {s: (l3, h) for s, l3, h in map(figures, args.a)}
+    b = {s: (l3, h) for s, l3, h in map(figures, args.b)}
+    seeds = sorted(set(a) & set(b))
+    unpaired = sorted(set(a) ^ set(b))
+    if unpaired:
+        print(f"left out, no partner: seeds {unpaired}")
+    if len(seeds) < 2:
+        sys.exit("fewer than two paired seeds")
+    print("| seed | A last 3 | B last 3 | A second half | B second half |")
+    print("| --- | --- | --- | --- | --- |")
+    for s in seeds:
+        print(f"| {s} | {a[s][0]:.2f} | {b[s][0]:.2f} | {a[s][1]:.2f} | {b[s][1]:.2f} |")
+    for i, name in enumerate(["mean of last 3", "mean of second half"]):
+        xa = [a[s][i] for s in seeds]
+        xb = [b[s][i] for s in seeds]
+        diff = sum(x - y for x, y in zip(xa, xb)) / len(seeds)
+        t = stats.ttest_rel(xa, xb)
+        try:
+            w = f"{stats.wilcoxon(xa, xb).pvalue:.2f}"
+        except ValueError:
+            w = "- (all differences 0)"
+        print(
+            f"{name}: A {sum(xa) / len(xa):.2f}, B {sum(xb) / len(xb):.2f}, A - B {diff:+.2f} over {len(seeds)} seeds; "
+            f"paired t = {t.statistic:.2f}, p = {t.pvalue:.2f}; Wilcoxon p = {w}"
+        )
+
+
+if __name__ == "__main__":
+    main()
