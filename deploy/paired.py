@@ -16,8 +16,6 @@ import os
 import re
 import sys
 
-from scipy import stats
-
 
 def figures(item):
     """(seed, mean of last 3, mean of second half) of one run."""
@@ -30,14 +28,21 @@ def figures(item):
     path = os.path.join(item, "metrics.csv")
     if not os.path.exists(os.path.join(item, "summary.json")):
         sys.exit(f"{item}: no summary.json, the run has not finished")
-    rows = list(csv.DictReader(open(path)))
+    return (int(seed[1]), *success_figures(list(csv.DictReader(open(path)))))
+
+
+def success_figures(rows):
+    """(mean of the last 3 evaluations, mean of the evaluations after half
+    the run's env steps) of a run's metrics.csv rows."""
     succ = [float(r["eval_success_rate"]) for r in rows]
     half = float(rows[-1]["env_steps"]) / 2
     second = [x for x, r in zip(succ, rows) if float(r["env_steps"]) > half]
-    return int(seed[1]), sum(succ[-3:]) / len(succ[-3:]), sum(second) / len(second)
+    return sum(succ[-3:]) / len(succ[-3:]), sum(second) / len(second)
 
 
 def main():
+    from scipy import stats
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--a", nargs="+", required=True, help="runs of method A")
     p.add_argument("--b", nargs="+", required=True, help="runs of method B")

@@ -10,6 +10,8 @@ import json
 import os
 import sys
 
+from paired import success_figures
+
 print("| run | success at each eval | mean of last 3 | mean of second half | oracle labels | env steps/s | trusted / flipped / oracle (VLE rounds) | trusted precision | VLE label accuracy |")
 print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
 for run in sys.argv[1:]:
@@ -19,10 +21,7 @@ for run in sys.argv[1:]:
     if not rows:
         continue
     succ = [float(r["eval_success_rate"]) for r in rows]
-    last3 = sum(succ[-3:]) / len(succ[-3:])
-    half = float(rows[-1]["env_steps"]) / 2
-    second = [x for x, r in zip(succ, rows) if float(r["env_steps"]) > half]
-    second_mean = sum(second) / len(second)
+    last3, second_mean = success_figures(rows)
     s = json.load(open(os.path.join(run, "summary.json")))
     steps = s["services"]["learner"]["figures"].get("env_steps") or 0
     rate = steps / s["wall_s"] if s.get("wall_s") else float("nan")
