@@ -40,6 +40,16 @@ def success_figures(rows):
     return sum(succ[-3:]) / len(succ[-3:]), sum(second) / len(second)
 
 
+def by_seed(items, flag):
+    """{seed: (mean of last 3, mean of second half)}; one run per seed."""
+    out = {}
+    for seed, last3, half in map(figures, items):
+        if seed in out:
+            sys.exit(f"{flag}: two runs of seed {seed}; pairing needs one run per seed and method")
+        out[seed] = (last3, half)
+    return out
+
+
 def main():
     from scipy import stats
 
@@ -47,8 +57,7 @@ def main():
     p.add_argument("--a", nargs="+", required=True, help="runs of method A")
     p.add_argument("--b", nargs="+", required=True, help="runs of method B")
     args = p.parse_args()
-    a = {s: (l3, h) for s, l3, h in map(figures, args.a)}
-    b = {s: (l3, h) for s, l3, h in map(figures, args.b)}
+    a, b = by_seed(args.a, "--a"), by_seed(args.b, "--b")
     seeds = sorted(set(a) & set(b))
     unpaired = sorted(set(a) ^ set(b))
     if unpaired:
