@@ -73,13 +73,10 @@ def main():
         xb = [b[s][i] for s in seeds]
         diff = sum(x - y for x, y in zip(xa, xb)) / len(seeds)
         t = stats.ttest_rel(xa, xb)
-        try:
-            w = f"{stats.wilcoxon(xa, xb).pvalue:.3f}"
-        except ValueError:
-            w = "- (all differences 0)"
+        w = stats.wilcoxon(xa, xb)
         print(
             f"{name}: A {sum(xa) / len(xa):.2f}, B {sum(xb) / len(xb):.2f}, A - B {diff:+.2f} over {len(seeds)} seeds; "
-            f"paired t = {t.statistic:.2f}, p = {t.pvalue:.3f}; Wilcoxon p = {w}"
+            f"paired t = {t.statistic:.2f}, p = {t.pvalue:.3f}; Wilcoxon p = {w.pvalue:.3f}"
         )
 
 
