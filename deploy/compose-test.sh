@@ -157,9 +157,10 @@ checks = {
     # are lost; every other step has its embedding.
     "every frame embedded but those lost with down": learner["embedded"] + learner["embedding_missing_before_resume"] == steps
     and learner["embedding_missing"] == learner["embedding_missing_before_resume"] < steps // 20,
-    # Rounds wait for the newest steps' frames (18-34 s in all here); one
-    # round waiting for lost frames alone would take vle.drain_timeout_s.
-    "no round waited for lost frames": learner["frame_wait_s"] < 120,
+    # Rounds wait for the newest steps' frames (18-133 s in all, by the
+    # machine's speed); a round waiting for lost frames would wait out
+    # vle.drain_timeout_s and be counted.
+    "no round waited for lost frames": learner["frame_wait_timeouts"] == 0,
     "no frame embedded twice": learner["embedding_duplicates"] == 0,
     "budget held": 0 < learner["oracle_used"] <= 60,
     "no comparison charged twice": len(ledger) == len(set(ledger)),
@@ -170,7 +171,7 @@ checks = {
     "labeller replicas seen": sum(1 for v in s if v not in ("learner", "actor", "router", "oracle")) >= 2,
 }
 bad = [k for k, ok in checks.items() if not ok]
-print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", {k: learner.get(k) for k in ("received", "embedded", "embedding_missing_before_resume", "embedding_duplicates", "frame_wait_s", "oracle_used")})
+print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", {k: learner.get(k) for k in ("received", "embedded", "embedding_missing_before_resume", "embedding_duplicates", "frame_wait_s", "frame_wait_timeouts", "oracle_used")})
 sys.exit(1 if bad else 0)
 PY
 compose down -v >/dev/null 2>&1

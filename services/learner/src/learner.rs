@@ -352,14 +352,17 @@ impl Learner {
     /// Whether a due round may start: always without VLE labels; with them,
     /// once every stored step has its frame embedding (the labellers lag
     /// the actor a little), or after waiting `vle.drain_timeout_s`, when
-    /// the round samples among the steps embedded by then.
+    /// the round samples among the steps embedded by then (counted in
+    /// `frame_wait_timeouts`).
     fn frames_ready(&mut self) -> bool {
         if !self.cfg.run.method.vle_labels() {
             return true;
         }
         let since = *self.frame_wait.get_or_insert_with(Instant::now);
-        let ready = self.missing_embeddings() == 0 || since.elapsed().as_secs_f64() >= self.cfg.vle.drain_timeout_s;
+        let complete = self.missing_embeddings() == 0;
+        let ready = complete || since.elapsed().as_secs_f64() >= self.cfg.vle.drain_timeout_s;
         if ready {
+            self.stats.frame_wait_timeouts += u64::from(!complete);
             self.stats.timing.frame_wait += since.elapsed();
             self.frame_wait = None;
         }

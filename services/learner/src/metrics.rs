@@ -44,6 +44,11 @@ pub const EXPORTS: &[Export] = &[
     Export::counter("ingest_s", "learner_compute_seconds_total", "Learner thread time by part").label("part", "ingest"),
     Export::counter("publish_s", "learner_compute_seconds_total", "Learner thread time by part").label("part", "publish"),
     Export::counter("idle_s", "learner_compute_seconds_total", "Learner thread time by part").label("part", "idle"),
+    Export::counter(
+        "frame_wait_timeouts",
+        "learner_frame_wait_timeouts_total",
+        "ROVED rounds begun after vle.drain_timeout_s with frames still unembedded (lost frames, or labellers far behind)",
+    ),
     Export::gauge("embedded", "learner_frames_embedded", "Stored transitions that hold their frame's embedding"),
     Export::gauge("embedding_missing", "learner_frames_missing", "Stored transitions still waiting for their frame's embedding"),
     Export::gauge(

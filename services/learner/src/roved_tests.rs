@@ -47,6 +47,11 @@ struct Run {
 }
 
 fn drive(l: &mut Learner, rule: &Rule) -> Run {
+    drive_withholding(l, rule, 0..0)
+}
+
+/// [`drive`], with the frames of the steps in `withheld` never embedded.
+fn drive_withholding(l: &mut Learner, rule: &Rule, withheld: std::ops::Range<u64>) -> Run {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let (mut used, mut rounds) = (0, Vec::new());
     loop {
@@ -56,7 +61,11 @@ fn drive(l: &mut Learner, rule: &Rule) -> Run {
                 let r = l.received();
                 let to = (r + 37).min(l.allowed_env_steps()).min(1000);
                 l.add_transitions(&steps(r, to)).unwrap();
-                l.add_embeddings(&frames(r, to));
+                for (from, to) in [(r, to.min(withheld.start)), (r.max(withheld.end), to)] {
+                    if from < to {
+                        l.add_embeddings(&frames(from, to));
+                    }
+                }
             }
             Work::Query(req) => {
                 let plan = Plan::decide(&req, rule, Some(30 - used), &mut rng).unwrap();
@@ -108,6 +117,30 @@ fn roved_labels_rounds_with_the_vle_sends_at_most_a_quarter_to_the_oracle_and_tr
     // Three rounds of 5 adapter steps.
     assert_eq!(l.roved().adapters().unwrap().steps(), 15);
     assert!(c.last_adapt.invdyn_loss > 0.0 && c.last_adapt.pref_loss > 0.0);
+    assert_eq!(figure(&l, "frame_wait_timeouts"), 0.0, "every frame came");
+}
+
+fn figure(l: &Learner, name: &str) -> f64 {
+    l.figures().into_iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no figure {name}")).1
+}
+
+#[test]
+fn rounds_whose_frames_never_come_start_after_the_drain_timeout_among_the_embedded_steps_and_are_counted() {
+    let mut c = cfg(Method::Roved);
+    c.vle.drain_timeout_s = 0.0;
+    let mut l = Learner::new(&c, 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    let run = drive_withholding(&mut l, &RULE, 150..160);
+    assert_eq!(run.rounds.len(), 3, "no round is skipped");
+    assert_eq!(l.missing_embeddings(), 10);
+    assert_eq!(figure(&l, "frame_wait_timeouts"), 3.0, "each round began without steps 150..160's frames");
+    for (req, _, _) in &run.rounds[1..] {
+        for p in &req.pairs {
+            for s in [&p.left, &p.right] {
+                assert!(s.start_seq + s.len as u64 <= 150 || s.start_seq >= 160, "a VLE pair holds an unembedded step: {s:?}");
+            }
+        }
+    }
 }
 
 #[test]

@@ -35,6 +35,10 @@ pub struct Stats {
     pub(crate) foreign_epoch_steps: u64,
     /// Pairs the VLE labelled (with their evidence).
     pub(crate) vle_pairs_labelled: u64,
+    /// ROVED rounds that began after `vle.drain_timeout_s` with steps still
+    /// lacking their frame embeddings (their pairs drawn among the steps
+    /// embedded by then): frames lost, or labellers far behind the actor.
+    pub(crate) frame_wait_timeouts: u64,
 }
 
 impl Stats {
@@ -72,6 +76,7 @@ impl Stats {
             ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
             ("adapt_s".into(), t.adapt.as_secs_f64()),
             ("frame_wait_s".into(), t.frame_wait.as_secs_f64()),
+            ("frame_wait_timeouts".into(), self.frame_wait_timeouts as f64),
             ("vle_label_s".into(), t.vle_label.as_secs_f64()),
             ("vle_pairs_labelled".into(), self.vle_pairs_labelled as f64),
             (

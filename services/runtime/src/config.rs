@@ -719,7 +719,9 @@ pub struct VleSection {
     pub job_timeout_s: f64,
     /// Compute threads per labeller replica.
     pub threads: usize,
-    /// How long the learner waits at the end of a run for the last
+    /// How long a ROVED round waits for the frame embeddings of the steps
+    /// stored so far (then it draws its pairs among the embedded steps),
+    /// and how long the learner waits at the end of a run for the last
     /// embeddings before its final checkpoint.
     pub drain_timeout_s: f64,
     /// The task sentence l; empty: the task's own sentence.
