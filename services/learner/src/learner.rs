@@ -695,7 +695,7 @@ enum RewardSource {
 mod tests {
     use super::*;
     use crate::embeddings::EmbeddingCounts;
-    use crate::testing::{steps, tiny_config};
+    use crate::testing::{figure, steps, tiny_config};
     use roved_proto::{Floats, Label, LabelSource, OracleBackend, OracleOutcome, Preference};
 
     fn cfg(method: Method) -> RunConfig {
@@ -878,7 +878,7 @@ mod tests {
         assert_eq!((back.replay.embedded(), back.missing_embeddings()), (25, 0));
         let i = back.replay.slot_of(0, 22).unwrap();
         assert_eq!(back.replay.embedding(i), Some(&[22.0, 1.0][..]));
-        assert_eq!(back.figures().iter().find(|(n, _)| n == "foreign_epoch_steps").map(|f| f.1), Some(10.0));
+        assert_eq!(figure(&back, "foreign_epoch_steps"), 10.0);
         std::fs::remove_dir_all(&root).unwrap();
     }
 

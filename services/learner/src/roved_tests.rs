@@ -3,7 +3,7 @@
 //! later segment.
 
 use crate::learner::{Learner, Work};
-use crate::testing::{steps, tiny_config};
+use crate::testing::{figure, steps, tiny_config};
 use rand::SeedableRng;
 use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, OracleAnswer, OracleBackend, OracleOutcome, OracleReply, Preference};
 use roved_router::{OracleState, Plan, Rule};
@@ -118,10 +118,6 @@ fn roved_labels_rounds_with_the_vle_sends_at_most_a_quarter_to_the_oracle_and_tr
     assert_eq!(l.roved().adapters().unwrap().steps(), 15);
     assert!(c.last_adapt.invdyn_loss > 0.0 && c.last_adapt.pref_loss > 0.0);
     assert_eq!(figure(&l, "frame_wait_timeouts"), 0.0, "every frame came");
-}
-
-fn figure(l: &Learner, name: &str) -> f64 {
-    l.figures().into_iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no figure {name}")).1
 }
 
 #[test]

@@ -1,5 +1,6 @@
 //! Fixtures shared by the learner's unit tests.
 
+use crate::Learner;
 use roved_proto::{Floats, Transition, TransitionBatch};
 use roved_runtime::config::{Method, RunConfig};
 
@@ -46,4 +47,9 @@ pub(crate) fn steps(from: u64, to: u64) -> TransitionBatch {
         })
         .collect();
     TransitionBatch { actor: 0, transitions, learner_epoch: 0 }
+}
+
+/// The learner's heartbeat figure `name`; a test fails if there is none.
+pub(crate) fn figure(l: &Learner, name: &str) -> f64 {
+    l.figures().into_iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no figure {name}")).1
 }
