@@ -35,7 +35,12 @@ bounded() {
 
 cargo fmt --all --check
 cargo clippy --workspace --all-targets -- -D warnings
-cargo build --workspace --bins
+# --all-targets: the service binaries and the tests in one build, with the
+# dependencies' features as the tests need them. Built alone (`--bins`), the
+# binaries leave out features that only dev-dependencies turn on (getrandom's
+# `std`, through proptest), and `cargo test` then compiled zenoh, candle and
+# tokenizers a second time.
+cargo build --workspace --all-targets
 # The suite takes about 17 minutes here; each end-to-end test bounds its own
 # waits.
 bounded "cargo test" 2400 cargo test --workspace

@@ -12,12 +12,14 @@ pub fn workspace_root() -> PathBuf {
 }
 
 /// The directory with the service binaries (`target/<profile>`): the test
-/// executable lives in its `deps/`. `cargo build --bins` must have run.
+/// executable lives in its `deps/`. `cargo build --workspace --all-targets`
+/// (or `--bins`) must have run; with `--all-targets` the binaries share the
+/// tests' dependency features, so `cargo test` compiles nothing again.
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile>").to_path_buf();
     for b in ["roved", "roved-actor", "roved-learner", "roved-router", "roved-oracle", "roved-labeller"] {
-        assert!(dir.join(b).exists(), "{} is missing: run `cargo build --workspace --bins` before the tests", dir.join(b).display());
+        assert!(dir.join(b).exists(), "{} is missing: run `cargo build --workspace --all-targets` before the tests", dir.join(b).display());
     }
     dir
 }
