@@ -41,8 +41,8 @@ cargo clippy --workspace --all-targets -- -D warnings
 # `std`, through proptest), and `cargo test` then compiled zenoh, candle and
 # tokenizers a second time.
 cargo build --workspace --all-targets
-# The suite takes about 17 minutes here; each end-to-end test bounds its own
-# waits.
+# The suite (nothing left to compile) took 11 minutes on an idle machine of
+# this kind; each end-to-end test bounds its own waits.
 bounded "cargo test" 2400 cargo test --workspace
 
 # The compose deployment end to end (skipped where no Docker engine
