@@ -13,8 +13,7 @@ pub fn workspace_root() -> PathBuf {
 
 /// The directory with the service binaries (`target/<profile>`): the test
 /// executable lives in its `deps/`. `cargo build --workspace --all-targets`
-/// (or `--bins`) must have run; with `--all-targets` the binaries share the
-/// tests' dependency features, so `cargo test` compiles nothing again.
+/// must have run.
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile>").to_path_buf();
