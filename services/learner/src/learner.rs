@@ -35,7 +35,8 @@ use crate::LearnerError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use roved_proto::{FilterEvidence, FrameEmbeddings, LabelBatch, LabelRequest, LabelSource, ModelKind, SegmentPair, TransitionBatch, WeightSnapshot};
-use roved_runtime::config::{Method, OnExhausted, PairSampling, RunConfig};
+use roved_runtime::config::{AdaptConfig, Method, OnExhausted, PairSampling, RunConfig};
+use roved_vle::adapters::AdaptStats;
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -192,6 +193,23 @@ impl Learner {
             )));
         }
         Ok(())
+    }
+
+    /// A run's adapter training (Sec. IV-B) redone on the data this learner
+    /// holds now (a final checkpoint's oracle pairs and replay buffer):
+    /// fresh adapters with the `adapt` settings, trained `rounds` times for
+    /// `adapt.steps_per_round` steps on all of those oracle pairs at once,
+    /// without the oracle's "equal" answers when `without_ties`. It tells
+    /// what the adapters' settings do from what a run's data does. Returns
+    /// the oracle pairs trained on and the last step's losses.
+    pub fn refit_adapters(&mut self, adapt: &AdaptConfig, rounds: u64, without_ties: bool) -> Result<(usize, AdaptStats)> {
+        let act_dim = self.replay.row_dim() - self.replay.obs_dim();
+        let pairs = self.roved.restart_adapters(adapt, act_dim, without_ties)?;
+        let mut stats = AdaptStats::default();
+        for _ in 0..rounds {
+            stats = self.roved.train_adapters(&self.replay, &mut self.rng)?.unwrap_or_default();
+        }
+        Ok((pairs, stats))
     }
 
     /// Whether a round's labels are outstanding.

@@ -149,8 +149,30 @@ impl Roved {
         self.adapters.as_ref()
     }
 
+    /// The `[adapt]` settings the adapters are trained with.
+    pub fn adapt(&self) -> &AdaptConfig {
+        &self.adapt
+    }
+
     pub(crate) fn adapters_mut(&mut self) -> Option<&mut Adapters> {
         self.adapters.as_mut()
+    }
+
+    /// Fresh adapters made with `adapt` (from its `init_from` when set),
+    /// which from then on is this run's `[adapt]` config; the oracle pairs,
+    /// the VLE pairs and the filter's state stay. With `without_ties` the
+    /// oracle's "equal" answers (y = 0.5) leave the adapters' training set.
+    /// Returns the oracle pairs left for the preference loss.
+    pub(crate) fn restart_adapters(&mut self, adapt: &AdaptConfig, act_dim: usize, without_ties: bool) -> Result<usize> {
+        let (Some(text), Some(backbone)) = (self.text.clone(), self.adapters.as_ref().map(|a| a.shape().backbone.clone())) else {
+            return Err(LearnerError::Instruction(format!("run.method = {:?} has no adapters to restart", self.method)));
+        };
+        self.adapt = adapt.clone();
+        self.set_instruction(text, &backbone, act_dim)?;
+        if without_ties {
+            self.state.oracle_pairs.retain(|o| o.right_mass != 0.5);
+        }
+        Ok(self.state.oracle_pairs.len())
     }
 
     /// The VLE reward of each frame embedding (`n x dim`): Eq. 5 with the

@@ -267,6 +267,43 @@ fn the_roved_state_survives_a_checkpoint_and_adapters_transfer_to_another_run() 
 }
 
 #[test]
+fn a_refit_trains_fresh_adapters_with_other_settings_on_the_oracle_pairs_and_can_leave_ties_out() {
+    let c = cfg(Method::Roved);
+    let mut l = Learner::new(&c, 3, 2).unwrap();
+    l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    drive(&mut l, &RULE);
+    let pairs = l.roved().state.oracle_pairs.clone();
+    assert!(pairs.len() >= 10, "the 10 initial oracle pairs and the rounds'");
+    // Two of them answered "equal".
+    for o in &mut l.roved.state.oracle_pairs[..2] {
+        o.right_mass = 0.5;
+    }
+    let x = frames(0, 50).data.0;
+    let run_rewards = l.roved().frame_rewards(&x).unwrap().unwrap();
+    let mut adapt = c.adapt.clone();
+    adapt.steps_per_round = 3;
+    adapt.temperature = 10.0;
+    let (n, stats) = l.refit_adapters(&adapt, 2, false).unwrap();
+    assert_eq!(n, pairs.len(), "every oracle pair, ties included");
+    let a = l.roved().adapters().unwrap();
+    assert_eq!(a.steps(), 6, "fresh adapters: 2 rounds of 3 steps, not the run's 15 and more");
+    assert!(stats.pref_loss > 0.0 && stats.invdyn_loss > 0.0, "{stats:?}");
+    assert_ne!(l.roved().frame_rewards(&x).unwrap().unwrap(), run_rewards);
+    assert_eq!(l.roved().adapt().temperature, 10.0, "the refit's settings are the run's from then on");
+
+    let (n, _) = l.refit_adapters(&c.adapt, 1, true).unwrap();
+    assert_eq!(n, pairs.len() - 2, "the two ties left out");
+    assert!(l.roved().state.oracle_pairs.iter().all(|o| o.right_mass != 0.5));
+    assert_eq!(l.roved().adapters().unwrap().steps(), 5);
+
+    // A method without adapters has none to refit.
+    let mut frozen = Learner::new(&cfg(Method::RovedFrozen), 3, 2).unwrap();
+    frozen.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
+    let e = frozen.refit_adapters(&c.adapt, 1, false).unwrap_err().to_string();
+    assert!(e.contains("no adapters"), "{e}");
+}
+
+#[test]
 fn frame_embeddings_of_another_size_than_the_sentence_are_refused_and_the_run_goes_on() {
     let mut l = Learner::new(&cfg(Method::Roved), 3, 2).unwrap();
     l.set_instruction(vec![1.0, 0.0, 0.0, 0.0], "test").unwrap();
