@@ -196,7 +196,7 @@ impl Learner {
     }
 
     /// A run's adapter training (Sec. IV-B) redone on the data this learner
-    /// holds now (a final checkpoint's oracle pairs and replay buffer):
+    /// holds now (a finished run's last checkpoint: its oracle pairs and replay):
     /// fresh adapters with the `adapt` settings, trained `rounds` times for
     /// `adapt.steps_per_round` steps on all of those oracle pairs at once,
     /// without the oracle's "equal" answers when `without_ties`. It tells
