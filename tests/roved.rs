@@ -3,7 +3,8 @@
 //! (oracle-only) round each round's pairs are labelled by the VLE, the
 //! router trusts, flips or sends them to the oracle (at most a quarter of
 //! a round), and the decision log agrees with the labels the learner
-//! trained on. A second run starts its adapters from the first's.
+//! trained on. `roved-adapt-refit` trains fresh adapters on the run's last
+//! checkpoint. A second run starts its adapters from the first's.
 
 use roved_tests::*;
 use std::collections::BTreeMap;
@@ -128,6 +129,24 @@ fn roved_end_to_end_trusts_flips_and_asks_the_oracle_within_a_quarter_of_each_ro
     let csv = std::fs::read_to_string(rd.join("metrics.csv")).unwrap();
     assert!(csv.lines().next().unwrap().ends_with("vle_label_accuracy"), "{csv}");
     assert!(rd.join("checkpoints/final/adapters.safetensors").exists());
+
+    // A refit: fresh adapters with another temperature, trained on this
+    // run's last checkpoint and written where `roved-vle report --run`
+    // reads adapters; only `[adapt]` fields may change.
+    let refit = |extra: &[&str]| {
+        std::process::Command::new(bin_dir().join("roved-adapt-refit"))
+            .current_dir(&run.dir.0)
+            .args(["--run", "runs/roved", "--out", "refit"])
+            .args(extra)
+            .output()
+            .expect("start roved-adapt-refit")
+    };
+    let o = refit(&["--set", "adapt.temperature=10", "--rounds", "2"]);
+    let said = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success() && said.contains("at 3000 env steps") && said.contains("2 rounds of 20 steps"), "{said}");
+    assert!(run.dir.0.join("refit/checkpoints/final/adapters.safetensors").exists());
+    let o = refit(&["--set", "sac.batch_size=8"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("only adapt.* fields"), "{o:?}");
 
     // Transfer: a second run starts from this run's adapters.
     let name2 = "roved-transfer";
