@@ -201,7 +201,8 @@ impl Learner {
     /// `adapt.steps_per_round` steps on all of those oracle pairs at once,
     /// without the oracle's "equal" answers when `without_ties`. It tells
     /// what the adapters' settings do from what a run's data does. Returns
-    /// the oracle pairs trained on and the last step's losses.
+    /// the oracle pairs kept for the preference loss (those whose frames
+    /// the replay still holds are trained on) and the last step's losses.
     pub fn refit_adapters(&mut self, adapt: &AdaptConfig, rounds: u64, without_ties: bool) -> Result<(usize, AdaptStats)> {
         let act_dim = self.replay.row_dim() - self.replay.obs_dim();
         let pairs = self.roved.restart_adapters(adapt, act_dim, without_ties)?;

@@ -41,3 +41,9 @@ mod testing;
 pub use driver::{Driver, Inbox, LabelAnswer, Outbox};
 pub use error::LearnerError;
 pub use learner::{Learner, Work};
+
+/// The VLE backbone a run's config names (`vle.backbone`, `vle.weights`,
+/// `python.venv`); `None` for a backbone roved cannot load.
+pub fn backbone_spec(cfg: &roved_runtime::RunConfig) -> Option<roved_vle::BackboneSpec> {
+    roved_vle::BackboneSpec::named(cfg.vle.backbone.as_str(), std::path::Path::new(&cfg.vle.weights), std::path::Path::new(&cfg.python.venv))
+}

@@ -16,7 +16,6 @@ use roved_proto::{
 };
 use roved_runtime::service::Client;
 use roved_runtime::{Service, ServiceArgs};
-use std::path::Path;
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::Duration;
 use zenoh::Wait;
@@ -50,8 +49,7 @@ async fn main() -> anyhow::Result<()> {
     let cfg = svc.config.clone();
     // The frame embeddings' size is the configured backbone's.
     let frame_dim = if cfg.run.method.needs_frames() || cfg.vle.replicas > 0 {
-        let spec =
-            roved_vle::BackboneSpec::named(cfg.vle.backbone.as_str(), Path::new(&cfg.vle.weights), Path::new(&cfg.python.venv)).context("vle.backbone")?;
+        let spec = roved_learner::backbone_spec(&cfg).context("vle.backbone")?;
         roved_vle::backbone::embed_dim(&spec)?
     } else {
         0

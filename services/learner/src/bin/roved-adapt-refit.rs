@@ -15,8 +15,7 @@ use clap::Parser;
 use roved_learner::Learner;
 use roved_proto::{META_WORLD_ACTION_DIM, META_WORLD_OBS_DIM};
 use roved_runtime::config::RunConfig;
-use roved_vle::BackboneSpec;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 #[global_allocator]
@@ -51,12 +50,15 @@ fn main() -> anyhow::Result<()> {
         anyhow::bail!("--set {s}: only adapt.* fields can change; the rest is the run's");
     }
     let file = args.run.join("config.toml");
+    // The run's own config makes the learner, so that the checkpoint's
+    // adapters (of the run's sizes) load; the `--set` changes apply only to
+    // the fresh adapters of the refit.
     let run_cfg = RunConfig::load(Some(&file), &[]).with_context(|| format!("{}: the run's config", file.display()))?;
     anyhow::ensure!(run_cfg.run.method.trains_adapters(), "{}: run.method = {:?} trains no adapters", file.display(), run_cfg.run.method);
     let adapt = RunConfig::load(Some(&file), &args.sets)?.adapt;
     roved_nn::set_threads(run_cfg.compute.threads);
 
-    let spec = BackboneSpec::named(run_cfg.vle.backbone.as_str(), Path::new(&run_cfg.vle.weights), Path::new(&run_cfg.python.venv))
+    let spec = roved_learner::backbone_spec(&run_cfg)
         .with_context(|| format!("{}: vle.backbone = {:?} is not one roved can load", file.display(), run_cfg.vle.backbone))?;
     let vle = roved_vle::load(&spec).with_context(|| format!("the run's VLE ({})", run_cfg.vle.weights))?;
     let sentence = roved_vle::tasks::goal(&run_cfg.vle.instruction, &run_cfg.env.task)
