@@ -6,7 +6,8 @@
 //! frames are rendered from ([`frames`], [`render`]), the answer cache
 //! ([`cache`]) and the durable budget ledger ([`ledger`]). [`Gateway`] puts
 //! them together: [`Gateway::plan`] decides under its lock what to ask, the
-//! backend judges without it, [`Gateway::commit`] records.
+//! backend judges without it, [`Gateway::record`] charges each answer
+//! as it comes, [`Gateway::commit`] builds the reply.
 
 pub mod backend;
 pub mod cache;
@@ -89,6 +90,12 @@ pub struct Ask {
     /// Where its answer goes in the reply.
     index: usize,
 }
+
+/// An outcome as [`Gateway::record`] left it: charged in the ledger if it
+/// is an answer or a skip. Only `record` makes one, so a reply cannot carry
+/// an answer that was not charged.
+#[derive(Debug, Clone, Copy)]
+pub struct Recorded(OracleOutcome);
 
 /// A request as far as the gateway decides it without the oracle: the
 /// reply's answers in request order (those of [`Plan::asks`] still to
@@ -272,23 +279,34 @@ impl Gateway {
         plan
     }
 
-    /// Records what the backend said of each of `plan`'s asks (in order)
-    /// in the ledger, synced before the reply is returned: answers and
-    /// skips are charged, an oracle that could not answer is not.
-    pub fn commit(&mut self, mut plan: Plan, judged: Vec<OracleOutcome>) -> std::io::Result<Answered> {
+    /// Records what the oracle said of one of `plan`'s asks as soon as it
+    /// says it, synced to disk before this returns: answers and skips are
+    /// charged, an oracle that could not answer is not. Each answer is
+    /// charged on its own, so a gateway that dies while the rest of its
+    /// request is still being judged has charged every answer it was
+    /// given, and answers them from the ledger when they are asked again.
+    pub fn record(&mut self, request_id: u64, ask: &Ask, outcome: OracleOutcome) -> std::io::Result<Recorded> {
+        if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {
+            self.ledger.append(request_id, &[(ask.key, outcome, Some(ask.returns))])?;
+        }
+        self.in_flight.remove(&ask.key);
+        Ok(Recorded(outcome))
+    }
+
+    /// The reply to `plan`'s request, from what was recorded of each of
+    /// its asks (in order; `None`: the call failed, the pair is
+    /// unavailable and not charged). Asks never recorded stop counting as
+    /// in flight.
+    pub fn commit(&mut self, mut plan: Plan, judged: Vec<Option<Recorded>>) -> Answered {
         for ask in &plan.asks {
             self.in_flight.remove(&ask.key);
         }
-        let mut records = Vec::with_capacity(plan.asks.len());
-        for (ask, outcome) in plan.asks.iter().zip(judged) {
-            if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {
-                records.push((ask.key, outcome, Some(ask.returns)));
-            }
+        for (i, ask) in plan.asks.iter().enumerate() {
+            let outcome = judged.get(i).copied().flatten().map_or(OracleOutcome::Unavailable, |r| r.0);
             self.unavailable += u64::from(outcome == OracleOutcome::Unavailable);
             plan.fresh.push(outcome);
             plan.answers[ask.index].outcome = outcome;
         }
-        self.ledger.append(plan.request_id, &records)?;
         let reply = OracleReply {
             request_id: plan.request_id,
             backend: self.backend.kind(),
@@ -297,7 +315,7 @@ impl Gateway {
             budget: self.budget,
             exhausted: self.backend.exhausted(),
         };
-        Ok(Answered { reply, fresh: plan.fresh, dropped: plan.dropped })
+        Answered { reply, fresh: plan.fresh, dropped: plan.dropped }
     }
 
     /// [`Gateway::plan`], the scripted teacher's judgements, then
@@ -305,8 +323,12 @@ impl Gateway {
     #[cfg(test)]
     pub fn answer(&mut self, req: &OracleRequest) -> std::io::Result<Answered> {
         let plan = self.plan(req);
-        let judged = plan.asks.iter().map(|a| self.backend.judge_at_once(a).expect("a scripted gateway")).collect();
-        self.commit(plan, judged)
+        let mut judged = Vec::with_capacity(plan.asks.len());
+        for ask in &plan.asks {
+            let outcome = self.backend.judge_at_once(ask).expect("a scripted gateway");
+            judged.push(Some(self.record(plan.request_id, ask, outcome)?));
+        }
+        Ok(self.commit(plan, judged))
     }
 }
 

@@ -24,7 +24,7 @@ use roved_oracle::{
     teacher::{ScriptedTeacher, TeacherParams},
     Gateway,
 };
-use roved_proto::{GtLogReply, Keys, OracleOutcome, OracleReply, OracleRequest, StateBatch, TransitionBatch, TruthRequest};
+use roved_proto::{GtLogReply, Keys, OracleReply, OracleRequest, StateBatch, TransitionBatch, TruthRequest};
 use roved_runtime::config::OracleKind;
 use roved_runtime::metrics::Rejections;
 use roved_runtime::service::Client;
@@ -263,42 +263,42 @@ impl Queries {
             let mut g = lock(&self.gateway);
             (g.plan(&req), g.backend())
         };
-        // The oracle's calls, under the limits and without the lock.
+        // The oracle's calls, under the limits and without the lock; each
+        // answer is charged in the ledger the moment it comes.
         let mut calls = tokio::task::JoinSet::new();
         for (i, ask) in plan.asks.iter().cloned().enumerate() {
             let (backend, limiter, latency, waited) = (backend.clone(), self.limiter.clone(), self.latency.clone(), self.limit_wait.clone());
+            let (gateway, request_id) = (self.gateway.clone(), req.request_id);
             calls.spawn(async move {
                 let t = std::time::Instant::now();
                 let (outcome, limits) = backend.judge(&ask, &limiter).await;
                 waited.inc_by(limits.as_secs_f64());
                 latency.with_label_values(&[backend.label()]).observe((t.elapsed() - limits).as_secs_f64());
-                (i, outcome)
+                (i, lock(&gateway).record(request_id, &ask, outcome))
             });
         }
-        let mut judged = vec![OracleOutcome::Unavailable; plan.asks.len()];
+        let mut judged = vec![None; plan.asks.len()];
+        let mut unwritten = None;
         while let Some(done) = calls.join_next().await {
             match done {
-                Ok((i, outcome)) => judged[i] = outcome,
+                Ok((i, Ok(recorded))) => judged[i] = Some(recorded),
+                Ok((_, Err(e))) => unwritten = Some(e),
                 Err(e) => tracing::error!(error = %e, "an oracle call failed; its pair is unavailable (not charged)"),
             }
         }
         let answered = lock(&self.gateway).commit(plan, judged);
-        match answered {
-            Ok(a) => {
-                for o in a.fresh {
-                    self.outcomes.with_label_values(&[backend.label(), outcome_label(o)]).inc();
-                }
-                for (pair, reason) in a.dropped {
-                    self.rejected.reject(&self.query_key, reason, format_args!("pair {pair} of request {}", req.request_id));
-                }
-                self.used_gauge.set(a.reply.used as f64);
-                Ok(a.reply)
-            }
-            Err(e) => {
-                tracing::error!(error = %e, ledger = %self.ledger_path.display(), "cannot write the ledger; refusing the request");
-                Err(format!("ledger write failed: {e}"))
-            }
+        self.used_gauge.set(answered.reply.used as f64);
+        if let Some(e) = unwritten {
+            tracing::error!(error = %e, ledger = %self.ledger_path.display(), "cannot write the ledger; refusing the request");
+            return Err(format!("ledger write failed: {e}"));
         }
+        for o in answered.fresh {
+            self.outcomes.with_label_values(&[backend.label(), outcome_label(o)]).inc();
+        }
+        for (pair, reason) in answered.dropped {
+            self.rejected.reject(&self.query_key, reason, format_args!("pair {pair} of request {}", req.request_id));
+        }
+        Ok(answered.reply)
     }
 }
 

@@ -394,6 +394,36 @@ fn a_comparison_whose_steps_now_hold_other_contents_is_a_new_query() {
     );
 }
 
+/// Records `outcomes` for `plan`'s asks in order, then builds the reply.
+fn judged(g: &mut Gateway, plan: Plan, outcomes: &[OracleOutcome]) -> Answered {
+    let recorded = plan.asks.iter().zip(outcomes).map(|(ask, &o)| Some(g.record(plan.request_id, ask, o).unwrap())).collect();
+    g.commit(plan, recorded)
+}
+
+#[test]
+fn an_answer_is_charged_when_it_comes_so_a_gateway_that_dies_before_the_rest_of_its_request_is_judged_never_asks_it_again() {
+    let path = tmp("charged-on-arrival");
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
+    let plan = g.plan(&OracleRequest { request_id: 0, pairs: pairs(0, 3) });
+    assert_eq!(plan.asks.len(), 3);
+    // The first answer comes; the other two are still being judged when
+    // the gateway dies (no commit, no reply).
+    g.record(0, &plan.asks[0], OracleOutcome::Answered(Preference::Right)).unwrap();
+    g.record(0, &plan.asks[1], OracleOutcome::Unavailable).unwrap();
+    assert_eq!(g.used(), 1, "charged before the request is answered");
+    drop((plan, g));
+
+    let mut g = Gateway::new(teacher("oracle"), Ledger::open(&path).unwrap(), GtStore::new(LIMITS), 10, 5, 0.1);
+    g.observe(&stream(60)).unwrap();
+    assert_eq!(g.used(), 1, "the answer survived the crash in the ledger");
+    let plan = g.plan(&OracleRequest { request_id: 1, pairs: pairs(0, 3) });
+    assert_eq!(plan.asks.iter().map(|a| a.pair_id).collect::<Vec<_>>(), vec![1, 2], "the answered pair is not asked again");
+    let a = judged(&mut g, plan, &[OracleOutcome::Answered(Preference::Left); 2]);
+    assert_eq!(a.reply.answers[0].outcome, OracleOutcome::Answered(Preference::Right), "from the ledger");
+    assert_eq!((a.reply.used, a.fresh.len()), (3, 2));
+}
+
 #[test]
 fn an_image_oracle_is_asked_with_each_segments_last_frame_and_a_pair_without_frames_is_unavailable_unpaid() {
     use crate::frames::{FrameLimits, FrameStore};
@@ -424,7 +454,7 @@ fn an_image_oracle_is_asked_with_each_segments_last_frame_and_a_pair_without_fra
         (&[24.0][..], &[7.0][..], &[9.0][..]),
         "the last step of each side"
     );
-    let a = g.commit(plan, vec![OracleOutcome::Answered(Preference::Left)]).unwrap();
+    let a = judged(&mut g, plan, &[OracleOutcome::Answered(Preference::Left)]);
     assert_eq!(a.reply.answers.iter().map(|a| a.outcome).collect::<Vec<_>>(), vec![OracleOutcome::Answered(Preference::Left), OracleOutcome::Unavailable]);
     assert_eq!(a.reply.used, 1, "the pair without frames is free");
     let bad = StateBatch { scene: Doubles(vec![1.0, 2.0]), ..states };
@@ -442,12 +472,12 @@ fn a_pair_asked_again_while_it_is_being_judged_is_neither_judged_nor_charged_twi
     assert_eq!(again.asks.iter().map(|a| a.pair_id).collect::<Vec<_>>(), vec![2], "only the new pair");
     let over = g.plan(&OracleRequest { request_id: 2, pairs: pairs(3, 1) });
     assert!(over.asks.is_empty(), "3 in flight of a budget of 3");
-    let a = g.commit(first, vec![OracleOutcome::Answered(Preference::Left); 2]).unwrap();
+    let a = judged(&mut g, first, &[OracleOutcome::Answered(Preference::Left); 2]);
     assert_eq!(a.reply.used, 2);
-    let b = g.commit(again, vec![OracleOutcome::Answered(Preference::Right)]).unwrap();
+    let b = judged(&mut g, again, &[OracleOutcome::Answered(Preference::Right)]);
     assert_eq!(b.reply.answers.iter().map(|a| a.outcome).collect::<Vec<_>>()[..2], [OracleOutcome::Unavailable, OracleOutcome::Unavailable]);
     assert_eq!(b.reply.used, 3, "each comparison charged once");
-    g.commit(over, vec![]).unwrap();
+    judged(&mut g, over, &[]);
     let later = g.answer(&OracleRequest { request_id: 3, pairs: pairs(0, 2) }).unwrap();
     assert!(later.reply.answers.iter().all(|a| a.outcome == OracleOutcome::Answered(Preference::Left)), "answered from the ledger");
     assert_eq!(later.reply.used, 3);
