@@ -157,14 +157,19 @@ struct Watch {
     session: zenoh::Session,
     subs: Vec<zenoh::pubsub::Subscriber<()>>,
     render: std::thread::JoinHandle<()>,
+    /// Set when the view ends: the render thread drops the state batches
+    /// still queued (nothing reads their frames once the run is over).
+    closing: Arc<AtomicBool>,
 }
 
 impl Watch {
-    /// Ends the view: the render thread ends once the subscribers are
-    /// gone, and is joined (waiting at most 120 s, so that a stuck
-    /// renderer fails the test instead of hanging it), so that no frame is
-    /// being rendered while the process exits.
+    /// Ends the view: the render thread ends after the batch it is
+    /// rendering (a backlog behind it, on a loaded machine, is dropped),
+    /// and is joined (waiting at most 120 s, so that a stuck renderer fails
+    /// the test instead of hanging it), so that no frame is being rendered
+    /// while the process exits.
     fn close(self) {
+        self.closing.store(true, Ordering::SeqCst);
         for sub in self.subs {
             sub.undeclare().wait().unwrap();
         }
@@ -204,10 +209,12 @@ fn watch(run: &Run, name: &str, truth: Shared, procs: u16) -> Watch {
         })
         .wait()
         .unwrap();
+    let closing = Arc::new(AtomicBool::new(false));
+    let stop = closing.clone();
     let render = std::thread::spawn(move || {
         let renderer = renderer();
         let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
-        for b in rx {
+        for b in rx.iter().take_while(|_| !stop.load(Ordering::SeqCst)) {
             let snaps = b.frames.iter().map(|f| roved_sim::SimSnapshot { scene: b.scene.0.clone(), state: f.state.0.clone() }).collect();
             let pngs = rt.block_on(renderer.pngs(snaps)).unwrap();
             let (lock, cv) = &*truth;
@@ -218,7 +225,7 @@ fn watch(run: &Run, name: &str, truth: Shared, procs: u16) -> Watch {
             cv.notify_all();
         }
     });
-    Watch { session, subs: vec![transitions, states], render }
+    Watch { session, subs: vec![transitions, states], render, closing }
 }
 
 /// Every oracle label of the run's decision log against how good the
@@ -274,12 +281,22 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     let child = train_with_env(&run, "gemini", &extra, &[("GEMINI_API_KEY", KEY)]);
     let watching = watch(&run, "gemini", truth.clone(), 5);
     // SIGKILL the gateway after 6 paid comparisons, once the calls in
-    // flight have come back (503s meanwhile, so nothing is paid and lost
-    // with the process: what it was paid for is on disk).
+    // flight have come back (503s meanwhile) and every step the stand-in
+    // answered is in the cache: nothing is paid and lost with the process,
+    // what it was paid for is on disk.
     let paid_now = |s: &StandIn| s.seen.lock().unwrap().iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
     assert!(wait_until(Duration::from_secs(240), || paid_now(&standin) >= 6), "6 comparisons paid");
     paused.store(true, Ordering::SeqCst);
     std::thread::sleep(Duration::from_millis(1500));
+    let cache = run.dir.0.join("runs/gemini/oracle-cache.jsonl");
+    let stored = || {
+        let seen = standin.seen.lock().unwrap();
+        let answered = |steps: usize| seen.iter().filter(|r| r.status == 200 && r.images().len() == steps).count();
+        let text = std::fs::read_to_string(&cache).unwrap_or_default();
+        let first_steps = text.lines().filter(|l| l.contains(r#""answer":"compared""#)).count();
+        (first_steps, text.lines().count() - first_steps) == (answered(2), answered(0))
+    };
+    assert!(wait_until(Duration::from_secs(60), stored), "the steps Gemini answered reach the cache");
     let pid = pid_of(&run.dir.0, &["roved-oracle"]).expect("the gateway runs");
     // SAFETY: a signal to a process this test's launcher started.
     unsafe { libc::kill(pid, libc::SIGKILL) };
