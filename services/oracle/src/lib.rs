@@ -279,18 +279,24 @@ impl Gateway {
         plan
     }
 
-    /// Records what the oracle said of one of `plan`'s asks as soon as it
-    /// says it, synced to disk before this returns: answers and skips are
-    /// charged, an oracle that could not answer is not. Each answer is
-    /// charged on its own, so a gateway that dies while the rest of its
-    /// request is still being judged has charged every answer it was
-    /// given, and answers them from the ledger when they are asked again.
-    pub fn record(&mut self, request_id: u64, ask: &Ask, outcome: OracleOutcome) -> std::io::Result<Recorded> {
-        if matches!(outcome, OracleOutcome::Answered(_) | OracleOutcome::Skipped) {
-            self.ledger.append(request_id, &[(ask.key, outcome, Some(ask.returns))])?;
+    /// Records what the oracle said of some of a request's asks as soon as
+    /// it says it, in one append synced to disk before this returns:
+    /// answers and skips are charged, an oracle that could not answer is
+    /// not. Answers are charged as they come, not once the whole request is
+    /// judged, so a gateway that dies while the rest of its request is
+    /// still with the oracle has charged every answer it was given, and
+    /// answers them from the ledger when they are asked again.
+    pub fn record(&mut self, request_id: u64, judged: &[(&Ask, OracleOutcome)]) -> std::io::Result<Vec<Recorded>> {
+        let charged: Vec<_> = judged
+            .iter()
+            .filter(|(_, o)| matches!(o, OracleOutcome::Answered(_) | OracleOutcome::Skipped))
+            .map(|(ask, o)| (ask.key, *o, Some(ask.returns)))
+            .collect();
+        self.ledger.append(request_id, &charged)?;
+        for (ask, _) in judged {
+            self.in_flight.remove(&ask.key);
         }
-        self.in_flight.remove(&ask.key);
-        Ok(Recorded(outcome))
+        Ok(judged.iter().map(|&(_, o)| Recorded(o)).collect())
     }
 
     /// The reply to `plan`'s request, from what was recorded of each of
@@ -323,12 +329,9 @@ impl Gateway {
     #[cfg(test)]
     pub fn answer(&mut self, req: &OracleRequest) -> std::io::Result<Answered> {
         let plan = self.plan(req);
-        let mut judged = Vec::with_capacity(plan.asks.len());
-        for ask in &plan.asks {
-            let outcome = self.backend.judge_at_once(ask).expect("a scripted gateway");
-            judged.push(Some(self.record(plan.request_id, ask, outcome)?));
-        }
-        Ok(self.commit(plan, judged))
+        let judged: Vec<_> = plan.asks.iter().map(|a| (a, self.backend.judge_at_once(a).expect("a scripted gateway"))).collect();
+        let recorded = self.record(plan.request_id, &judged)?;
+        Ok(self.commit(plan, recorded.into_iter().map(Some).collect()))
     }
 }
 

@@ -263,27 +263,34 @@ impl Queries {
             let mut g = lock(&self.gateway);
             (g.plan(&req), g.backend())
         };
-        // The oracle's calls, under the limits and without the lock; each
-        // answer is charged in the ledger the moment it comes.
+        // The oracle's calls, under the limits and without the lock.
         let mut calls = tokio::task::JoinSet::new();
         for (i, ask) in plan.asks.iter().cloned().enumerate() {
             let (backend, limiter, latency, waited) = (backend.clone(), self.limiter.clone(), self.latency.clone(), self.limit_wait.clone());
-            let (gateway, request_id) = (self.gateway.clone(), req.request_id);
             calls.spawn(async move {
                 let t = std::time::Instant::now();
                 let (outcome, limits) = backend.judge(&ask, &limiter).await;
                 waited.inc_by(limits.as_secs_f64());
                 latency.with_label_values(&[backend.label()]).observe((t.elapsed() - limits).as_secs_f64());
-                (i, lock(&gateway).record(request_id, &ask, outcome))
+                (i, outcome)
             });
         }
+        // Each answer is charged in the ledger the moment it comes; those
+        // that come together (all of the scripted teacher's) in one append.
         let mut judged = vec![None; plan.asks.len()];
         let mut unwritten = None;
-        while let Some(done) = calls.join_next().await {
-            match done {
-                Ok((i, Ok(recorded))) => judged[i] = Some(recorded),
-                Ok((_, Err(e))) => unwritten = Some(e),
-                Err(e) => tracing::error!(error = %e, "an oracle call failed; its pair is unavailable (not charged)"),
+        while let Some(first) = calls.join_next().await {
+            let mut done = Vec::new();
+            for call in std::iter::once(first).chain(std::iter::from_fn(|| calls.try_join_next())) {
+                match call {
+                    Ok((i, outcome)) => done.push((i, outcome)),
+                    Err(e) => tracing::error!(error = %e, "an oracle call failed; its pair is unavailable (not charged)"),
+                }
+            }
+            let asks: Vec<_> = done.iter().map(|&(i, outcome)| (&plan.asks[i], outcome)).collect();
+            match lock(&self.gateway).record(req.request_id, &asks) {
+                Ok(recorded) => done.iter().zip(recorded).for_each(|(&(i, _), r)| judged[i] = Some(r)),
+                Err(e) => unwritten = Some(e),
             }
         }
         let answered = lock(&self.gateway).commit(plan, judged);

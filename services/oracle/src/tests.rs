@@ -396,8 +396,9 @@ fn a_comparison_whose_steps_now_hold_other_contents_is_a_new_query() {
 
 /// Records `outcomes` for `plan`'s asks in order, then builds the reply.
 fn judged(g: &mut Gateway, plan: Plan, outcomes: &[OracleOutcome]) -> Answered {
-    let recorded = plan.asks.iter().zip(outcomes).map(|(ask, &o)| Some(g.record(plan.request_id, ask, o).unwrap())).collect();
-    g.commit(plan, recorded)
+    let judged: Vec<_> = plan.asks.iter().zip(outcomes.iter().copied()).collect();
+    let recorded = g.record(plan.request_id, &judged).unwrap();
+    g.commit(plan, recorded.into_iter().map(Some).collect())
 }
 
 #[test]
@@ -409,8 +410,8 @@ fn an_answer_is_charged_when_it_comes_so_a_gateway_that_dies_before_the_rest_of_
     assert_eq!(plan.asks.len(), 3);
     // The first answer comes; the other two are still being judged when
     // the gateway dies (no commit, no reply).
-    g.record(0, &plan.asks[0], OracleOutcome::Answered(Preference::Right)).unwrap();
-    g.record(0, &plan.asks[1], OracleOutcome::Unavailable).unwrap();
+    g.record(0, &[(&plan.asks[0], OracleOutcome::Answered(Preference::Right))]).unwrap();
+    g.record(0, &[(&plan.asks[1], OracleOutcome::Unavailable)]).unwrap();
     assert_eq!(g.used(), 1, "charged before the request is answered");
     drop((plan, g));
 
