@@ -13,8 +13,9 @@ use crate::limiter::Limiter;
 use prometheus::{Counter, HistogramVec, IntCounterVec};
 use roved_proto::OracleOutcome;
 use roved_runtime::metrics::Metrics;
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// What is asked, besides the images.
@@ -52,8 +53,63 @@ pub struct GeminiOracle {
     client: Client,
     question: Question,
     cache: Mutex<AnswerCache>,
+    /// The comparisons being asked now, one turn per cache key: a second
+    /// ask of the same images (another pair with byte-identical frames)
+    /// waits for the first and takes its answer from the cache, so it is
+    /// not paid twice. An entry lives only while someone holds or awaits
+    /// its turn.
+    asking: Mutex<HashMap<CacheKey, Asking>>,
     exhausted: AtomicBool,
     metrics: GeminiMetrics,
+}
+
+/// The asks of one cache key now: whose turn it is, and how many asks
+/// hold a place (the one asking and those waiting).
+#[derive(Default)]
+struct Asking {
+    turn: Arc<tokio::sync::Mutex<()>>,
+    places: usize,
+}
+
+/// An ask's turn at one cache key; held while the ask is in flight.
+struct Turn<'a> {
+    // Declared first, so the turn is given up before the place.
+    _held: tokio::sync::OwnedMutexGuard<()>,
+    _place: Place<'a>,
+}
+
+/// An ask's place in [`GeminiOracle::asking`]. Dropping it, also when the
+/// ask is cancelled while it waits, removes the entry once no other ask
+/// holds a place in it.
+struct Place<'a> {
+    oracle: &'a GeminiOracle,
+    key: CacheKey,
+}
+
+impl Turn<'_> {
+    /// Waits until no other ask of `key` is in flight.
+    async fn take(oracle: &GeminiOracle, key: CacheKey) -> Turn<'_> {
+        let turn = {
+            let mut asking = oracle.asking();
+            let entry = asking.entry(key).or_default();
+            entry.places += 1;
+            entry.turn.clone()
+        };
+        let place = Place { oracle, key };
+        Turn { _held: turn.lock_owned().await, _place: place }
+    }
+}
+
+impl Drop for Place<'_> {
+    fn drop(&mut self) {
+        let mut asking = self.oracle.asking();
+        if let Some(entry) = asking.get_mut(&self.key) {
+            entry.places -= 1;
+            if entry.places == 0 {
+                asking.remove(&self.key);
+            }
+        }
+    }
 }
 
 /// The limiter and metrics around one comparison's calls.
@@ -92,7 +148,11 @@ impl Pace for Paced<'_> {
 
 impl GeminiOracle {
     pub fn new(client: Client, question: Question, cache: AnswerCache, metrics: GeminiMetrics) -> Self {
-        GeminiOracle { client, question, cache: Mutex::new(cache), exhausted: AtomicBool::new(false), metrics }
+        GeminiOracle { client, question, cache: Mutex::new(cache), asking: Mutex::default(), exhausted: AtomicBool::new(false), metrics }
+    }
+
+    fn asking(&self) -> std::sync::MutexGuard<'_, HashMap<CacheKey, Asking>> {
+        self.asking.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Whether a per-day quota stopped the backend.
@@ -119,9 +179,12 @@ impl GeminiOracle {
     }
 
     /// Judges the comparison of two PNG frames (left = image 1); returns
-    /// the outcome and the time spent waiting on the limits.
+    /// the outcome and the time spent waiting on the limits. The same two
+    /// images asked twice at once are asked of Gemini once: the second
+    /// waits for the first's answer.
     pub async fn judge(&self, images: [&[u8]; 2], limiter: &Limiter) -> (OracleOutcome, Duration) {
         let key = self.key(images[0], images[1]);
+        let _turn = Turn::take(self, key).await;
         if let Some(answer) = self.cache().get(&key) {
             self.metrics.cache_hits.inc();
             return (outcome(answer), Duration::ZERO);
@@ -241,6 +304,30 @@ mod tests {
         let seen = s.seen.lock().unwrap();
         assert_eq!(seen.iter().filter(|r| !r.images().is_empty()).count(), 1, "one vision request in all");
         assert!(seen[2].text().contains("Image 1 is closer."));
+    }
+
+    #[test]
+    fn the_same_images_asked_twice_at_once_are_paid_once_and_an_ask_cancelled_while_it_waits_leaves_nothing_behind() {
+        let slow = Duration::from_millis(300);
+        let s = StandIn::start(vec![Canned::text("Image 2 shows the drawer closed.").slow(slow), Canned::text("1"), Canned::text("Image 1.").slow(slow), Canned::text("0")]);
+        let o = oracle(&s, &cache_path("at-once"));
+        let limiter = Limiter::new(0, 0, 4);
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        let (a, b) = rt.block_on(async { tokio::join!(o.judge([b"png-a", b"png-b"], &limiter), o.judge([b"png-a", b"png-b"], &limiter)) });
+        assert_eq!((a.0, b.0), (OracleOutcome::Answered(Preference::Right), OracleOutcome::Answered(Preference::Right)));
+        assert_eq!(s.seen.lock().unwrap().len(), 2, "one vision and one text call for both asks");
+        assert!(o.asking().is_empty(), "no ask is in flight");
+
+        rt.block_on(async {
+            let mut first = std::pin::pin!(o.judge([b"png-c", b"png-d"], &limiter));
+            assert!(tokio::time::timeout(Duration::from_millis(50), &mut first).await.is_err(), "the vision call is slow");
+            let waiting = tokio::time::timeout(Duration::from_millis(20), o.judge([b"png-c", b"png-d"], &limiter)).await;
+            assert!(waiting.is_err(), "the second ask waits for the first");
+            assert_eq!(o.asking().get(&o.key(b"png-c", b"png-d")).map(|e| e.places), Some(1), "the cancelled ask gave its place up");
+            assert_eq!(first.await.0, OracleOutcome::Answered(Preference::Left));
+        });
+        assert!(o.asking().is_empty());
+        assert_eq!(s.seen.lock().unwrap().len(), 4);
     }
 
     #[test]
