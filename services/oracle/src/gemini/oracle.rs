@@ -309,7 +309,12 @@ mod tests {
     #[test]
     fn the_same_images_asked_twice_at_once_are_paid_once_and_an_ask_cancelled_while_it_waits_leaves_nothing_behind() {
         let slow = Duration::from_millis(300);
-        let s = StandIn::start(vec![Canned::text("Image 2 shows the drawer closed.").slow(slow), Canned::text("1"), Canned::text("Image 1.").slow(slow), Canned::text("0")]);
+        let s = StandIn::start(vec![
+            Canned::text("Image 2 shows the drawer closed.").slow(slow),
+            Canned::text("1"),
+            Canned::text("Image 1.").slow(slow),
+            Canned::text("0"),
+        ]);
         let o = oracle(&s, &cache_path("at-once"));
         let limiter = Limiter::new(0, 0, 4);
         let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
