@@ -283,7 +283,10 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     // SIGKILL the gateway after 6 paid comparisons, once the calls in
     // flight have come back (503s meanwhile) and every step the stand-in
     // answered is in the cache: nothing is paid and lost with the process,
-    // what it was paid for is on disk.
+    // what it was paid for is on disk. A call that reached the stand-in
+    // before the pause can still be waiting there for its frames to be
+    // rendered (and then be answered 200 to a dead gateway), so the
+    // stand-in must also have answered every call it took.
     let paid_now = |s: &StandIn| s.seen.lock().unwrap().iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
     assert!(wait_until(Duration::from_secs(240), || paid_now(&standin) >= 6), "6 comparisons paid");
     paused.store(true, Ordering::SeqCst);
@@ -294,9 +297,9 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
         let answered = |steps: usize| seen.iter().filter(|r| r.status == 200 && r.images().len() == steps).count();
         let text = std::fs::read_to_string(&cache).unwrap_or_default();
         let first_steps = text.lines().filter(|l| l.contains(r#""answer":"compared""#)).count();
-        (first_steps, text.lines().count() - first_steps) == (answered(2), answered(0))
+        standin.idle() && (first_steps, text.lines().count() - first_steps) == (answered(2), answered(0))
     };
-    assert!(wait_until(Duration::from_secs(60), stored), "the steps Gemini answered reach the cache");
+    assert!(wait_until(RENDER_WAIT + Duration::from_secs(60), stored), "the steps Gemini answered reach the cache");
     let pid = pid_of(&run.dir.0, &["roved-oracle"]).expect("the gateway runs");
     // SAFETY: a signal to a process this test's launcher started.
     unsafe { libc::kill(pid, libc::SIGKILL) };

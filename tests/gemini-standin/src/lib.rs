@@ -9,6 +9,7 @@
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpListener;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -92,6 +93,25 @@ type Responder = Box<dyn FnMut(&Seen) -> Canned + Send>;
 pub struct StandIn {
     pub base: String,
     pub seen: Arc<Mutex<Vec<Seen>>>,
+    /// Connections accepted and not yet answered and logged.
+    pub in_progress: Arc<AtomicUsize>,
+}
+
+impl StandIn {
+    /// Whether every connection accepted so far has been answered (and is
+    /// in `seen`, if it sent a request).
+    pub fn idle(&self) -> bool {
+        self.in_progress.load(Ordering::SeqCst) == 0
+    }
+}
+
+/// Counts a connection out of `in_progress` when its thread ends.
+struct Served(Arc<AtomicUsize>);
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 impl StandIn {
@@ -107,15 +127,20 @@ impl StandIn {
         let base = format!("http://{}", listener.local_addr().expect("an address"));
         let seen = Arc::new(Mutex::new(Vec::new()));
         let respond: Arc<Mutex<Responder>> = Arc::new(Mutex::new(Box::new(respond)));
-        let log = seen.clone();
+        let (log, in_progress) = (seen.clone(), Arc::new(AtomicUsize::new(0)));
+        let counter = in_progress.clone();
         std::thread::spawn(move || {
             for stream in listener.incoming() {
                 let Ok(stream) = stream else { continue };
-                let (log, respond) = (log.clone(), respond.clone());
-                std::thread::spawn(move || serve_one(stream, &log, &respond));
+                counter.fetch_add(1, Ordering::SeqCst);
+                let (log, respond, served) = (log.clone(), respond.clone(), Served(counter.clone()));
+                std::thread::spawn(move || {
+                    let _served = served;
+                    serve_one(stream, &log, &respond)
+                });
             }
         });
-        StandIn { base, seen }
+        StandIn { base, seen, in_progress }
     }
 }
 
