@@ -71,37 +71,35 @@ struct Asking {
     places: usize,
 }
 
-/// An ask's turn at one cache key; held while the ask is in flight.
+/// An ask's turn at one cache key, held while the ask is in flight. It
+/// holds a place in [`GeminiOracle::asking`] from the moment it waits;
+/// dropping it, also when the ask is cancelled while it waits, gives the
+/// turn up and removes the entry once no other ask holds a place in it.
 struct Turn<'a> {
-    // Declared first, so the turn is given up before the place.
-    _held: tokio::sync::OwnedMutexGuard<()>,
-    _place: Place<'a>,
-}
-
-/// An ask's place in [`GeminiOracle::asking`]. Dropping it, also when the
-/// ask is cancelled while it waits, removes the entry once no other ask
-/// holds a place in it.
-struct Place<'a> {
     oracle: &'a GeminiOracle,
     key: CacheKey,
+    held: Option<tokio::sync::OwnedMutexGuard<()>>,
 }
 
 impl Turn<'_> {
     /// Waits until no other ask of `key` is in flight.
     async fn take(oracle: &GeminiOracle, key: CacheKey) -> Turn<'_> {
-        let turn = {
+        let lock = {
             let mut asking = oracle.asking();
             let entry = asking.entry(key).or_default();
             entry.places += 1;
             entry.turn.clone()
         };
-        let place = Place { oracle, key };
-        Turn { _held: turn.lock_owned().await, _place: place }
+        // Made before the wait, so that a cancelled wait gives the place up.
+        let mut turn = Turn { oracle, key, held: None };
+        turn.held = Some(lock.lock_owned().await);
+        turn
     }
 }
 
-impl Drop for Place<'_> {
+impl Drop for Turn<'_> {
     fn drop(&mut self) {
+        self.held.take();
         let mut asking = self.oracle.asking();
         if let Some(entry) = asking.get_mut(&self.key) {
             entry.places -= 1;
