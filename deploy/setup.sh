@@ -27,7 +27,7 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
-if ! .venv/bin/python -c 'import metaworld, matplotlib' >/dev/null 2>&1; then
+if ! .venv/bin/python -c 'import metaworld, matplotlib, fast_simplification' >/dev/null 2>&1; then
   echo "setup: creating .venv with Meta-World"
   python3 -m venv .venv
   .venv/bin/pip install -q --disable-pip-version-check -r deploy/requirements.txt

@@ -146,7 +146,7 @@ fn renderer() -> roved_oracle::render::Renderer {
     static RENDERER: std::sync::OnceLock<roved_oracle::render::Renderer> = std::sync::OnceLock::new();
     RENDERER
         .get_or_init(|| {
-            let camera = roved_sim::Camera { name: "corner".into(), width: IMAGE, height: IMAGE };
+            let camera = roved_sim::Camera::square("corner", IMAGE);
             roved_oracle::render::Renderer::start("drawer-close-v3", camera, &venv(), "egl").unwrap()
         })
         .clone()

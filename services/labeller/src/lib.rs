@@ -32,7 +32,7 @@ pub fn backbone_spec(cfg: &RunConfig) -> BackboneSpec {
 /// The camera a run's config fixes.
 pub fn camera(cfg: &RunConfig) -> Camera {
     let side = cfg.vle.frame_size();
-    Camera { name: cfg.vle.camera.clone(), width: side, height: side }
+    Camera { mesh_detail: cfg.vle.mesh_detail, ..Camera::square(&cfg.vle.camera, side) }
 }
 
 /// The replica's heartbeat figures on `/metrics` (its frames are counted

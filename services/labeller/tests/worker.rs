@@ -22,7 +22,7 @@ fn tiny_clip() -> Box<dyn Backbone> {
 #[test]
 fn a_jobs_embeddings_are_those_of_the_frames_the_actor_saw() {
     init_python(&venv(), "egl").expect("venv with metaworld (run deploy/setup.sh)");
-    let cam = Camera { name: "corner".into(), width: 64, height: 64 };
+    let cam = Camera::square("corner", 64);
     let mut worker = Worker::new("drawer-close-v3", cam.clone(), tiny_clip(), "test").unwrap();
     // The "actor": a render-less env of the same task with another seed.
     let mut actor = MetaWorld::new("drawer-close-v3", 11, false).unwrap();

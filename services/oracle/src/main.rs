@@ -158,7 +158,7 @@ async fn main() -> anyhow::Result<()> {
 /// The renderer and the state store of an image oracle, frames of `size`.
 fn image_oracle(svc: &Service, size: usize) -> anyhow::Result<(Renderer, FrameStore)> {
     let cfg = &svc.config;
-    let camera = roved_sim::Camera { name: cfg.vle.camera.clone(), width: size, height: size };
+    let camera = roved_sim::Camera::square(&cfg.vle.camera, size);
     let renderer = Renderer::start(&cfg.env.task, camera, std::path::Path::new(&cfg.python.venv), &cfg.python.mujoco_gl)
         .with_context(|| format!("rendering frames of env.task = {:?}, vle.camera = {:?}", cfg.env.task, cfg.vle.camera))?;
     let limits = FrameLimits {

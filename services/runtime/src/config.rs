@@ -726,6 +726,13 @@ pub struct VleSection {
     pub drain_timeout_s: f64,
     /// The task sentence l; empty: the task's own sentence.
     pub instruction: String,
+    /// Share of the faces kept in each mesh of more than 500 faces in the
+    /// frames a labeller renders (quadric simplification, for drawing
+    /// only); 1.0 draws the model as it is. Software rendering's cost is
+    /// per triangle, and at 64 px most of the arm's are below a pixel:
+    /// 0.2 halves a frame's render time and leaves the own VLE's label
+    /// accuracy where it was.
+    pub mesh_detail: f64,
 }
 
 impl Default for VleSection {
@@ -742,6 +749,7 @@ impl Default for VleSection {
             threads: 1,
             drain_timeout_s: 60.0,
             instruction: String::new(),
+            mesh_detail: 0.2,
         }
     }
 }
@@ -933,6 +941,9 @@ impl RunConfig {
                 "cannot be a GPU with the fused engine (it runs on the CPU only); set compute.engine = \"candle\" for a GPU",
             ));
         }
+        if !(self.vle.mesh_detail > 0.0 && self.vle.mesh_detail <= 1.0) {
+            return Err(ConfigError::invalid("vle.mesh_detail", "must be above 0 and at most 1 (1: meshes as they are)"));
+        }
         if self.vle.job_timeout_s.is_nan() || self.vle.job_timeout_s <= 0.0 {
             return Err(ConfigError::invalid("vle.job_timeout_s", "must be positive"));
         }
@@ -1096,5 +1107,14 @@ mod tests {
         assert!(e.contains("sac.batch_size must be positive"), "{e}");
         let e = RunConfig::load(Some(Path::new("/nonexistent/x.toml")), &[]).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/x.toml"), "{e}");
+    }
+
+    #[test]
+    fn a_mesh_detail_outside_zero_to_one_is_refused() {
+        for bad in ["0.0", "-0.5", "1.5", "nan"] {
+            let e = RunConfig::load(None, &[format!("vle.mesh_detail={bad}")]).unwrap_err().to_string();
+            assert!(e.contains("vle.mesh_detail must be above 0 and at most 1"), "{bad}: {e}");
+        }
+        assert_eq!(RunConfig::load(None, &["vle.mesh_detail=0.2".into()]).unwrap().vle.mesh_detail, 0.2);
     }
 }

@@ -4,11 +4,57 @@ frames and vectors passed as float32 bytes (cheap to cross into Rust)."""
 import numpy as np
 
 
+# Meshes with at most this many faces are drawn as they are.
+SIMPLIFY_ABOVE_FACES = 500
+
+
+def simplified_meshes(model, detail):
+    """A copy of `model` whose meshes of more than SIMPLIFY_ABOVE_FACES faces
+    keep `detail` of their faces (quadric edge collapse, deterministic),
+    with smooth vertex normals. Only for drawing: uploaded into a render
+    context, it changes what frames show and nothing the physics computes
+    (the env steps its own model). Software rendering costs time per
+    triangle, and the Sawyer arm's meshes hold 66,539 of a scene's ~68,000
+    triangles, most of them smaller than a pixel at 64 px. A mesh whose
+    simplification would not fit its slots in the model is left as it is."""
+    import copy
+
+    import fast_simplification
+
+    out = copy.copy(model)
+    for i in range(model.nmesh):
+        va, vn = model.mesh_vertadr[i], model.mesh_vertnum[i]
+        fa, fn = model.mesh_faceadr[i], model.mesh_facenum[i]
+        if fn <= SIMPLIFY_ABOVE_FACES or model.mesh_texcoordnum[i] > 0:
+            continue  # small, or textured (its texture coordinates would not follow)
+        verts = model.mesh_vert[va : va + vn].astype(np.float64)
+        faces = model.mesh_face[fa : fa + fn].astype(np.int64)
+        v, f = fast_simplification.simplify(verts, faces, target_reduction=1.0 - detail)
+        if len(v) > min(vn, model.mesh_normalnum[i]) or len(f) > fn or len(f) == 0:
+            continue
+        face_normal = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        normals = np.zeros_like(v)
+        for k in range(3):
+            np.add.at(normals, f[:, k], face_normal)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        na = model.mesh_normaladr[i]
+        out.mesh_vert[va : va + len(v)] = v
+        out.mesh_vertnum[i] = len(v)
+        out.mesh_normal[na : na + len(v)] = normals
+        out.mesh_normalnum[i] = len(v)
+        out.mesh_face[fa : fa + len(f)] = f
+        out.mesh_facenormal[fa : fa + len(f)] = f
+        out.mesh_facenum[i] = len(f)
+    return out
+
+
 class Env:
-    def __init__(self, task, seed, fixed_goal, camera="", width=0, height=0):
+    def __init__(self, task, seed, fixed_goal, camera="", width=0, height=0, mesh_detail=1.0):
         import gymnasium as gym
         import metaworld  # noqa: F401  (registers the Meta-World/* envs)
 
+        if not 0.0 < mesh_detail <= 1.0:
+            raise ValueError(f"mesh detail {mesh_detail}: must be above 0 and at most 1 (1: meshes as they are)")
         render = {}
         if camera:
             render = dict(render_mode="rgb_array", camera_name=camera, width=width, height=height)
@@ -24,6 +70,11 @@ class Env:
             viewer = self.env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            if mesh_detail < 1.0:
+                viewer.make_context_current()
+                simple = simplified_meshes(self.env.unwrapped.model, mesh_detail)
+                for i in range(simple.nmesh):
+                    mujoco.mjr_uploadMesh(simple, viewer.con, i)
         self.task = task
         self.policy = None
         self.fixed_goal = fixed_goal

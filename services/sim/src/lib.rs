@@ -87,13 +87,24 @@ pub struct MetaWorld {
 
 const HELPER: &str = include_str!("../python/roved_env.py");
 
-/// Where frames are rendered from: a MuJoCo camera of the task's model and
-/// the frame size.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// Where frames are rendered from: a MuJoCo camera of the task's model,
+/// the frame size and how finely meshes are drawn.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Camera {
     pub name: String,
     pub width: usize,
     pub height: usize,
+    /// Share of the faces kept in each mesh of more than 500 faces when
+    /// drawn (quadric simplification, made once when the env is built);
+    /// 1.0 draws the model as it is. The physics never sees it.
+    pub mesh_detail: f64,
+}
+
+impl Camera {
+    /// Square frames of `side` pixels from camera `name`, meshes as they are.
+    pub fn square(name: &str, side: usize) -> Camera {
+        Camera { name: name.into(), width: side, height: side, mesh_detail: 1.0 }
+    }
 }
 
 /// What reproduces a frame in another process: the episode's scene (the
@@ -124,8 +135,8 @@ impl MetaWorld {
         Python::attach(|py| -> Result<Self, EnvError> {
             let code = CString::new(HELPER).expect("helper has no NUL");
             let module = PyModule::from_code(py, &code, c"roved_env.py", c"roved_env")?;
-            let (name, w, h) = camera.map(|c| (c.name.as_str(), c.width, c.height)).unwrap_or(("", 0, 0));
-            let env = module.getattr("Env")?.call1((task, seed, fixed_goal, name, w, h))?;
+            let (name, w, h, detail) = camera.map(|c| (c.name.as_str(), c.width, c.height, c.mesh_detail)).unwrap_or(("", 0, 0, 1.0));
+            let env = module.getattr("Env")?.call1((task, seed, fixed_goal, name, w, h, detail))?;
             let obs_dim: usize = env.getattr("obs_dim")?.extract()?;
             let action_dim: usize = env.getattr("action_dim")?.extract()?;
             Ok(MetaWorld { env: env.unbind(), obs_dim, action_dim })

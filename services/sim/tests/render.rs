@@ -12,7 +12,7 @@ fn venv() -> PathBuf {
 #[test]
 fn a_frame_re_rendered_from_its_snapshot_is_pixel_identical() {
     init_python(&venv(), "egl").expect("venv with metaworld (run deploy/setup.sh)");
-    let cam = Camera { name: "corner".into(), width: 96, height: 96 };
+    let cam = Camera::square("corner", 96);
     let mut env = MetaWorld::with_camera("drawer-close-v3", 7, false, &cam).unwrap();
     env.reset().unwrap();
     for i in 0..40 {

@@ -23,6 +23,7 @@ use roved_labeller::report::{label_agreement, segment_pairs, spearman};
 use roved_labeller::rollouts::{rollouts, Behaviour, Episode};
 use roved_labeller::{episodes, Worker};
 use roved_proto::{Doubles, FrameJob, FrameState};
+use roved_runtime::config::VleSection;
 use roved_sim::{init_python, Camera, Env, MetaWorld};
 use roved_vle::adapters::Adapters;
 use roved_vle::minilm::SentenceEncoder;
@@ -67,6 +68,11 @@ struct RolloutFiles {
     weights: PathBuf,
     #[arg(long, default_value = "runs/vle-report-data")]
     data: PathBuf,
+    /// Share of faces kept in the arm's meshes when the rollouts' frames
+    /// are drawn (`vle.mesh_detail`; 1: as they are). Rollouts of another
+    /// detail than 1 are kept in their own folders.
+    #[arg(long, default_value_t = VleSection::default().mesh_detail)]
+    mesh_detail: f64,
 }
 
 #[derive(Subcommand)]
@@ -83,6 +89,8 @@ enum Cmd {
         venv: PathBuf,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        #[arg(long, default_value_t = 1.0)]
+        mesh_detail: f64,
     },
     /// Collect pretraining rollouts (resumable) and train the VLE.
     Pretrain {
@@ -174,6 +182,9 @@ enum Cmd {
         frames: usize,
         #[arg(long, default_value_t = 1)]
         replicas: usize,
+        /// Share of faces kept in the arm's meshes (`vle.mesh_detail`).
+        #[arg(long, default_value_t = VleSection::default().mesh_detail)]
+        mesh_detail: f64,
         /// Run as one replica and print its frames/s (used by the parent).
         #[arg(long, hide = true)]
         worker: bool,
@@ -182,12 +193,12 @@ enum Cmd {
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().cmd {
-        Cmd::Collect { task, dir, plan, venv, seed } => collect(&task, &dir, plan, &venv, seed),
+        Cmd::Collect { task, dir, plan, venv, seed, mesh_detail } => collect(&task, &dir, plan, &venv, seed, mesh_detail),
         Cmd::Pretrain { venv, data, out, steps, jobs, seed, hold_out_validation } => {
             let cfg = PretrainConfig { steps, seed, ..Default::default() };
             run_pretrain(&venv, &data, &out, &cfg, jobs, hold_out_validation)
         }
-        Cmd::Report { files: RolloutFiles { venv, weights, data }, out, pairs, jobs, seeds, tasks, only, run } => {
+        Cmd::Report { files: RolloutFiles { venv, weights, data, mesh_detail }, out, pairs, jobs, seeds, tasks, only, run } => {
             let mut list = match tasks {
                 TaskSet::Eval => EVAL_TASKS.to_vec(),
                 TaskSet::Validation => validation_tasks(),
@@ -203,10 +214,11 @@ fn main() -> anyhow::Result<()> {
                     }
                 );
             }
-            run_report(&ReportArgs { venv: &venv, weights: &weights, data: &data, out: &out, pairs, jobs, run: run.as_deref() }, &list, &seeds)
+            let a = ReportArgs { venv: &venv, weights: &weights, data: &data, mesh_detail, out: &out, pairs, jobs, run: run.as_deref() };
+            run_report(&a, &list, &seeds)
         }
         Cmd::Probe {
-            files: RolloutFiles { venv, weights, data },
+            files: RolloutFiles { venv, weights, data, mesh_detail },
             task,
             train_seed,
             eval_seeds,
@@ -224,6 +236,7 @@ fn main() -> anyhow::Result<()> {
                     venv: &venv,
                     weights: &weights,
                     data: &data,
+                    mesh_detail,
                     task: &task,
                     train_seed,
                     eval_seeds: &eval_seeds,
@@ -236,24 +249,24 @@ fn main() -> anyhow::Result<()> {
                 &params,
             )
         }
-        Cmd::Throughput { venv, backbone, weights, frames, replicas, worker } => {
+        Cmd::Throughput { venv, backbone, weights, frames, replicas, mesh_detail, worker } => {
             if worker {
-                throughput_worker(&venv, &backbone, &weights, frames)
+                throughput_worker(&venv, &backbone, &weights, frames, mesh_detail)
             } else {
-                throughput(&venv, &backbone, &weights, frames, replicas)
+                throughput(&venv, &backbone, &weights, frames, replicas, mesh_detail)
             }
         }
     }
 }
 
 /// The frame camera of the VLE: corner, 64 px (the own VLE's input).
-fn camera() -> Camera {
-    Camera { name: "corner".into(), width: roved_vle::own::IMAGE_SIZE, height: roved_vle::own::IMAGE_SIZE }
+fn camera(mesh_detail: f64) -> Camera {
+    Camera { mesh_detail, ..Camera::square("corner", roved_vle::own::IMAGE_SIZE) }
 }
 
-fn collect(task: &str, dir: &Path, plan: Plan, venv: &Path, seed: u64) -> anyhow::Result<()> {
+fn collect(task: &str, dir: &Path, plan: Plan, venv: &Path, seed: u64, mesh_detail: f64) -> anyhow::Result<()> {
     init_python(venv, "egl")?;
-    let mut env = MetaWorld::with_camera(task, seed, false, &camera()).with_context(|| format!("task {task}"))?;
+    let mut env = MetaWorld::with_camera(task, seed, false, &camera(mesh_detail)).with_context(|| format!("task {task}"))?;
     let (runs, every): (&[(Behaviour, usize)], u32) = match plan {
         Plan::Train => (&[(Behaviour::Expert, 2), (Behaviour::Noisy(0.3), 1), (Behaviour::Noisy(1.0), 1), (Behaviour::Random, 1)], 5),
         Plan::Report => (&[(Behaviour::Expert, 5), (Behaviour::Noisy(0.5), 2), (Behaviour::Random, 2)], 1),
@@ -282,8 +295,16 @@ fn collect(task: &str, dir: &Path, plan: Plan, venv: &Path, seed: u64) -> anyhow
     Ok(())
 }
 
+/// The report rollouts of `task` at `seed`, collected unless they are
+/// there already: the folder they are in.
+fn report_rollouts(venv: &Path, data: &Path, task: &str, jobs: usize, seed: u64, mesh_detail: f64) -> anyhow::Result<PathBuf> {
+    let dir = if mesh_detail == 1.0 { data.join(format!("seed-{seed}")) } else { data.join(format!("seed-{seed}-detail-{mesh_detail}")) };
+    collect_all(venv, &dir, &[task], "report", jobs, seed, mesh_detail)?;
+    Ok(dir)
+}
+
 /// Collects `tasks` not yet in `dir`, `jobs` child processes at a time.
-fn collect_all(venv: &Path, dir: &Path, tasks: &[&str], plan: &str, jobs: usize, seed: u64) -> anyhow::Result<()> {
+fn collect_all(venv: &Path, dir: &Path, tasks: &[&str], plan: &str, jobs: usize, seed: u64, mesh_detail: f64) -> anyhow::Result<()> {
     let exe = std::env::current_exe()?;
     let todo: Vec<&str> = tasks.iter().copied().filter(|t| !episodes::exists(dir, t)).collect();
     println!("collecting {} of {} tasks into {} ({jobs} at a time)", todo.len(), tasks.len(), dir.display());
@@ -293,7 +314,7 @@ fn collect_all(venv: &Path, dir: &Path, tasks: &[&str], plan: &str, jobs: usize,
             .iter()
             .map(|t| {
                 std::process::Command::new(&exe)
-                    .args(["collect", "--task", t, "--plan", plan, "--seed", &seed.to_string(), "--dir"])
+                    .args(["collect", "--task", t, "--plan", plan, "--seed", &seed.to_string(), "--mesh-detail", &mesh_detail.to_string(), "--dir"])
                     .arg(dir)
                     .arg("--venv")
                     .arg(venv)
@@ -330,7 +351,7 @@ fn run_pretrain(venv: &Path, data: &Path, out: &Path, cfg: &PretrainConfig, jobs
         let val = validation_tasks();
         tasks.retain(|t| !val.contains(t));
     }
-    collect_all(venv, data, &tasks, "train", jobs, cfg.seed)?;
+    collect_all(venv, data, &tasks, "train", jobs, cfg.seed, 1.0)?;
     let mut train = Vec::new();
     let mut frames = 0;
     for t in &tasks {
@@ -383,6 +404,7 @@ struct ProbeArgs<'a> {
     venv: &'a Path,
     weights: &'a Path,
     data: &'a Path,
+    mesh_detail: f64,
     task: &'a str,
     train_seed: u64,
     eval_seeds: &'a [u64],
@@ -402,8 +424,7 @@ struct Embedded {
 
 /// One seed's report rollouts of a task, embedded.
 fn embedded_rollouts(a: &ProbeArgs, vle: &dyn Backbone, seed: u64) -> anyhow::Result<Embedded> {
-    let data = a.data.join(format!("seed-{seed}"));
-    collect_all(a.venv, &data, &[a.task], "report", 2, seed)?;
+    let data = report_rollouts(a.venv, a.data, a.task, 2, seed, a.mesh_detail)?;
     let mut frames = Vec::new();
     let mut gt = Vec::new();
     for e in episodes::load(&data, a.task)? {
@@ -489,6 +510,7 @@ struct ReportArgs<'a> {
     venv: &'a Path,
     weights: &'a Path,
     data: &'a Path,
+    mesh_detail: f64,
     out: &'a Path,
     pairs: usize,
     jobs: usize,
@@ -530,8 +552,7 @@ fn run_report(a: &ReportArgs, tasks: &[&str], seeds: &[u64]) -> anyhow::Result<(
         // each expert episode's Spearman (reward against time up to success).
         let (mut acc, mut acc_ad, mut rho, mut rho_ad, mut succ, mut counted_all) = (vec![], vec![], vec![], vec![], 0, 0);
         for (si, &seed) in seeds.iter().enumerate() {
-            let data = a.data.join(format!("seed-{seed}"));
-            collect_all(a.venv, &data, &[task], "report", a.jobs, seed)?;
+            let data = report_rollouts(a.venv, a.data, task, a.jobs, seed, a.mesh_detail)?;
             let eps: Vec<Episode> = episodes::load(&data, task)?;
             let mut frozen = Vec::new();
             let mut adapted = Vec::new();
@@ -602,12 +623,12 @@ fn run_report(a: &ReportArgs, tasks: &[&str], seeds: &[u64]) -> anyhow::Result<(
     Ok(())
 }
 
-fn throughput(venv: &Path, backbone: &str, weights: &Path, frames: usize, replicas: usize) -> anyhow::Result<()> {
+fn throughput(venv: &Path, backbone: &str, weights: &Path, frames: usize, replicas: usize, mesh_detail: f64) -> anyhow::Result<()> {
     let exe = std::env::current_exe()?;
     let children: Vec<_> = (0..replicas)
         .map(|_| {
             std::process::Command::new(&exe)
-                .args(["throughput", "--worker", "--backbone", backbone, "--frames", &frames.to_string(), "--venv"])
+                .args(["throughput", "--worker", "--backbone", backbone, "--frames", &frames.to_string(), "--mesh-detail", &mesh_detail.to_string(), "--venv"])
                 .arg(venv)
                 .arg("--weights")
                 .arg(weights)
@@ -634,7 +655,7 @@ fn throughput(venv: &Path, backbone: &str, weights: &Path, frames: usize, replic
     Ok(())
 }
 
-fn throughput_worker(venv: &Path, backbone: &str, weights: &Path, frames: usize) -> anyhow::Result<()> {
+fn throughput_worker(venv: &Path, backbone: &str, weights: &Path, frames: usize, mesh_detail: f64) -> anyhow::Result<()> {
     let bb: Box<dyn Backbone> = match backbone {
         "roved" => roved_vle::load(&BackboneSpec::Roved { weights: weights.to_path_buf(), venv: venv.to_path_buf() })?,
         "clip-vit-b32" | "clip-rn50" => roved_vle::backbone::random_clip(backbone == "clip-rn50")?,
@@ -643,7 +664,7 @@ fn throughput_worker(venv: &Path, backbone: &str, weights: &Path, frames: usize)
     anyhow::ensure!(frames > 0, "--frames must be positive");
     let side = if backbone == "roved" { 64 } else { 224 };
     init_python(venv, "egl")?;
-    let cam = Camera { name: "corner".into(), width: side, height: side };
+    let cam = Camera { mesh_detail, ..Camera::square("corner", side) };
     let dim = bb.embed_dim();
     let mut worker = Worker::new("drawer-close-v3", cam, bb, "bench")?;
     // The snapshots of a random rollout, made in a second, render-less env,
@@ -686,7 +707,7 @@ fn throughput_worker(venv: &Path, backbone: &str, weights: &Path, frames: usize)
     let w = worker.time;
     println!(
         "{}",
-        serde_json::json!({"frames": w.frames, "seconds": s, "frames_per_s": w.frames as f64 / s, "render_s": w.render.as_secs_f64(), "embed_s": w.embed.as_secs_f64(), "side": side, "bytes_per_embedding": dim * 4})
+        serde_json::json!({"mesh_detail": mesh_detail, "frames": w.frames, "seconds": s, "frames_per_s": w.frames as f64 / s, "render_s": w.render.as_secs_f64(), "embed_s": w.embed.as_secs_f64(), "side": side, "bytes_per_embedding": dim * 4})
     );
     Ok(())
 }
