@@ -10,7 +10,7 @@ SIMPLIFY_ABOVE_FACES = 500
 
 def simplified_meshes(model, detail):
     """A copy of `model` whose meshes of more than SIMPLIFY_ABOVE_FACES faces
-    keep `detail` of their faces (quadric edge collapse, deterministic),
+    keep `detail` of their faces, and the ids of the meshes changed (quadric edge collapse, deterministic),
     with smooth vertex normals. Only for drawing: uploaded into a render
     context, it changes what frames show and nothing the physics computes
     (the env steps its own model). Software rendering costs time per
@@ -21,7 +21,7 @@ def simplified_meshes(model, detail):
 
     import fast_simplification
 
-    out = copy.copy(model)
+    out, changed = copy.copy(model), []
     for i in range(model.nmesh):
         va, vn = model.mesh_vertadr[i], model.mesh_vertnum[i]
         fa, fn = model.mesh_faceadr[i], model.mesh_facenum[i]
@@ -45,7 +45,8 @@ def simplified_meshes(model, detail):
         out.mesh_face[fa : fa + len(f)] = f
         out.mesh_facenormal[fa : fa + len(f)] = f
         out.mesh_facenum[i] = len(f)
-    return out
+        changed.append(i)
+    return out, changed
 
 
 class Env:
@@ -72,8 +73,8 @@ class Env:
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             if mesh_detail < 1.0:
                 viewer.make_context_current()
-                simple = simplified_meshes(self.env.unwrapped.model, mesh_detail)
-                for i in range(simple.nmesh):
+                simple, changed = simplified_meshes(self.env.unwrapped.model, mesh_detail)
+                for i in changed:
                     mujoco.mjr_uploadMesh(simple, viewer.con, i)
         self.task = task
         self.policy = None
