@@ -11,7 +11,12 @@
 //!   segments with the own VLE's 128-d frame embeddings, gathered from a
 //!   replay buffer of 20,000 steps, through the adapters (256-64), timed
 //!   against the reward ensemble's P_theta on the same pairs (the part of
-//!   the round PEBBLE pays too).
+//!   the round PEBBLE pays too);
+//! - one step of ROVED's adapters (Sec. IV-B) at the `[adapt]` defaults:
+//!   G_I `128-256-64` over 32 oracle pairs of two 50-frame segments and 256
+//!   replay transitions twice (3,712 rows), G_L on the sentence, f
+//!   `128-64-4`, Bradley-Terry and inverse-dynamics losses, Adam; timed on
+//!   the fused engine against candle's autograd.
 
 use crate::replay::{Batch, ReplayBuffer};
 use crate::reward_model::{PreferenceBuffer, RewardEnsemble};
@@ -23,6 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use roved_nn::FusedMlp;
 use roved_proto::{Floats, SegmentRef, Transition};
 use roved_runtime::config::{AdaptConfig, ComputeSection, Engine, FilterConfig, Method, RewardConfig, SacConfig};
+use roved_vle::adapters::{AdapterEngine, AdapterParams, AdapterShape, Adapters, PairBatch, TransitionBatch};
 use std::time::Instant;
 
 pub const OBS_DIM: usize = roved_proto::META_WORLD_OBS_DIM;
@@ -198,7 +204,7 @@ pub fn vle_label_round(pairs: usize, reps: usize) -> std::result::Result<(f64, f
         replay.push(0, &t, 0.0);
         replay.set_embedding(0, seq, &random(&mut rng, VLE_DIM));
     }
-    let mut roved = Roved::new(Method::Roved, &FilterConfig::default(), &AdaptConfig::default());
+    let mut roved = Roved::new(Method::Roved, &FilterConfig::default(), &AdaptConfig::default(), AdapterEngine::Fused);
     roved.set_instruction(random(&mut rng, VLE_DIM), "roved", ACT_DIM)?;
     let segment = |rng: &mut ChaCha8Rng| {
         let episode = rng.gen_range(0..STEPS / EPISODE);
@@ -220,6 +226,65 @@ pub fn vle_label_round(pairs: usize, reps: usize) -> std::result::Result<(f64, f
     Ok((label, probs))
 }
 
+/// One adapter step's data and the adapters it trains (state carries
+/// over from step to step, as in a run).
+pub struct AdaptStep {
+    adapters: Adapters,
+    text: Vec<f32>,
+    frames: Vec<f32>,
+    right_mass: Vec<f32>,
+    seg_len: usize,
+    now: Vec<f32>,
+    next: Vec<f32>,
+    actions: Vec<f32>,
+}
+
+impl AdaptStep {
+    /// The `[adapt]` defaults on the own VLE's embeddings, on `engine`.
+    pub fn new(engine: AdapterEngine) -> Result<Self> {
+        let cfg = AdaptConfig::default();
+        let seg_len = RewardConfig::default().segment_len as usize;
+        let shape = AdapterShape {
+            backbone: "roved".into(),
+            text_dim: VLE_DIM,
+            image_dim: VLE_DIM,
+            act_dim: ACT_DIM,
+            hidden: cfg.hidden,
+            out: cfg.out,
+            invdyn_hidden: cfg.invdyn_hidden,
+            residual: false,
+        };
+        let params = AdapterParams { lr: cfg.lr, invdyn_weight: cfg.invdyn_weight, temperature: cfg.temperature, engine };
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        Ok(AdaptStep {
+            adapters: Adapters::new(&params, shape)?,
+            text: random(&mut rng, VLE_DIM),
+            frames: random(&mut rng, cfg.pair_batch * 2 * seg_len * VLE_DIM),
+            right_mass: (0..cfg.pair_batch).map(|_| rng.gen_range(0..2) as f32).collect(),
+            seg_len,
+            now: random(&mut rng, cfg.invdyn_batch * VLE_DIM),
+            next: random(&mut rng, cfg.invdyn_batch * VLE_DIM),
+            actions: random(&mut rng, cfg.invdyn_batch * ACT_DIM),
+        })
+    }
+
+    pub fn run_once(&mut self) -> Result<()> {
+        let pairs = PairBatch { frames: &self.frames, right_mass: &self.right_mass, seg_len: self.seg_len };
+        let trans = TransitionBatch { now: &self.now, next: &self.next, actions: &self.actions };
+        self.adapters.step(&self.text, Some(&pairs), Some(&trans)).map(|_| ())
+    }
+
+    /// Floating-point operations of the step's matrix products.
+    pub fn flops(&self) -> f64 {
+        let s = self.adapters.shape();
+        let g = [s.image_dim, s.hidden, s.out];
+        let f = [2 * s.out, s.invdyn_hidden, s.act_dim];
+        let rows = self.frames.len() / s.image_dim + 2 * self.now.len() / s.image_dim;
+        let n = self.actions.len() / s.act_dim;
+        2.0 * (rows as u64 * (forward_macs(&g) + backward_macs(&g, true, false)) + n as u64 * (forward_macs(&f) + backward_macs(&f, true, true))) as f64
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -239,6 +304,19 @@ mod tests {
         // critics' unused weight gradients in the actor step are counted).
         let s = sac_flops(&SacConfig::default(), 512);
         assert!((2.2e9..2.5e9).contains(&s), "{s}");
+    }
+
+    #[test]
+    fn the_adapter_step_trains_on_both_engines_and_counts_its_products() {
+        for engine in [AdapterEngine::Fused, AdapterEngine::Candle] {
+            let mut w = AdaptStep::new(engine).unwrap();
+            w.run_once().unwrap();
+            assert_eq!(w.adapters.steps(), 1);
+            // 3,712 G_I rows x (49,152 forward + 49,152 weight-gradient +
+            // 16,384 hidden-gradient MACs) + 256 f rows x (8,448 forward +
+            // 8,448 weight-gradient + 8,448 input-gradient).
+            assert_eq!(w.flops(), 2.0 * (3712.0 * 114_688.0 + 256.0 * 25_344.0));
+        }
     }
 
     #[test]

@@ -105,7 +105,7 @@ impl Learner {
             processed: 0,
             reward_trained: false,
             feedback: Feedback::new(&cfg.feedback, cfg.oracle.budget),
-            roved: Roved::new(cfg.run.method, &cfg.filter, &cfg.adapt),
+            roved: Roved::new(cfg.run.method, &cfg.filter, &cfg.adapt, crate::roved::adapter_engine(cfg.compute.engine)),
             embeddings: EmbeddingJoin::new(cfg.actor.count, embeddings_ahead(cfg)),
             epochs: Epochs::default(),
             stats: Stats::default(),

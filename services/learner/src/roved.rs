@@ -24,8 +24,8 @@ use crate::LearnerError;
 use rand::Rng;
 use roved_pref::filter::{self, Bounds, FilterParams, LossStats, Verdict};
 use roved_proto::{FilterEvidence, PairEvidence, SegmentPair, SegmentRef, Thresholds};
-use roved_runtime::config::{AdaptConfig, FilterConfig, Method};
-use roved_vle::adapters::{AdaptStats, AdapterParams, AdapterShape, Adapters, PairBatch, TransitionBatch};
+use roved_runtime::config::{AdaptConfig, Engine, FilterConfig, Method};
+use roved_vle::adapters::{AdaptStats, AdapterEngine, AdapterParams, AdapterShape, Adapters, PairBatch, TransitionBatch};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -85,6 +85,8 @@ pub struct Roved {
     /// F_L(l), once a labeller has embedded the task sentence.
     text: Option<Vec<f32>>,
     adapters: Option<Adapters>,
+    /// Which code trains the adapters (`compute.engine`).
+    engine: AdapterEngine,
     pub(crate) state: RovedState,
 }
 
@@ -93,6 +95,14 @@ pub const MAX_EMBED_DIM: usize = 8192;
 
 /// A pair's VLE returns (R_0, R_1) and its VLE label y(1).
 pub type VleLabel = ([f32; 2], f32);
+
+/// The adapters' engine for the learner's `compute.engine`.
+pub fn adapter_engine(engine: Engine) -> AdapterEngine {
+    match engine {
+        Engine::Fused => AdapterEngine::Fused,
+        Engine::Candle => AdapterEngine::Candle,
+    }
+}
 
 fn thresholds(b: &Bounds) -> Thresholds {
     Thresholds { tau_lower: b.tau_lower, tau_upper: b.tau_upper, rho: b.rho, beta: b.beta, var: b.var }
@@ -103,8 +113,8 @@ fn bounds(t: &Thresholds) -> Bounds {
 }
 
 impl Roved {
-    pub fn new(method: Method, filter: &FilterConfig, adapt: &AdaptConfig) -> Self {
-        Roved { method, params: filter.params(), adapt: adapt.clone(), text: None, adapters: None, state: RovedState::default() }
+    pub fn new(method: Method, filter: &FilterConfig, adapt: &AdaptConfig, engine: AdapterEngine) -> Self {
+        Roved { method, params: filter.params(), adapt: adapt.clone(), text: None, adapters: None, engine, state: RovedState::default() }
     }
 
     /// Takes F_L(l) (`dim` values, the backbone's embedding size): makes the
@@ -128,7 +138,7 @@ impl Roved {
                 invdyn_hidden: self.adapt.invdyn_hidden,
                 residual: self.adapt.residual,
             };
-            let params = AdapterParams { lr: self.adapt.lr, invdyn_weight: self.adapt.invdyn_weight, temperature: self.adapt.temperature };
+            let params = AdapterParams { lr: self.adapt.lr, invdyn_weight: self.adapt.invdyn_weight, temperature: self.adapt.temperature, engine: self.engine };
             let mut a = Adapters::new(&params, shape)?;
             if !self.adapt.init_from.is_empty() {
                 let dir = Path::new(&self.adapt.init_from).join("checkpoints").join("final");

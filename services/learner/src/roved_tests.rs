@@ -352,7 +352,7 @@ fn wrong_vle_labels_the_reward_model_does_not_fit_leave_training_when_it_refilte
     // (refilter_every, wrong labels still trained on, right labels trained on)
     let mut outcome = Vec::new();
     for every in [300, 20] {
-        let mut roved = Roved::new(Method::Roved, &FilterConfig::default(), &AdaptConfig::default());
+        let mut roved = Roved::new(Method::Roved, &FilterConfig::default(), &AdaptConfig::default(), roved_vle::adapters::AdapterEngine::Fused);
         for v in &vle {
             roved.add_vle_pair(*v);
         }

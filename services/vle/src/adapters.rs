@@ -1,6 +1,6 @@
 //! The VLE's trainable adapters (paper Sec. IV-B): G_L on the frozen text
 //! embedding F_L(l), G_I on each frozen frame embedding F_I(o_t), and the
-//! inverse-dynamics head f, trained with candle's autograd on
+//! inverse-dynamics head f, trained on
 //!
 //! - the Bradley-Terry loss (Eq. 1-2) of oracle-labelled pairs, whose
 //!   logits are the segments' VLE returns `R_i = sum_t r_t` (Eq. 5) divided
@@ -13,16 +13,23 @@
 //! `128 -> 64 -> action` with ReLU (Sec. V-A); Adam, lr 3e-4. The frozen
 //! backbone is never touched: its embeddings are inputs.
 //!
+//! Two engines compute the same step ([`AdapterEngine`], the learner's
+//! `compute.engine`): hand-written passes on `roved_nn`'s fused MLPs
+//! (`fused`, the default) and candle's autograd (`autograd`). The tests
+//! below compare their gradients, and candle's with finite differences.
+//!
 //! The residual form (`adapt.residual`, not in the paper) is
 //! `G(x) = x + MLP(x)` with the MLP's last layer started at zero, its
 //! output of the backbone's size: at the start the adapted reward (Eq. 5)
 //! is the frozen one (Eq. 3), and training moves it from there instead of
 //! from a random mapping.
 
-use candle_core::{DType, Device, Result, Tensor, D};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
-use roved_nn::bt::bt_loss;
-use roved_nn::{Activation, Mlp};
+mod autograd;
+mod fused;
+
+use autograd::CandleNets;
+use candle_core::{Result, Tensor};
+use fused::FusedNets;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -61,8 +68,19 @@ pub struct TransitionBatch<'a> {
     pub actions: &'a [f32],
 }
 
+/// Which code computes the adapters' training step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum AdapterEngine {
+    /// Hand-written forward and backward passes on fused CPU MLPs and an
+    /// in-place Adam.
+    #[default]
+    Fused,
+    /// candle's autograd and AdamW (CPU).
+    Candle,
+}
+
 /// How the adapters learn (`adapt.lr`, `adapt.invdyn_weight`,
-/// `adapt.temperature`).
+/// `adapt.temperature`) and on which engine.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdapterParams {
     pub lr: f64,
@@ -70,11 +88,12 @@ pub struct AdapterParams {
     pub invdyn_weight: f64,
     /// The Bradley-Terry logits are the VLE returns divided by this.
     pub temperature: f64,
+    pub engine: AdapterEngine,
 }
 
 impl Default for AdapterParams {
     fn default() -> Self {
-        AdapterParams { lr: 3e-4, invdyn_weight: 1.0, temperature: 1.0 }
+        AdapterParams { lr: 3e-4, invdyn_weight: 1.0, temperature: 1.0, engine: AdapterEngine::Fused }
     }
 }
 
@@ -86,15 +105,15 @@ pub struct AdaptStats {
     pub steps: u64,
 }
 
+enum Nets {
+    Fused(Box<FusedNets>),
+    Candle(Box<CandleNets>),
+}
+
 pub struct Adapters {
     shape: AdapterShape,
     cfg: AdapterParams,
-    device: Device,
-    vars: VarMap,
-    g_l: Mlp,
-    g_i: Mlp,
-    f: Mlp,
-    opt: AdamW,
+    nets: Nets,
     steps: u64,
 }
 
@@ -102,30 +121,34 @@ pub struct Adapters {
 pub const WEIGHTS_FILE: &str = "adapters.safetensors";
 pub const SHAPE_FILE: &str = "adapters.json";
 
+/// Parameter names start with this; the fused engine's optimizer state
+/// with [`OPTIMIZER_PREFIX`].
+const PARAMS_PREFIX: &str = "adapt.";
+const OPTIMIZER_PREFIX: &str = "adam.adapt.";
+
+fn invalid(message: String) -> candle_core::Error {
+    candle_core::Error::Msg(message)
+}
+
 impl Adapters {
     pub fn new(cfg: &AdapterParams, shape: AdapterShape) -> Result<Self> {
-        let device = Device::Cpu;
-        let vars = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vars, DType::F32, &device);
-        let g_l = Mlp::new(vb.pp("g_l"), shape.text_dim, shape.hidden, 1, shape.out, Activation::Relu, Activation::Identity)?;
-        let g_i = Mlp::new(vb.pp("g_i"), shape.image_dim, shape.hidden, 1, shape.out, Activation::Relu, Activation::Identity)?;
-        let f = Mlp::new(vb.pp("f"), 2 * shape.out, shape.invdyn_hidden, 1, shape.act_dim, Activation::Relu, Activation::Identity)?;
-        if shape.residual {
-            if shape.text_dim != shape.image_dim || shape.out != shape.image_dim {
-                return Err(candle_core::Error::Msg(format!(
-                    "residual adapters need equal text ({}), image ({}) and output ({}) sizes",
-                    shape.text_dim, shape.image_dim, shape.out
-                )));
-            }
-            // The last layers at zero: G_L and G_I start as the identity.
-            let data = vars.data().lock().map_err(|_| candle_core::Error::Msg("adapter variables poisoned".into()))?;
-            for name in ["g_l.l1.weight", "g_l.l1.bias", "g_i.l1.weight", "g_i.l1.bias"] {
-                let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no adapter variable {name}")))?;
-                var.set(&var.as_tensor().zeros_like()?)?;
-            }
+        let sizes = [shape.text_dim, shape.image_dim, shape.act_dim, shape.hidden, shape.out, shape.invdyn_hidden];
+        if sizes.contains(&0) {
+            return Err(invalid(format!("adapter sizes must be positive: {shape:?}")));
         }
-        let opt = AdamW::new(vars.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() })?;
-        Ok(Adapters { shape, cfg: *cfg, device, vars, g_l, g_i, f, opt, steps: 0 })
+        if shape.residual && (shape.text_dim != shape.image_dim || shape.out != shape.image_dim) {
+            return Err(invalid(format!(
+                "residual adapters need equal text ({}), image ({}) and output ({}) sizes",
+                shape.text_dim, shape.image_dim, shape.out
+            )));
+        }
+        // Both engines start from candle's initialisation.
+        let candle = CandleNets::new(cfg, &shape)?;
+        let nets = match cfg.engine {
+            AdapterEngine::Fused => Nets::Fused(Box::new(FusedNets::from_varmap(&candle.vars, &shape, cfg)?)),
+            AdapterEngine::Candle => Nets::Candle(Box::new(candle)),
+        };
+        Ok(Adapters { shape, cfg: *cfg, nets, steps: 0 })
     }
 
     pub fn shape(&self) -> &AdapterShape {
@@ -136,95 +159,107 @@ impl Adapters {
         self.steps
     }
 
-    /// G(x): the MLP's output, plus `x` in the residual form.
-    fn adapt(&self, net: &Mlp, x: &Tensor) -> Result<Tensor> {
-        let y = net.forward(x)?;
-        if self.shape.residual {
-            y + x
-        } else {
-            Ok(y)
+    fn check_text(&self, text: &[f32]) -> Result<()> {
+        match text.len() == self.shape.text_dim {
+            true => Ok(()),
+            false => Err(invalid(format!("the sentence embedding has {} values, the adapters take {}", text.len(), self.shape.text_dim))),
         }
-    }
-
-    fn normalised(x: &Tensor) -> Result<Tensor> {
-        let norm = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(1e-12, f64::MAX)?;
-        x.broadcast_div(&norm)
-    }
-
-    /// Eq. 5 as a tensor: the cosine of G_L(text) with G_I of each row of
-    /// `frames` (`[n, image_dim]`), `[n]`.
-    fn cosines(&self, frames: &Tensor, text: &Tensor) -> Result<Tensor> {
-        let t = Self::normalised(&self.adapt(&self.g_l, text)?)?;
-        let f = Self::normalised(&self.adapt(&self.g_i, frames)?)?;
-        f.matmul(&t.t()?)?.squeeze(1)
-    }
-
-    fn text(&self, text: &[f32]) -> Result<Tensor> {
-        Tensor::from_slice(text, (1, self.shape.text_dim), &self.device)
     }
 
     /// Eq. 5: the adapted VLE reward of each of `frames` (`n x image_dim`)
     /// for the task sentence's embedding `text`.
     pub fn rewards(&self, frames: &[f32], text: &[f32]) -> Result<Vec<f32>> {
-        let n = frames.len() / self.shape.image_dim;
+        self.check_text(text)?;
+        let d = self.shape.image_dim;
+        if !frames.len().is_multiple_of(d) {
+            return Err(invalid(format!("{} frame values are not rows of {d}", frames.len())));
+        }
+        let n = frames.len() / d;
         if n == 0 {
             return Ok(vec![]);
         }
-        let x = Tensor::from_slice(frames, (n, self.shape.image_dim), &self.device)?;
-        self.cosines(&x, &self.text(text)?)?.to_vec1()
+        match &self.nets {
+            Nets::Fused(f) => Ok(f.rewards(frames, n, text)),
+            Nets::Candle(c) => c.rewards(frames, n, text),
+        }
     }
 
-    /// The step's loss: Bradley-Terry on the VLE returns of `pairs` plus,
-    /// with `transitions`, the weighted inverse-dynamics loss; also the two
-    /// parts.
-    fn loss(&self, text: &[f32], pairs: Option<&PairBatch>, transitions: Option<&TransitionBatch>) -> Result<(Tensor, f32, f32)> {
-        let mut total = Tensor::zeros((), DType::F32, &self.device)?;
-        let (mut pref, mut inv) = (0.0, 0.0);
-        if let Some(p) = pairs.filter(|p| !p.right_mass.is_empty()) {
-            let b = p.right_mass.len();
-            let x = Tensor::from_slice(p.frames, (b * 2 * p.seg_len, self.shape.image_dim), &self.device)?;
-            let returns = (self.cosines(&x, &self.text(text)?)?.reshape((b, 2, p.seg_len))?.sum(2)? / self.cfg.temperature)?;
-            let l = bt_loss(&returns, &Tensor::from_slice(p.right_mass, b, &self.device)?)?;
-            pref = l.to_scalar::<f32>()?;
-            total = (total + l)?;
+    /// The parts of a step that have data, checked against the shape.
+    fn batches<'a, 'b>(
+        &self,
+        pairs: Option<&'a PairBatch<'b>>,
+        transitions: Option<&'a TransitionBatch<'b>>,
+    ) -> Result<(Option<&'a PairBatch<'b>>, Option<&'a TransitionBatch<'b>>)> {
+        let (d, a) = (self.shape.image_dim, self.shape.act_dim);
+        let pairs = pairs.filter(|p| !p.right_mass.is_empty());
+        if let Some(p) = pairs {
+            let want = p.right_mass.len() * 2 * p.seg_len * d;
+            if p.seg_len == 0 || p.frames.len() != want {
+                return Err(invalid(format!("{} pairs of {}-frame segments need {want} frame values, got {}", p.right_mass.len(), p.seg_len, p.frames.len())));
+            }
         }
-        if let Some(t) = transitions.filter(|t| !t.actions.is_empty()) {
-            let n = t.actions.len() / self.shape.act_dim;
-            let d = self.shape.image_dim;
-            let now = self.adapt(&self.g_i, &Tensor::from_slice(t.now, (n, d), &self.device)?)?;
-            let next = self.adapt(&self.g_i, &Tensor::from_slice(t.next, (n, d), &self.device)?)?;
-            let predicted = self.f.forward(&Tensor::cat(&[&now, &next], 1)?)?;
-            let a = Tensor::from_slice(t.actions, (n, self.shape.act_dim), &self.device)?;
-            let l = (predicted - a)?.sqr()?.sum(1)?.mean_all()?;
-            inv = l.to_scalar::<f32>()?;
-            total = (total + (l * self.cfg.invdyn_weight)?)?;
+        let transitions = transitions.filter(|t| !t.actions.is_empty());
+        if let Some(t) = transitions {
+            let n = t.actions.len() / a;
+            if t.actions.len() != n * a || t.now.len() != n * d || t.next.len() != n * d {
+                return Err(invalid(format!(
+                    "transitions: {} action, {} and {} frame values are not {n} rows of {a} and {d}",
+                    t.actions.len(),
+                    t.now.len(),
+                    t.next.len()
+                )));
+            }
         }
-        Ok((total, pref, inv))
+        Ok((pairs, transitions))
     }
 
-    /// One Adam step on the loss of [`Adapters::loss`].
+    /// One Adam step on the Bradley-Terry loss of `pairs` plus, with
+    /// `transitions`, the weighted inverse-dynamics loss. Nothing without
+    /// data; an error, changing nothing, where the sizes disagree with the
+    /// shape.
     pub fn step(&mut self, text: &[f32], pairs: Option<&PairBatch>, transitions: Option<&TransitionBatch>) -> Result<AdaptStats> {
-        let (total, pref_loss, invdyn_loss) = self.loss(text, pairs, transitions)?;
-        if pairs.is_some_and(|p| !p.right_mass.is_empty()) || transitions.is_some_and(|t| !t.actions.is_empty()) {
-            self.opt.backward_step(&total)?;
-            self.steps += 1;
+        self.check_text(text)?;
+        let (pairs, transitions) = self.batches(pairs, transitions)?;
+        if pairs.is_none() && transitions.is_none() {
+            return Ok(AdaptStats { steps: self.steps, ..AdaptStats::default() });
         }
+        let (pref_loss, invdyn_loss) = match &mut self.nets {
+            Nets::Fused(f) => f.step(&self.cfg, text, pairs, transitions),
+            Nets::Candle(c) => c.step(&self.cfg, text, pairs, transitions)?,
+        };
+        self.steps += 1;
         Ok(AdaptStats { pref_loss, invdyn_loss, steps: self.steps })
     }
 
     /// Every parameter, named `adapt.<net>.l<i>.weight/bias`.
-    pub fn tensors(&self) -> Result<HashMap<String, Tensor>> {
+    fn params(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
-        roved_nn::snapshot::insert_prefixed(&self.vars, "adapt.", &mut out)?;
+        match &self.nets {
+            Nets::Fused(f) => out.extend(f.params(PARAMS_PREFIX)?),
+            Nets::Candle(c) => c.params(PARAMS_PREFIX, &mut out)?,
+        }
         Ok(out)
     }
 
-    /// Sets every parameter from `t` (names as [`Adapters::tensors`]).
-    pub fn set_tensors(&mut self, t: &HashMap<String, Tensor>) -> Result<()> {
-        for (var, value) in roved_nn::snapshot::stage_prefixed(&self.vars, "adapt.", t, &self.device)? {
-            var.set(&value)?;
+    /// Every parameter, named `adapt.<net>.l<i>.weight/bias`, and for the
+    /// fused engine its optimizer state (`adam.adapt.<net>.m/v/t`): what a
+    /// checkpoint keeps.
+    pub fn tensors(&self) -> Result<HashMap<String, Tensor>> {
+        let mut out = self.params()?;
+        if let Nets::Fused(f) = &self.nets {
+            out.extend(f.optimizer(OPTIMIZER_PREFIX)?);
         }
-        Ok(())
+        Ok(out)
+    }
+
+    /// Sets every parameter from `t` (names as [`Adapters::tensors`]), and
+    /// the fused engine's optimizer state where `t` has it (else its
+    /// moments start afresh, as candle's always do).
+    pub fn set_tensors(&mut self, t: &HashMap<String, Tensor>) -> Result<()> {
+        match &mut self.nets {
+            Nets::Fused(f) => f.set(PARAMS_PREFIX, OPTIMIZER_PREFIX, t),
+            Nets::Candle(c) => c.set(PARAMS_PREFIX, t),
+        }
     }
 
     /// The adapters saved in `dir` by [`Adapters::save`], whatever their
@@ -243,7 +278,7 @@ impl Adapters {
         let path = dir.join(SHAPE_FILE);
         std::fs::write(&path, shape).map_err(|e| io_error(&path, e))?;
         let path = dir.join(WEIGHTS_FILE);
-        let tensors = self.tensors().map_err(|e| io_error(&path, e))?;
+        let tensors = self.params().map_err(|e| io_error(&path, e))?;
         candle_core::safetensors::save(&tensors, &path).map_err(|e| io_error(&path, e))
     }
 
@@ -260,7 +295,7 @@ impl Adapters {
 
     fn load_weights(&mut self, dir: &Path) -> std::result::Result<(), AdapterFileError> {
         let path = dir.join(WEIGHTS_FILE);
-        let tensors = candle_core::safetensors::load(&path, &self.device).map_err(|e| io_error(&path, e))?;
+        let tensors = candle_core::safetensors::load(&path, &candle_core::Device::Cpu).map_err(|e| io_error(&path, e))?;
         self.set_tensors(&tensors).map_err(|e| io_error(&path, e))
     }
 }
@@ -292,7 +327,10 @@ pub enum AdapterFileError {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Device;
     use rand::{Rng, SeedableRng};
+
+    const ENGINES: [AdapterEngine; 2] = [AdapterEngine::Fused, AdapterEngine::Candle];
 
     fn shape() -> AdapterShape {
         AdapterShape { backbone: "test".into(), text_dim: 6, image_dim: 5, act_dim: 2, hidden: 8, out: 4, invdyn_hidden: 3, residual: false }
@@ -302,28 +340,105 @@ mod tests {
         AdapterShape { text_dim: 5, out: 5, residual: true, ..shape() }
     }
 
+    fn on(engine: AdapterEngine) -> AdapterParams {
+        AdapterParams { engine, ..AdapterParams::default() }
+    }
+
     fn random(rng: &mut impl Rng, n: usize) -> Vec<f32> {
         (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect()
     }
 
+    /// Parameters from a seeded generator (candle's own initialisation is
+    /// not seeded), so that no comparison meets a ReLU kink by chance.
+    fn seed_weights(a: &mut Adapters, rng: &mut impl Rng) {
+        let sorted: std::collections::BTreeMap<String, Tensor> = a.params().unwrap().into_iter().collect();
+        let seeded: HashMap<String, Tensor> =
+            sorted.into_iter().map(|(k, t)| (k, Tensor::from_vec(random(rng, t.elem_count()), t.shape(), &Device::Cpu).unwrap())).collect();
+        a.set_tensors(&seeded).unwrap();
+    }
+
+    /// `x -> relu(x W0^T + b0) W1^T + b1` of one row, from the named tensors.
+    fn by_hand(t: &HashMap<String, Tensor>, net: &str, x: &[f32]) -> Vec<f32> {
+        let get = |k: &str| -> (Vec<f32>, usize) {
+            let v = &t[&format!("adapt.{net}.{k}")];
+            (v.flatten_all().unwrap().to_vec1().unwrap(), v.dims()[0])
+        };
+        let layer = |x: &[f32], l: usize, relu: bool| -> Vec<f32> {
+            let ((w, o), (b, _)) = (get(&format!("l{l}.weight")), get(&format!("l{l}.bias")));
+            (0..o)
+                .map(|r| {
+                    let y = b[r] + w[r * x.len()..(r + 1) * x.len()].iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
+                    if relu {
+                        y.max(0.0)
+                    } else {
+                        y
+                    }
+                })
+                .collect()
+        };
+        layer(&layer(x, 0, true), 1, false)
+    }
+
     #[test]
     fn rewards_are_cosines_of_the_adapted_embeddings() {
-        let a = Adapters::new(&AdapterParams::default(), shape()).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let (text, frames) = (random(&mut rng, 6), random(&mut rng, 15));
-        let r = a.rewards(&frames, &text).unwrap();
-        // By hand: G_L(text) and G_I(frame) through the same layers.
-        let t = a.g_l.forward(&Tensor::from_slice(&text, (1, 6), &Device::Cpu).unwrap()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        for (i, &ri) in r.iter().enumerate() {
-            let x = Tensor::from_slice(&frames[i * 5..(i + 1) * 5], (1, 5), &Device::Cpu).unwrap();
-            let g = a.g_i.forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let cos = roved_pref::vle::rewards(&g, &t).unwrap()[0];
-            assert!((ri - cos).abs() < 1e-5, "{ri} vs {cos}");
+        for engine in ENGINES {
+            let mut a = Adapters::new(&on(engine), shape()).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+            seed_weights(&mut a, &mut rng);
+            let (text, frames) = (random(&mut rng, 6), random(&mut rng, 15));
+            let r = a.rewards(&frames, &text).unwrap();
+            let t = a.params().unwrap();
+            let u = by_hand(&t, "g_l", &text);
+            assert_eq!(r.len(), 3);
+            for (i, &ri) in r.iter().enumerate() {
+                let g = by_hand(&t, "g_i", &frames[i * 5..(i + 1) * 5]);
+                let cos = roved_pref::vle::rewards(&g, &u).unwrap()[0];
+                assert!((ri - cos).abs() < 1e-5, "{engine:?}: {ri} vs {cos}");
+            }
         }
     }
 
-    /// The loss at a perturbed value of one parameter.
-    fn loss_with(a: &Adapters, name: &str, index: usize, delta: f32, text: &[f32], p: &PairBatch, t: &TransitionBatch) -> f32 {
+    /// A step's data: pairs (with a tie) and transitions.
+    struct Data {
+        text: Vec<f32>,
+        frames: Vec<f32>,
+        y: Vec<f32>,
+        now: Vec<f32>,
+        next: Vec<f32>,
+        actions: Vec<f32>,
+    }
+
+    impl Data {
+        fn new(s: &AdapterShape, rng: &mut impl Rng) -> Data {
+            let (td, d, ad) = (s.text_dim, s.image_dim, s.act_dim);
+            Data {
+                text: random(rng, td),
+                frames: random(rng, 3 * 2 * 4 * d),
+                y: vec![1.0, 0.0, 0.5],
+                now: random(rng, 7 * d),
+                next: random(rng, 7 * d),
+                actions: random(rng, 7 * ad),
+            }
+        }
+
+        fn pairs(&self) -> PairBatch<'_> {
+            PairBatch { frames: &self.frames, right_mass: &self.y, seg_len: 4 }
+        }
+
+        fn transitions(&self) -> TransitionBatch<'_> {
+            TransitionBatch { now: &self.now, next: &self.next, actions: &self.actions }
+        }
+    }
+
+    fn candle(a: &Adapters) -> &CandleNets {
+        match &a.nets {
+            Nets::Candle(c) => c,
+            Nets::Fused(_) => panic!("not the candle engine"),
+        }
+    }
+
+    /// The loss at a perturbed value of one parameter (candle engine).
+    fn loss_with(a: &Adapters, name: &str, index: usize, delta: f32, d: &Data) -> f32 {
         let mut all = a.tensors().unwrap();
         let orig = all[name].clone();
         let mut v = orig.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -331,120 +446,223 @@ mod tests {
         all.insert(name.to_string(), Tensor::from_vec(v, orig.shape(), &Device::Cpu).unwrap());
         let mut b = Adapters::new(&a.cfg, a.shape.clone()).unwrap();
         b.set_tensors(&all).unwrap();
-        b.loss(text, Some(p), Some(t)).unwrap().0.to_scalar::<f32>().unwrap()
+        candle(&b).loss(&a.cfg, &d.text, Some(&d.pairs()), Some(&d.transitions())).unwrap().0.to_scalar::<f32>().unwrap()
+    }
+
+    /// candle's gradients of `d`'s losses (as `a`'s named parameters).
+    fn candle_gradients(a: &Adapters, pairs: Option<&PairBatch>, trans: Option<&TransitionBatch>, text: &[f32]) -> HashMap<String, Vec<f32>> {
+        let c = candle(a);
+        let (loss, _, _) = c.loss(&a.cfg, text, pairs, trans).unwrap();
+        let grads = loss.backward().unwrap();
+        let vars = c.vars.data().lock().unwrap();
+        vars.iter()
+            .map(|(k, v)| {
+                let g = grads.get(v.as_tensor()).map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap()).unwrap_or_else(|| vec![0.0; v.elem_count()]);
+                (format!("adapt.{k}"), g)
+            })
+            .collect()
     }
 
     #[test]
-    fn the_gradients_of_both_losses_are_the_finite_differences() {
+    fn candles_gradients_of_both_losses_are_the_finite_differences() {
         for (s, seed) in [(shape(), 2), (residual_shape(), 3)] {
-            gradients_match_finite_differences(s, seed);
+            let cfg = AdapterParams { invdyn_weight: 0.7, temperature: 0.5, engine: AdapterEngine::Candle, ..AdapterParams::default() };
+            let mut a = Adapters::new(&cfg, s).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            seed_weights(&mut a, &mut rng);
+            let d = Data::new(&a.shape, &mut rng);
+            let grads = candle_gradients(&a, Some(&d.pairs()), Some(&d.transitions()), &d.text);
+            // Small enough that no ReLU kink lies within the step here (at
+            // 1e-2 one did for the residual form: the differences of one
+            // hidden unit's weights changed with the step), large enough
+            // for f32.
+            let h = 1e-3f32;
+            let mut checked = 0;
+            for name in ["g_l.l0.weight", "g_l.l1.bias", "g_i.l0.weight", "g_i.l1.weight", "f.l0.weight", "f.l1.bias"] {
+                let name = format!("adapt.{name}");
+                let g = &grads[&name];
+                for index in [0, g.len() / 2, g.len() - 1] {
+                    let fd = (loss_with(&a, &name, index, h, &d) - loss_with(&a, &name, index, -h, &d)) / (2.0 * h);
+                    assert!(
+                        (fd - g[index]).abs() < 2e-3 + 2e-2 * fd.abs(),
+                        "{name}[{index}] (residual {}): autograd {} vs finite difference {fd}",
+                        a.shape.residual,
+                        g[index]
+                    );
+                    checked += 1;
+                }
+            }
+            assert_eq!(checked, 18);
         }
     }
 
-    fn gradients_match_finite_differences(s: AdapterShape, seed: u64) {
-        let (td, d, ad) = (s.text_dim, s.image_dim, s.act_dim);
-        let cfg = AdapterParams { invdyn_weight: 0.7, temperature: 0.5, ..AdapterParams::default() };
-        let mut a = Adapters::new(&cfg, s).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        // Weights from a seeded generator (candle's own initialisation is
-        // not seeded), so that no run meets a ReLU kink within the step.
-        let sorted: std::collections::BTreeMap<String, Tensor> = a.tensors().unwrap().into_iter().collect();
-        let seeded: HashMap<String, Tensor> = sorted
-            .into_iter()
-            .map(|(k, t)| {
-                let v = random(&mut rng, t.elem_count());
-                (k, Tensor::from_vec(v, t.shape(), &Device::Cpu).unwrap())
-            })
-            .collect();
-        a.set_tensors(&seeded).unwrap();
-        let text = random(&mut rng, td);
-        let frames = random(&mut rng, 3 * 2 * 4 * d);
-        let pairs = PairBatch { frames: &frames, right_mass: &[1.0, 0.0, 0.5], seg_len: 4 };
-        let (now, next, actions) = (random(&mut rng, 7 * d), random(&mut rng, 7 * d), random(&mut rng, 7 * ad));
-        let trans = TransitionBatch { now: &now, next: &next, actions: &actions };
-        let (loss, _, _) = a.loss(&text, Some(&pairs), Some(&trans)).unwrap();
-        let grads = loss.backward().unwrap();
-        let vars = a.vars.data().lock().unwrap().clone();
-        // Small enough that no ReLU kink lies within the step here (at
-        // 1e-2 one did for the residual form: the differences of one hidden
-        // unit's weights changed with the step), large enough for f32.
-        let h = 1e-3f32;
-        let mut checked = 0;
-        for name in ["g_l.l0.weight", "g_l.l1.bias", "g_i.l0.weight", "g_i.l1.weight", "f.l0.weight", "f.l1.bias"] {
-            let g = grads.get(vars[name].as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            for index in [0, g.len() / 2, g.len() - 1] {
-                let fd = (loss_with(&a, &format!("adapt.{name}"), index, h, &text, &pairs, &trans)
-                    - loss_with(&a, &format!("adapt.{name}"), index, -h, &text, &pairs, &trans))
-                    / (2.0 * h);
-                assert!(
-                    (fd - g[index]).abs() < 2e-3 + 2e-2 * fd.abs(),
-                    "{name}[{index}] (residual {}): autograd {} vs finite difference {fd}",
-                    a.shape.residual,
-                    g[index]
-                );
-                checked += 1;
+    #[test]
+    fn the_fused_gradients_and_losses_are_candles_autograd_ones() {
+        for (s, seed) in [(shape(), 5), (residual_shape(), 6)] {
+            let cfg = AdapterParams { invdyn_weight: 0.7, temperature: 0.5, ..AdapterParams::default() };
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut c = Adapters::new(&AdapterParams { engine: AdapterEngine::Candle, ..cfg }, s.clone()).unwrap();
+            seed_weights(&mut c, &mut rng);
+            let mut f = Adapters::new(&cfg, s.clone()).unwrap();
+            f.set_tensors(&c.params().unwrap()).unwrap();
+            let d = Data::new(&s, &mut rng);
+            let (p, t) = (d.pairs(), d.transitions());
+            // Both parts, pairs alone, transitions alone.
+            for (pairs, trans) in [(Some(&p), Some(&t)), (Some(&p), None), (None, Some(&t))] {
+                let want = candle_gradients(&c, pairs, trans, &d.text);
+                let (_, want_pref, want_inv) = candle(&c).loss(&cfg, &d.text, pairs, trans).unwrap();
+                let Nets::Fused(nets) = &mut f.nets else { panic!("not the fused engine") };
+                let (pref, inv) = nets.gradients(&cfg, &d.text, pairs, trans);
+                let case = format!("residual {}, pairs {}, transitions {}", s.residual, pairs.is_some(), trans.is_some());
+                assert!((pref - want_pref).abs() < 1e-5 && (inv - want_inv).abs() < 1e-5, "{case}: losses {pref} {inv} vs {want_pref} {want_inv}");
+                // The gradients in the fused layout: weight, then bias, per layer.
+                let [gl, gi, gf] = nets.last_gradients();
+                for (net, got) in [("g_l", gl), ("g_i", gi), ("f", gf)] {
+                    let want: Vec<f32> =
+                        (0..2).flat_map(|l| ["weight", "bias"].map(|k| format!("adapt.{net}.l{l}.{k}"))).flat_map(|k| want[&k].clone()).collect();
+                    assert_eq!(got.len(), want.len(), "{case}: {net}");
+                    let scale = want.iter().fold(1e-6f32, |m, x| m.max(x.abs()));
+                    let err = got.iter().zip(&want).fold(0f32, |m, (a, b)| m.max((a - b).abs())) / scale;
+                    assert!(err < 1e-4, "{case}: {net} gradient differs by {err} of its largest");
+                }
             }
         }
-        assert_eq!(checked, 18);
+    }
+
+    #[test]
+    fn both_engines_train_alike_from_the_same_weights() {
+        let cfg = AdapterParams { lr: 1e-2, ..AdapterParams::default() };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut c = Adapters::new(&AdapterParams { engine: AdapterEngine::Candle, ..cfg }, shape()).unwrap();
+        seed_weights(&mut c, &mut rng);
+        let mut f = Adapters::new(&cfg, shape()).unwrap();
+        f.set_tensors(&c.params().unwrap()).unwrap();
+        let d = Data::new(&shape(), &mut rng);
+        let frames = random(&mut rng, 20 * 5);
+        for _ in 0..20 {
+            let sc = c.step(&d.text, Some(&d.pairs()), Some(&d.transitions())).unwrap();
+            let sf = f.step(&d.text, Some(&d.pairs()), Some(&d.transitions())).unwrap();
+            assert!((sc.pref_loss - sf.pref_loss).abs() < 1e-3 && (sc.invdyn_loss - sf.invdyn_loss).abs() < 1e-3, "{sc:?} vs {sf:?}");
+            assert_eq!(sc.steps, sf.steps);
+        }
+        let (rc, rf) = (c.rewards(&frames, &d.text).unwrap(), f.rewards(&frames, &d.text).unwrap());
+        for (x, y) in rc.iter().zip(&rf) {
+            assert!((x - y).abs() < 1e-3, "{rc:?} vs {rf:?}");
+        }
     }
 
     #[test]
     fn training_on_labelled_pairs_ranks_them_and_inverse_dynamics_learns_the_action() {
-        let s = AdapterShape { text_dim: 3, image_dim: 3, act_dim: 1, ..shape() };
-        let cfg = AdapterParams { lr: 1e-2, ..AdapterParams::default() };
-        let mut a = Adapters::new(&cfg, s).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let text = [1.0, 0.0, 0.0];
-        // Frames whose first coordinate is the progress: the right segment
-        // is preferred when its frames are further on.
-        let (mut frames, mut y) = (Vec::new(), Vec::new());
-        for _ in 0..16 {
-            let (l, r): (f32, f32) = (rng.gen_range(0.0..1.0), rng.gen_range(0.0..1.0));
-            for p in [l, r] {
-                for _ in 0..4 {
-                    frames.extend([p, rng.gen_range(-0.1..0.1), rng.gen_range(-0.1..0.1)]);
+        for engine in ENGINES {
+            let s = AdapterShape { text_dim: 3, image_dim: 3, act_dim: 1, ..shape() };
+            let cfg = AdapterParams { lr: 1e-2, engine, ..AdapterParams::default() };
+            let mut a = Adapters::new(&cfg, s).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            let text = [1.0, 0.0, 0.0];
+            // Frames whose first coordinate is the progress: the right
+            // segment is preferred when its frames are further on.
+            let (mut frames, mut y) = (Vec::new(), Vec::new());
+            for _ in 0..16 {
+                let (l, r): (f32, f32) = (rng.gen_range(0.0..1.0), rng.gen_range(0.0..1.0));
+                for p in [l, r] {
+                    for _ in 0..4 {
+                        frames.extend([p, rng.gen_range(-0.1..0.1), rng.gen_range(-0.1..0.1)]);
+                    }
                 }
+                y.push(if r > l { 1.0 } else { 0.0 });
             }
-            y.push(if r > l { 1.0 } else { 0.0 });
+            // The action is the change of the second coordinate.
+            let now = random(&mut rng, 32 * 3);
+            let acts: Vec<f32> = (0..32).map(|_| rng.gen_range(-0.5..0.5)).collect();
+            let next: Vec<f32> = now.chunks(3).zip(&acts).flat_map(|(c, a)| [c[0], c[1] + a, c[2]]).collect();
+            let pairs = PairBatch { frames: &frames, right_mass: &y, seg_len: 4 };
+            let trans = TransitionBatch { now: &now, next: &next, actions: &acts };
+            let first = a.step(&text, Some(&pairs), Some(&trans)).unwrap();
+            let mut last = first;
+            for _ in 0..300 {
+                last = a.step(&text, Some(&pairs), Some(&trans)).unwrap();
+            }
+            assert!(last.pref_loss < 0.5 * first.pref_loss, "{engine:?}: {first:?} -> {last:?}");
+            assert!(last.invdyn_loss < 0.5 * first.invdyn_loss, "{engine:?}: {first:?} -> {last:?}");
+            assert_eq!(last.steps, 301);
         }
-        // The action is the change of the second coordinate.
-        let now = random(&mut rng, 32 * 3);
-        let acts: Vec<f32> = (0..32).map(|_| rng.gen_range(-0.5..0.5)).collect();
-        let next: Vec<f32> = now.chunks(3).zip(&acts).flat_map(|(c, a)| [c[0], c[1] + a, c[2]]).collect();
-        let pairs = PairBatch { frames: &frames, right_mass: &y, seg_len: 4 };
-        let trans = TransitionBatch { now: &now, next: &next, actions: &acts };
-        let first = a.step(&text, Some(&pairs), Some(&trans)).unwrap();
-        let mut last = first;
-        for _ in 0..300 {
-            last = a.step(&text, Some(&pairs), Some(&trans)).unwrap();
-        }
-        assert!(last.pref_loss < 0.5 * first.pref_loss, "{first:?} -> {last:?}");
-        assert!(last.invdyn_loss < 0.5 * first.invdyn_loss, "{first:?} -> {last:?}");
-        assert_eq!(last.steps, 301);
     }
 
     #[test]
     fn residual_adapters_start_at_the_frozen_vle_and_move_from_it() {
-        let mut a = Adapters::new(&AdapterParams { lr: 1e-2, ..AdapterParams::default() }, residual_shape()).unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        let (text, frames) = (random(&mut rng, 5), random(&mut rng, 2 * 2 * 3 * 5));
-        let frozen = roved_pref::vle::rewards(&frames, &text).unwrap();
-        let start = a.rewards(&frames, &text).unwrap();
-        for (s, f) in start.iter().zip(&frozen) {
-            assert!((s - f).abs() < 1e-6, "{start:?} vs frozen {frozen:?}");
+        for engine in ENGINES {
+            let mut a = Adapters::new(&AdapterParams { lr: 1e-2, engine, ..AdapterParams::default() }, residual_shape()).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+            let (text, frames) = (random(&mut rng, 5), random(&mut rng, 2 * 2 * 3 * 5));
+            let frozen = roved_pref::vle::rewards(&frames, &text).unwrap();
+            let start = a.rewards(&frames, &text).unwrap();
+            for (s, f) in start.iter().zip(&frozen) {
+                assert!((s - f).abs() < 1e-6, "{engine:?}: {start:?} vs frozen {frozen:?}");
+            }
+            // Labels against the frozen ranking: training moves the rewards.
+            let returns: Vec<f32> = frozen.chunks(3).map(|c| c.iter().sum()).collect();
+            let y: Vec<f32> = returns.chunks(2).map(|r| if r[1] > r[0] { 0.0 } else { 1.0 }).collect();
+            let pairs = PairBatch { frames: &frames, right_mass: &y, seg_len: 3 };
+            let first = a.step(&text, Some(&pairs), None).unwrap();
+            let mut last = first;
+            for _ in 0..100 {
+                last = a.step(&text, Some(&pairs), None).unwrap();
+            }
+            assert!(last.pref_loss < first.pref_loss, "{engine:?}: {first:?} -> {last:?}");
+            let moved = a.rewards(&frames, &text).unwrap();
+            assert!(moved.iter().zip(&frozen).any(|(m, f)| (m - f).abs() > 1e-3), "{engine:?}: {moved:?} vs frozen {frozen:?}");
         }
-        // Labels against the frozen ranking: training moves the rewards.
-        let returns: Vec<f32> = frozen.chunks(3).map(|c| c.iter().sum()).collect();
-        let y: Vec<f32> = returns.chunks(2).map(|r| if r[1] > r[0] { 0.0 } else { 1.0 }).collect();
-        let pairs = PairBatch { frames: &frames, right_mass: &y, seg_len: 3 };
-        let first = a.step(&text, Some(&pairs), None).unwrap();
-        let mut last = first;
-        for _ in 0..100 {
-            last = a.step(&text, Some(&pairs), None).unwrap();
+    }
+
+    #[test]
+    fn batches_of_the_wrong_size_are_refused_and_change_nothing() {
+        for engine in ENGINES {
+            let mut a = Adapters::new(&on(engine), shape()).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+            let d = Data::new(&shape(), &mut rng);
+            let before = a.params().unwrap();
+            let short = PairBatch { frames: &d.frames[1..], ..d.pairs() };
+            let e = a.step(&d.text, Some(&short), None).unwrap_err().to_string();
+            assert!(e.contains("3 pairs of 4-frame segments need 120 frame values, got 119"), "{engine:?}: {e}");
+            let odd = TransitionBatch { now: &d.now[..30], ..d.transitions() };
+            let e = a.step(&d.text, None, Some(&odd)).unwrap_err().to_string();
+            assert!(e.contains("not 7 rows of 2 and 5"), "{engine:?}: {e}");
+            let e = a.step(&d.text[..5], Some(&d.pairs()), None).unwrap_err().to_string();
+            assert!(e.contains("sentence embedding has 5 values, the adapters take 6"), "{engine:?}: {e}");
+            assert!(a.rewards(&d.frames[..7], &d.text).unwrap_err().to_string().contains("not rows of 5"));
+            // Empty batches are no step.
+            let none = a.step(&d.text, Some(&PairBatch { frames: &[], right_mass: &[], seg_len: 4 }), None).unwrap();
+            assert_eq!(none.steps, 0);
+            let after = a.params().unwrap();
+            for (k, t) in &before {
+                assert_eq!(t.flatten_all().unwrap().to_vec1::<f32>().unwrap(), after[k].flatten_all().unwrap().to_vec1::<f32>().unwrap(), "{k}");
+            }
         }
-        assert!(last.pref_loss < first.pref_loss, "{first:?} -> {last:?}");
-        let moved = a.rewards(&frames, &text).unwrap();
-        assert!(moved.iter().zip(&frozen).any(|(m, f)| (m - f).abs() > 1e-3), "{moved:?} vs frozen {frozen:?}");
+        let e = Adapters::new(&AdapterParams::default(), AdapterShape { act_dim: 0, ..shape() }).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("adapter sizes must be positive"), "{e}");
+    }
+
+    #[test]
+    fn a_checkpoint_restores_the_fused_optimizer_so_training_goes_on_as_if_unbroken() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut a = Adapters::new(&AdapterParams::default(), shape()).unwrap();
+        let d = Data::new(&shape(), &mut rng);
+        for _ in 0..5 {
+            a.step(&d.text, Some(&d.pairs()), Some(&d.transitions())).unwrap();
+        }
+        let t = a.tensors().unwrap();
+        assert!(t.contains_key("adam.adapt.g_i.m") && t.contains_key("adam.adapt.f.t"), "{:?}", t.keys().collect::<Vec<_>>());
+        let mut b = Adapters::new(&AdapterParams::default(), shape()).unwrap();
+        b.set_tensors(&t).unwrap();
+        let mut fresh = Adapters::new(&AdapterParams::default(), shape()).unwrap();
+        fresh.set_tensors(&a.params().unwrap()).unwrap();
+        for x in [&mut a, &mut b, &mut fresh] {
+            x.step(&d.text, Some(&d.pairs()), Some(&d.transitions())).unwrap();
+        }
+        let frames = random(&mut rng, 10 * 5);
+        let (ra, rb, rf) = (a.rewards(&frames, &d.text).unwrap(), b.rewards(&frames, &d.text).unwrap(), fresh.rewards(&frames, &d.text).unwrap());
+        assert_eq!(ra, rb);
+        assert_ne!(ra, rf, "without its moments the step differs");
     }
 
     #[test]
@@ -461,12 +679,17 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("roved-adapters-{}", std::process::id()));
         let a = Adapters::new(&AdapterParams::default(), shape()).unwrap();
         a.save(&dir).unwrap();
-        let mut b = Adapters::new(&AdapterParams::default(), shape()).unwrap();
-        b.load(&dir).unwrap();
+        let saved = candle_core::safetensors::load(dir.join(WEIGHTS_FILE), &Device::Cpu).unwrap();
+        assert!(saved.keys().all(|k| k.starts_with("adapt.")), "only parameters are saved: {:?}", saved.keys().collect::<Vec<_>>());
+        let (x, t) = ([0.1, 0.2, 0.3, 0.4, 0.5], [1.0, 0.0, 0.0, 0.5, 0.0, 0.0]);
+        for engine in ENGINES {
+            let mut b = Adapters::new(&on(engine), shape()).unwrap();
+            b.load(&dir).unwrap();
+            let (ra, rb) = (a.rewards(&x, &t).unwrap(), b.rewards(&x, &t).unwrap());
+            assert!((ra[0] - rb[0]).abs() < 1e-6, "{engine:?}: {ra:?} vs {rb:?}");
+        }
         let c = Adapters::from_dir(&dir).unwrap();
         assert_eq!(c.shape(), a.shape());
-        let (x, t) = ([0.1, 0.2, 0.3, 0.4, 0.5], [1.0, 0.0, 0.0, 0.5, 0.0, 0.0]);
-        assert_eq!(a.rewards(&x, &t).unwrap(), b.rewards(&x, &t).unwrap());
         assert_eq!(a.rewards(&x, &t).unwrap(), c.rewards(&x, &t).unwrap());
         let mut other = Adapters::new(&AdapterParams::default(), AdapterShape { backbone: "clip-rn50".into(), ..shape() }).unwrap();
         let e = other.load(&dir).unwrap_err().to_string();

@@ -9,6 +9,7 @@ use anyhow::Context;
 use clap::Parser;
 use roved_learner::bench;
 use roved_runtime::config::{Engine, RewardConfig, SacConfig};
+use roved_vle::adapters::AdapterEngine;
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -49,6 +50,11 @@ struct Args {
     /// pairs, and print ms per pair.
     #[arg(long)]
     vle_labels: Option<usize>,
+    /// Time only one step of ROVED's adapters (the `[adapt]` defaults) on
+    /// the fused engine against candle's autograd, in `--rounds` rounds of
+    /// `--reps` steps each, and print ms per step and their ratio.
+    #[arg(long)]
+    adapt_step: bool,
 }
 
 /// Peak f32 FLOP/s of one core: a loop of independent 512-bit (or 256-bit)
@@ -236,8 +242,11 @@ fn main() -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let (sac_cfg, reward_cfg) = (SacConfig::default(), RewardConfig::default());
     anyhow::ensure!(args.rounds > 0, "--rounds must be positive");
+    if args.adapt_step {
+        return adapt_step(&args, threads);
+    }
+    let (sac_cfg, reward_cfg) = (SacConfig::default(), RewardConfig::default());
     let row = bench::OBS_DIM + bench::ACT_DIM;
     let flops = [
         ("sac_update", bench::sac_flops(&sac_cfg, sac_cfg.batch_size)),
@@ -333,5 +342,36 @@ fn main() -> anyhow::Result<()> {
     if let Some(p) = &args.json {
         std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
     }
+    Ok(())
+}
+
+/// `--adapt-step`: both engines in turn each round, so that they meet the
+/// same spell of a shared machine; the ratio is the median of the rounds'.
+fn adapt_step(args: &Args, threads: usize) -> anyhow::Result<()> {
+    let mut fused = bench::AdaptStep::new(AdapterEngine::Fused)?;
+    let mut candle = bench::AdaptStep::new(AdapterEngine::Candle)?;
+    let flops = fused.flops();
+    let (mut f_ms, mut c_ms, mut ratios) = (Vec::new(), Vec::new(), Vec::new());
+    for round in 0..args.rounds {
+        let f = bench::time_it(2, args.reps, || fused.run_once())? * 1e3;
+        let c = bench::time_it(2, args.reps, || candle.run_once())? * 1e3;
+        eprintln!("round {}/{}: fused {f:.2} ms, candle {c:.2} ms", round + 1, args.rounds);
+        f_ms.push(f);
+        c_ms.push(c);
+        ratios.push(f / c);
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (f, c, r) = (median(f_ms), median(c_ms), median(ratios));
+    println!(
+        "adapter step on {threads} thread(s), {:.2} GFLOP: fused {f:.2} ms ({:.1} GFLOP/s), candle {c:.2} ms ({:.1} GFLOP/s); ratio fused / candle {r:.3} (median of {} rounds of {} steps)",
+        flops / 1e9,
+        flops / f / 1e6,
+        flops / c / 1e6,
+        args.rounds,
+        args.reps
+    );
     Ok(())
 }
