@@ -8,9 +8,11 @@
 //! (safetensors of their columns) and `state.json` (step counters, the
 //! feedback rounds' state with a round still outstanding, the oracle budget
 //! seen, entropy statistics, ROVED's VLE pairs and filter statistics;
-//! ROVED's adapters are in `networks.safetensors` too, and the final weights
-//! have `adapters.safetensors` with its shape for transfer). candle's optimizer does not expose its moments, so a run of
-//! engine `candle` restarts them on resume, as after a critic reset.
+//! ROVED's adapters and, for the fused engine, their optimizer's moments are
+//! in `networks.safetensors` too, and the final weights have
+//! `adapters.safetensors` with its shape for transfer). candle's optimizer
+//! does not expose its moments, so a run of engine `candle` restarts them
+//! on resume, as after a critic reset.
 
 use crate::entropy::RunningMeanStd;
 use crate::feedback::FeedbackState;
