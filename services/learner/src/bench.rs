@@ -28,7 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use roved_nn::FusedMlp;
 use roved_proto::{Floats, SegmentRef, Transition};
 use roved_runtime::config::{AdaptConfig, ComputeSection, Engine, FilterConfig, Method, RewardConfig, SacConfig};
-use roved_vle::adapters::{AdapterEngine, AdapterParams, AdapterShape, Adapters, PairBatch, TransitionBatch};
+use roved_vle::adapters::{AdapterEngine, Adapters, PairBatch, TransitionBatch};
 use std::time::Instant;
 
 pub const OBS_DIM: usize = roved_proto::META_WORLD_OBS_DIM;
@@ -240,25 +240,19 @@ pub struct AdaptStep {
 }
 
 impl AdaptStep {
-    /// The `[adapt]` defaults on the own VLE's embeddings, on `engine`.
+    /// The `[adapt]` defaults on the own VLE's embeddings, on `engine`:
+    /// the adapters a `roved` run makes.
     pub fn new(engine: AdapterEngine) -> Result<Self> {
         let cfg = AdaptConfig::default();
         let seg_len = RewardConfig::default().segment_len as usize;
-        let shape = AdapterShape {
-            backbone: "roved".into(),
-            text_dim: VLE_DIM,
-            image_dim: VLE_DIM,
-            act_dim: ACT_DIM,
-            hidden: cfg.hidden,
-            out: cfg.out,
-            invdyn_hidden: cfg.invdyn_hidden,
-            residual: false,
-        };
-        let params = AdapterParams { lr: cfg.lr, invdyn_weight: cfg.invdyn_weight, temperature: cfg.temperature, engine };
         let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let text = random(&mut rng, VLE_DIM);
+        let mut roved = Roved::new(Method::Roved, &FilterConfig::default(), &cfg, engine);
+        roved.set_instruction(text.clone(), "roved", ACT_DIM).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let adapters = roved.take_adapters().ok_or_else(|| candle_core::Error::Msg("method roved made no adapters".into()))?;
         Ok(AdaptStep {
-            adapters: Adapters::new(&params, shape)?,
-            text: random(&mut rng, VLE_DIM),
+            adapters,
+            text,
             frames: random(&mut rng, cfg.pair_batch * 2 * seg_len * VLE_DIM),
             right_mass: (0..cfg.pair_batch).map(|_| rng.gen_range(0..2) as f32).collect(),
             seg_len,

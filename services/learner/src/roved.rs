@@ -164,6 +164,11 @@ impl Roved {
         &self.adapt
     }
 
+    /// The adapters, taken out (for the learner benchmark's adapter step).
+    pub(crate) fn take_adapters(&mut self) -> Option<Adapters> {
+        self.adapters.take()
+    }
+
     pub(crate) fn adapters_mut(&mut self) -> Option<&mut Adapters> {
         self.adapters.as_mut()
     }

@@ -31,8 +31,8 @@ use std::collections::HashMap;
 const MIN_NORM: f32 = 1e-12;
 
 /// The three networks, their optimizers, and the scratch of one step
-/// (reused: once grown to a batch size, steps of that size do not
-/// allocate).
+/// (its per-row buffers are reused: once grown to a batch size, steps of
+/// that size allocate only a few vectors of the adapted width).
 #[derive(Debug, Clone)]
 pub(super) struct FusedNets {
     g_l: FusedMlp,
@@ -73,6 +73,14 @@ fn dims(s: &AdapterShape) -> [Vec<usize>; 3] {
     [FusedMlp::dims(s.text_dim, s.hidden, 1, s.out), FusedMlp::dims(s.image_dim, s.hidden, 1, s.out), FusedMlp::dims(2 * s.out, s.invdyn_hidden, 1, s.act_dim)]
 }
 
+/// `G(x)` from the MLP's output `y`: `y + x` in the residual form, else
+/// `y` as it is.
+fn add_input(residual: bool, y: &mut [f32], x: &[f32]) {
+    if residual {
+        y.iter_mut().zip(x).for_each(|(y, x)| *y += x);
+    }
+}
+
 /// `v / max(|v|, MIN_NORM)` into `unit`; returns the norm used.
 fn normalise(v: &[f32], unit: &mut [f32]) -> f32 {
     let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(MIN_NORM);
@@ -82,10 +90,11 @@ fn normalise(v: &[f32], unit: &mut [f32]) -> f32 {
     n
 }
 
-/// `dL/dv` from `g = dL/dv^` for `v^ = v / n`: `(g - v^ (v^ . g)) / n`, or
-/// `g / n` where the norm was clamped (it is then a constant).
-fn through_normalisation(g: &mut [f32], unit: &[f32], n: f32, clamped: bool) {
-    let dot: f32 = if clamped { 0.0 } else { g.iter().zip(unit).map(|(a, b)| a * b).sum() };
+/// `dL/dv` from `g = dL/dv^` for `v^ = v / n` (`n` as [`normalise`]
+/// returned it): `(g - v^ (v^ . g)) / n`, or `g / n` where the norm was
+/// clamped (it is then a constant).
+fn through_normalisation(g: &mut [f32], unit: &[f32], n: f32) {
+    let dot: f32 = if n <= MIN_NORM { 0.0 } else { g.iter().zip(unit).map(|(a, b)| a * b).sum() };
     for (gi, ui) in g.iter_mut().zip(unit) {
         *gi = (*gi - ui * dot) / n;
     }
@@ -103,12 +112,10 @@ impl FusedNets {
         Ok(FusedNets { g_l, g_i, f, opt_l, opt_i, opt_f, residual: shape.residual, scratch: Scratch::default() })
     }
 
-    /// `G(x)` of `rows` rows: the MLP's output, plus `x` in the residual form.
+    /// `G(x)` of `rows` rows.
     fn adapt(&self, net: &FusedMlp, x: &[f32], rows: usize) -> Vec<f32> {
         let mut y = net.predict(x, rows);
-        if self.residual {
-            y.iter_mut().zip(x).for_each(|(y, x)| *y += x);
-        }
+        add_input(self.residual, &mut y, x);
         y
     }
 
@@ -161,13 +168,8 @@ impl FusedNets {
         let rows = p_rows + 2 * n;
 
         // 1. G_L(t) and G_I of every frame row, in one pass.
-        let u = {
-            let mut u = self.g_l.forward(text, 1, &mut s.tape_l).to_vec();
-            if self.residual {
-                u.iter_mut().zip(text).for_each(|(u, t)| *u += t);
-            }
-            u
-        };
+        let mut u = self.g_l.forward(text, 1, &mut s.tape_l).to_vec();
+        add_input(self.residual, &mut u, text);
         s.x.clear();
         if let Some(p) = pairs {
             s.x.extend_from_slice(p.frames);
@@ -178,9 +180,7 @@ impl FusedNets {
         }
         s.v.clear();
         s.v.extend_from_slice(self.g_i.forward(&s.x, rows, &mut s.tape_i));
-        if self.residual {
-            s.v.iter_mut().zip(&s.x).for_each(|(v, x)| *v += x);
-        }
+        add_input(self.residual, &mut s.v, &s.x);
         s.d_v.clear();
         s.d_v.resize(rows * out, 0.0);
 
@@ -218,7 +218,7 @@ impl FusedNets {
                         for (g, &vj) in d_unit_u.iter_mut().zip(uj) {
                             *g += d_c * vj;
                         }
-                        through_normalisation(dv, uj, s.norms[j], s.norms[j] <= MIN_NORM);
+                        through_normalisation(dv, uj, s.norms[j]);
                     }
                 }
             }
@@ -255,7 +255,7 @@ impl FusedNets {
         self.g_i.backward(&s.x, &mut s.tape_i, &s.d_v, Some(&mut s.grads_i), None);
         s.grads_l.resize(self.g_l.params.len(), 0.0);
         if pairs.is_some() {
-            through_normalisation(&mut d_unit_u, &unit_u, n_u, n_u <= MIN_NORM);
+            through_normalisation(&mut d_unit_u, &unit_u, n_u);
             self.g_l.backward(text, &mut s.tape_l, &d_unit_u, Some(&mut s.grads_l), None);
         } else {
             s.grads_l.fill(0.0);
