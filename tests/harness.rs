@@ -196,6 +196,22 @@ pub fn pid_of(cwd: &std::path::Path, parts: &[&str]) -> Option<i32> {
     })
 }
 
+/// The name and niceness of each thread of process `pid`.
+pub fn thread_niceness(pid: i32) -> Vec<(String, i32)> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).map(|d| d.filter_map(|e| e.ok()).collect::<Vec<_>>()).unwrap_or_default();
+    tasks
+        .iter()
+        .filter_map(|t| {
+            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+            // "tid (comm) state ...": the niceness is the 19th field, the
+            // 17th after the name (which may hold spaces and brackets).
+            let (head, rest) = stat.rsplit_once(')')?;
+            let name = head.split_once('(')?.1.to_string();
+            Some((name, rest.split_whitespace().nth(16)?.parse().ok()?))
+        })
+        .collect()
+}
+
 /// Every file under `dir`.
 pub fn files_under(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     let mut out = Vec::new();

@@ -2,7 +2,8 @@
 //! states, the router spreads frame jobs over two replicas by load, the
 //! learner stores each frame's embedding with its transition. One replica
 //! is killed with SIGKILL mid-run: its in-flight jobs go to the other, and
-//! at the end every transition has exactly one embedding.
+//! at the end every transition has exactly one embedding. The replicas
+//! render at their lowered priority (`vle.nice`).
 
 use roved_tests::*;
 use std::time::Duration;
@@ -36,6 +37,18 @@ fn a_replica_killed_mid_run_loses_no_frame_and_embeds_none_twice() {
     let rd = run.dir.0.join("runs").join(name);
     // The launcher runs it in the test's directory with `--instance labeller-0`.
     let pid = pid_of(&run.dir.0, &["roved-labeller", "labeller-0"]).expect("labeller-0's process");
+    // vle.nice (10 by default): the worker thread and the render context's
+    // threads it made run lowered; the messaging threads do not.
+    let threads = thread_niceness(pid);
+    let at = |prefix: &str| threads.iter().filter(|(n, _)| n.starts_with(prefix)).map(|&(_, v)| v).collect::<Vec<_>>();
+    let (render, tokio) = (at("llvmpipe"), at("tokio-rt"));
+    assert!(!render.is_empty() && render.iter().all(|&v| v == 10), "render threads at niceness 10: {threads:?}");
+    assert!(!tokio.is_empty() && tokio.iter().all(|&v| v == 0), "messaging threads as started: {threads:?}");
+    assert!(at("roved-labeller").contains(&10), "the worker thread lowered: {threads:?}");
+    // The one that goes has a job in flight (the router's view; index 2 is
+    // the router), checked last so that the kill follows at once.
+    let in_flight = || http_get(&metrics(2), "/metrics").and_then(|t| metric(&t, "roved_router_frame_jobs_in_flight", "replica=\"labeller-0\"")).unwrap_or(0.0);
+    assert!(wait_until(Duration::from_secs(120), || in_flight() >= 1.0), "labeller-0 should be given jobs; see {}", run.dir.0.display());
     // SAFETY: a signal to a process this test's launcher started.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
     let killed_after = frames(1);

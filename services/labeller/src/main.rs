@@ -54,6 +54,14 @@ async fn main() -> anyhow::Result<()> {
         vec![0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0],
     );
     std::thread::spawn(move || {
+        // Before the render context and the compute pool exist: their
+        // threads take this thread's priority.
+        if cfg.vle.nice > 0 {
+            match roved_runtime::priority::set_this_thread_nice(cfg.vle.nice) {
+                Ok(()) => tracing::info!(nice = cfg.vle.nice, "rendering and embedding at lowered priority (vle.nice)"),
+                Err(e) => tracing::warn!(nice = cfg.vle.nice, "vle.nice not applied, rendering at the priority started with: {e}"),
+            }
+        }
         let made = (|| -> anyhow::Result<Worker> {
             let backbone = roved_vle::load(&backbone_spec(&cfg))
                 .with_context(|| format!("vle.backbone = {:?}, vle.weights = {:?}", cfg.vle.backbone.as_str(), cfg.vle.weights))?;

@@ -733,6 +733,12 @@ pub struct VleSection {
     /// 0.2 halves a frame's render time and leaves the own VLE's label
     /// accuracy where it was.
     pub mesh_detail: f64,
+    /// Niceness (0 to 19) of each replica's rendering and embedding (its
+    /// worker thread and the threads that thread starts); 0 leaves them as
+    /// started. On one machine the scheduler then serves the learner and the
+    /// actor first (at 10 a replica that competes gets about a tenth of a
+    /// core, and any time they leave).
+    pub nice: i32,
 }
 
 impl Default for VleSection {
@@ -750,6 +756,7 @@ impl Default for VleSection {
             drain_timeout_s: 60.0,
             instruction: String::new(),
             mesh_detail: 0.2,
+            nice: 10,
         }
     }
 }
@@ -944,6 +951,9 @@ impl RunConfig {
         if !(self.vle.mesh_detail > 0.0 && self.vle.mesh_detail <= 1.0) {
             return Err(ConfigError::invalid("vle.mesh_detail", "must be above 0 and at most 1 (1: meshes as they are)"));
         }
+        if !(0..=crate::priority::MAX_NICE).contains(&self.vle.nice) {
+            return Err(ConfigError::invalid("vle.nice", format!("must be 0 to {} (0: the priority it was started with)", crate::priority::MAX_NICE)));
+        }
         if self.vle.job_timeout_s.is_nan() || self.vle.job_timeout_s <= 0.0 {
             return Err(ConfigError::invalid("vle.job_timeout_s", "must be positive"));
         }
@@ -1107,6 +1117,15 @@ mod tests {
         assert!(e.contains("sac.batch_size must be positive"), "{e}");
         let e = RunConfig::load(Some(Path::new("/nonexistent/x.toml")), &[]).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/x.toml"), "{e}");
+    }
+
+    #[test]
+    fn a_labeller_niceness_outside_0_to_19_is_refused() {
+        for bad in ["-1", "20"] {
+            let e = RunConfig::load(None, &[format!("vle.nice={bad}")]).unwrap_err().to_string();
+            assert!(e.contains("vle.nice must be 0 to 19"), "{bad}: {e}");
+        }
+        assert_eq!(RunConfig::load(None, &["vle.nice=19".into()]).unwrap().vle.nice, 19);
     }
 
     #[test]

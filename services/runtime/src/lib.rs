@@ -7,6 +7,7 @@
 //! - [`metrics`]: a Prometheus registry served on `/metrics`, with
 //!   `/healthz`;
 //! - [`shutdown`]: SIGINT/SIGTERM handling;
+//! - [`priority`]: a thread's scheduling priority (niceness);
 //! - [`service`]: [`Service`], which wires the above together for a service's
 //!   `main`.
 
@@ -14,6 +15,7 @@ pub mod access;
 pub mod args;
 pub mod config;
 pub mod metrics;
+pub mod priority;
 pub mod service;
 pub mod shutdown;
 
