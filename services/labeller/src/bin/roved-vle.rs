@@ -611,7 +611,7 @@ fn run_report(a: &ReportArgs, tasks: &[&str], seeds: &[u64]) -> anyhow::Result<(
     let (fm, am) = (mean("label_accuracy_mean"), mean("adapted_label_accuracy_mean"));
     println!("mean label accuracy: frozen {fm:.3}{}", if adapters.is_some() { format!(", adapted {am:.3}") } else { String::new() });
     let report = serde_json::json!({"weights": a.weights.display().to_string(), "run": a.run.map(|r| r.display().to_string()), "seeds": seeds,
-        "segment_len": 50, "mean_label_accuracy": fm, "mean_adapted_label_accuracy": adapters.as_ref().map(|_| am), "tasks": rows});
+        "mesh_detail": a.mesh_detail, "segment_len": 50, "mean_label_accuracy": fm, "mean_adapted_label_accuracy": adapters.as_ref().map(|_| am), "tasks": rows});
     std::fs::write(a.out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
     std::fs::write(a.out.join("curves.json"), serde_json::to_string(&curves)?)?;
     let script = a.out.join(".plot_vle.py");
