@@ -30,11 +30,14 @@ export ROVED_CONFIG=deploy/compose-test.toml ROVED_RUN=compose-test
 export ROVED_PROMETHEUS_PORT=${ROVED_PROMETHEUS_PORT:-19090} ROVED_ZENOHD_PORT=${ROVED_ZENOHD_PORT:-17447}
 compose() { docker-compose -p "$project" "$@"; }
 prom="http://127.0.0.1:$ROVED_PROMETHEUS_PORT"
+# fail REASON: the containers' state and logs, then REASON last, so that the
+# tail of the output (all that CI shows of a long run) names what failed.
 fail() {
   echo "compose-test: FAILED: $*" >&2
   compose ps >&2 || true
   compose logs --tail=30 >&2 || true
   compose down -v >/dev/null 2>&1 || true
+  echo "compose-test: FAILED: $* ($(( $(date +%s) - ${started:-$(date +%s)} )) s)" >&2
   exit 1
 }
 # query EXPR -> the number of series it returns, then their values (space separated)
@@ -81,12 +84,20 @@ actor_steps() {
     'import json; print(int(json.load(open("/runs/compose-test/summary.json"))["services"]["actor"]["figures"]["env_steps"]))'
 }
 steps_beyond() { [ "$(actor_steps)" -gt "$1" ]; }
+total_steps=$(python3 -c 'import sys, tomllib; print(tomllib.load(open(sys.argv[1], "rb"))["run"]["total_env_steps"])' "$ROVED_CONFIG")
+# before FAULT: fails, saying why, if the run has already ended (a fault
+# after the run's end would test nothing).
+before() {
+  local at; at=$(actor_steps) || fail "reading the actor's steps before $1"
+  [ "$at" -lt "$total_steps" ] || fail "the run ended (step $at of $total_steps) before $1: this machine outran the test (deploy/compose-test.toml paces the run by the oracle's requests_per_minute)"
+}
 
 # crash SERVICE: SIGKILL of the service's process inside its container. (A
 # `docker kill` is a stop by hand, after which Docker ignores the restart
 # policy; a process that dies is what the policy is for.)
 crash() { docker exec "$(compose ps -q "$1")" sh -c "kill -KILL \$(pidof roved-$1)"; }
 
+before "the oracle gateway's crash"
 crash oracle
 wait_for 60 "the crashed oracle gateway is restarted" log_count oracle "oracle ready" 2
 echo "compose-test: crashed the oracle gateway, restarted by its policy ($(( $(date +%s) - started )) s)"
@@ -118,6 +129,7 @@ fi
 # The learner's process crashes: its container's policy starts it again, it
 # resumes from its checkpoint, and the actor, seeing a new learner, stops
 # (exit 75) and is started again at the checkpoint's step.
+before "the learner's crash"
 crash learner
 wait_for 90 "the crashed learner resumes from its checkpoint" log_count learner "a checkpoint is saved: resuming" 1
 wait_for 90 "the actor stops for the new learner" log_count actor "a new learner has taken over" 1
@@ -126,6 +138,7 @@ wait_for 120 "steps go on with the resumed learner" steps_beyond "$at"
 echo "compose-test: crashed the learner, resumed from its checkpoint ($(( $(date +%s) - started )) s)"
 
 # `down` and `up` again on the same volume: the run resumes.
+before "down and up"
 compose down >/dev/null 2>&1 || fail "docker-compose down"
 compose up -d --scale labeller=2 >/dev/null 2>&1 || fail "docker-compose up again"
 wait_for 120 "the learner brought up again resumes" log_count learner "a checkpoint is saved: resuming" 1
@@ -141,7 +154,8 @@ echo "compose-test: the run ended ($(( $(date +%s) - started )) s)"
 
 # The run volume: every frame embedded once, the budget held, the files the
 # monitor writes.
-docker run -i --rm -v "${project}_runs:/runs:ro" --entrypoint python3 roved:latest - <<'PY' || fail "the run's files"
+# Its output, a traceback included, goes into the failure's message.
+files_check=$(docker run -i --rm -v "${project}_runs:/runs:ro" --entrypoint python3 roved:latest - 2>&1 <<'PY'
 import json, sys, tomllib
 run = "/runs/compose-test"
 s = json.load(open(f"{run}/summary.json"))["services"]
@@ -171,8 +185,20 @@ checks = {
     "labeller replicas seen": sum(1 for v in s if v not in ("learner", "actor", "router", "oracle")) >= 2,
 }
 bad = [k for k, ok in checks.items() if not ok]
-print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", {k: learner.get(k) for k in ("received", "embedded", "embedding_missing_before_resume", "embedding_duplicates", "frame_wait_s", "frame_wait_timeouts", "oracle_used")})
+# What every check read, so that a failure names its figures.
+seen = {"learner finished": s["learner"]["finished"]}
+seen.update({k: learner.get(k) for k in ("received", "embedded", "embedding_missing", "embedding_missing_before_resume", "embedding_duplicates", "frame_wait_s", "frame_wait_timeouts", "oracle_used")})
+seen.update({
+    "ledger records": len(ledger),
+    "distinct comparisons": len(set(ledger)),
+    "oracle's oracle_used": s["oracle"]["figures"].get("oracle_used"),
+    "metrics.csv lines": sum(1 for _ in open(f"{run}/metrics.csv")),
+    "services in the summary": sorted(s),
+})
+print("compose-test: run files:", "all checks pass" if not bad else f"FAILED {bad}", seen)
 sys.exit(1 if bad else 0)
 PY
+) || fail "the run's files: $files_check"
+echo "$files_check"
 compose down -v >/dev/null 2>&1
 echo "compose-test: passed in $(( $(date +%s) - started )) s"

@@ -291,6 +291,14 @@ fn roved_proto_outcome(o: OracleOutcome) -> &'static str {
     }
 }
 
+/// Opens `decisions.jsonl` in `run_dir` for appending (a resumed run's log
+/// goes on), making the run directory first: a router may start before
+/// any other service of the run has made it.
+pub fn open_decision_log(run_dir: &std::path::Path) -> std::io::Result<std::fs::File> {
+    std::fs::create_dir_all(run_dir)?;
+    std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("decisions.jsonl"))
+}
+
 /// One line of `decisions.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DecisionRecord {

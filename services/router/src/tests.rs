@@ -178,3 +178,22 @@ fn the_decision_log_has_one_record_per_pair_matching_the_labels_and_scores_again
     let line = serde_json::to_string(&records[0]).unwrap();
     assert!(line.contains("\"decision\":\"vle\"") && line.contains("\"start_seq\":0"), "{line}");
 }
+
+#[test]
+fn the_decision_log_opens_in_a_run_directory_not_made_yet_and_appends_to_an_existing_one() {
+    let root = std::env::temp_dir().join(format!("roved-router-log-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let run_dir = root.join("runs").join("new-run");
+    {
+        use std::io::Write;
+        let mut log = open_decision_log(&run_dir).expect("the run directory is made");
+        writeln!(log, "first").unwrap();
+    }
+    {
+        use std::io::Write;
+        let mut log = open_decision_log(&run_dir).expect("an existing log reopens");
+        writeln!(log, "second").unwrap();
+    }
+    assert_eq!(std::fs::read_to_string(run_dir.join("decisions.jsonl")).unwrap(), "first\nsecond\n", "a resumed router appends");
+    std::fs::remove_dir_all(&root).unwrap();
+}
