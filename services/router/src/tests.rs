@@ -181,16 +181,15 @@ fn the_decision_log_has_one_record_per_pair_matching_the_labels_and_scores_again
 
 #[test]
 fn the_decision_log_opens_in_a_run_directory_not_made_yet_and_appends_to_an_existing_one() {
+    use std::io::Write;
     let root = std::env::temp_dir().join(format!("roved-router-log-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
     let run_dir = root.join("runs").join("new-run");
     {
-        use std::io::Write;
         let mut log = open_decision_log(&run_dir).expect("the run directory is made");
         writeln!(log, "first").unwrap();
     }
     {
-        use std::io::Write;
         let mut log = open_decision_log(&run_dir).expect("an existing log reopens");
         writeln!(log, "second").unwrap();
     }
