@@ -291,12 +291,14 @@ fn roved_proto_outcome(o: OracleOutcome) -> &'static str {
     }
 }
 
-/// Opens `decisions.jsonl` in `run_dir` for appending (a resumed run's log
-/// goes on), making the run directory first: a router may start before
-/// any other service of the run has made it.
-pub fn open_decision_log(run_dir: &std::path::Path) -> std::io::Result<std::fs::File> {
-    std::fs::create_dir_all(run_dir)?;
-    std::fs::OpenOptions::new().create(true).append(true).open(run_dir.join("decisions.jsonl"))
+/// Opens the decision log at `path` for appending (a resumed run's log
+/// goes on), making its directory first: a router may start before any
+/// other service of the run has made the run directory.
+pub fn open_decision_log(path: &std::path::Path) -> std::io::Result<std::fs::File> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::OpenOptions::new().create(true).append(true).open(path)
 }
 
 /// One line of `decisions.jsonl`.

@@ -83,7 +83,7 @@ async fn main() -> anyhow::Result<()> {
     let failures = svc.metrics.counter_vec("router_oracle_failures_total", "Oracle requests that failed", &["reason"]);
     let refused = svc.metrics.counter_vec("router_requests_refused_total", "Label requests refused as malformed", &["reason"]);
     let log_path = svc.run_dir.join("decisions.jsonl");
-    let log = roved_router::open_decision_log(&svc.run_dir).map_err(|e| anyhow::anyhow!("cannot open the decision log {}: {e}", log_path.display()))?;
+    let log = roved_router::open_decision_log(&log_path).map_err(|e| anyhow::anyhow!("cannot open the decision log {}: {e}", log_path.display()))?;
     let routing = Arc::new(Mutex::new(Routing {
         rng: rand_chacha::ChaCha8Rng::seed_from_u64(cfg.run.seed ^ 0x0ac1e),
         budget: None,

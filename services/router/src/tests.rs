@@ -184,15 +184,15 @@ fn the_decision_log_opens_in_a_run_directory_not_made_yet_and_appends_to_an_exis
     use std::io::Write;
     let root = std::env::temp_dir().join(format!("roved-router-log-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&root);
-    let run_dir = root.join("runs").join("new-run");
+    let log_path = root.join("runs").join("new-run").join("decisions.jsonl");
     {
-        let mut log = open_decision_log(&run_dir).expect("the run directory is made");
+        let mut log = open_decision_log(&log_path).expect("the run directory is made");
         writeln!(log, "first").unwrap();
     }
     {
-        let mut log = open_decision_log(&run_dir).expect("an existing log reopens");
+        let mut log = open_decision_log(&log_path).expect("an existing log reopens");
         writeln!(log, "second").unwrap();
     }
-    assert_eq!(std::fs::read_to_string(run_dir.join("decisions.jsonl")).unwrap(), "first\nsecond\n", "a resumed router appends");
+    assert_eq!(std::fs::read_to_string(&log_path).unwrap(), "first\nsecond\n", "a resumed router appends");
     std::fs::remove_dir_all(&root).unwrap();
 }
