@@ -17,7 +17,7 @@ pub const EXPORTS: &[Export] = &[
     Export::gauge("critic_loss", "learner_sac_critic_loss", "The critic's loss at the latest SAC update"),
     Export::gauge("alpha", "learner_sac_alpha", "SAC's entropy temperature at the latest update"),
     Export::counter("reward_rounds", "learner_reward_updates_total", "Reward-model trainings (one a feedback round)"),
-    Export::gauge("reward_last_loss", "learner_reward_loss", "The reward ensemble's Bradley-Terry loss at the end of its latest training"),
+    Export::gauge("reward_last_loss", "learner_reward_loss", "The reward ensemble's Bradley-Terry loss over the last tenth of its latest training's steps"),
     Export::gauge("reward_accuracy", "learner_reward_accuracy", "The reward ensemble's accuracy on its preference buffer after its latest training"),
     Export::gauge("prefs", "learner_preferences", "Labelled pairs in the preference buffer"),
     Export::gauge("oracle_used", "learner_oracle_used", "Oracle queries spent, as the router last reported"),

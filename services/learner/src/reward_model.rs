@@ -140,8 +140,13 @@ const PAIRS_PER_BLOCK: usize = 4;
 /// Outcome of one reward update.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RewardTrainStats {
+    /// Mean minibatch loss (Eq. 2) over the update's first tenth of its
+    /// steps (at least one step): a single batch swings too much to tell
+    /// whether the loss fell.
     pub first_loss: f32,
+    /// The same over its last tenth.
     pub last_loss: f32,
+    /// Share of the last step's pairs the ensemble ranks like their labels.
     pub accuracy: f32,
 }
 
@@ -194,13 +199,18 @@ impl RewardEnsemble {
             return Ok(stats);
         }
         let b = self.cfg.batch_size.min(pool.len());
+        // `window <= steps` whenever there is a step, so both means have
+        // `window` terms.
+        let window = (steps / 10).max(1);
         for step in 0..steps {
             let idx: Vec<Vec<usize>> = (0..self.len()).map(|_| (0..b).map(|_| pool[rng.gen_range(0..pool.len())]).collect()).collect();
             let (loss, probs) = self.step(prefs, &idx)?;
-            if step == 0 {
-                stats.first_loss = loss;
+            if step < window {
+                stats.first_loss += loss / window as f32;
             }
-            stats.last_loss = loss;
+            if step + window >= steps {
+                stats.last_loss += loss / window as f32;
+            }
             if step + 1 == steps {
                 let (mut correct, mut counted) = (0usize, 0usize);
                 for (p, idx) in probs.iter().zip(&idx) {
@@ -462,6 +472,31 @@ mod tests {
             let r = ens.predict(&[0.9, 0.0, 0.0, -0.9, 0.0, 0.0], 2).unwrap();
             assert!(r[0] > r[1], "{engine:?}");
         }
+    }
+
+    #[test]
+    fn an_updates_first_and_last_loss_are_means_over_its_first_and_last_tenth_of_steps() {
+        let cfg = RewardConfig { hidden: 16, segment_len: 5, batch_size: 8, ..Default::default() };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut prefs = PreferenceBuffer::new(3, 5);
+        for _ in 0..40 {
+            let l: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let r: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            prefs.push(&l, &r, if rng.gen_bool(0.5) { 1.0 } else { 0.0 });
+        }
+        let compute = ComputeSection { engine: Engine::Candle, ..Default::default() };
+        let (mut whole, mut stepwise) = (RewardEnsemble::new(&cfg, &compute, 3).unwrap(), RewardEnsemble::new(&cfg, &compute, 3).unwrap());
+        seed_weights(&mut whole, 2);
+        seed_weights(&mut stepwise, 2);
+        let s = whole.train(&prefs, 30, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1)).unwrap();
+        // The same 30 steps one at a time (same weights, same batches): a
+        // one-step update's losses are that step's.
+        let mut batches = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let losses: Vec<f32> = (0..30).map(|_| stepwise.train(&prefs, 1, &mut batches).unwrap().last_loss).collect();
+        let mean = |l: &[f32]| l.iter().sum::<f32>() / l.len() as f32;
+        assert!((s.first_loss - mean(&losses[..3])).abs() < 1e-4, "{s:?} {losses:?}");
+        assert!((s.last_loss - mean(&losses[27..])).abs() < 1e-4, "{s:?} {losses:?}");
+        assert!((s.first_loss - losses[0]).abs() > 1e-4, "the batches' losses differ, so a mean is not the first one: {losses:?}");
     }
 
     /// Sets every weight and bias of `ens` uniform in +-1/sqrt(fan_in), as a
