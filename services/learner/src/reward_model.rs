@@ -447,19 +447,28 @@ mod tests {
         assert!((got as f64 - want).abs() < 1e-6);
     }
 
+    /// `n` pairs of 5-step segments of 3 features drawn uniform in -1..1
+    /// from a generator seeded with `seed`, each labelled
+    /// `label(left, right, generator)` right after its segments are drawn.
+    fn random_prefs(seed: u64, n: usize, mut label: impl FnMut(&[f32], &[f32], &mut rand_chacha::ChaCha8Rng) -> f32) -> PreferenceBuffer {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut prefs = PreferenceBuffer::new(3, 5);
+        for _ in 0..n {
+            let l: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let r: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let y = label(&l, &r, &mut rng);
+            prefs.push(&l, &r, y);
+        }
+        prefs
+    }
+
     #[test]
     fn ensemble_learns_a_consistent_preference() {
         // Preferences from the true reward r = first feature: loss falls and
         // accuracy rises.
         let cfg = RewardConfig { hidden: 32, segment_len: 5, batch_size: 32, ..Default::default() };
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let mut prefs = PreferenceBuffer::new(3, 5);
-        for _ in 0..200 {
-            let l: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
-            let r: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
-            let ret = |s: &[f32]| s.chunks(3).map(|c| c[0]).sum::<f32>();
-            prefs.push(&l, &r, if ret(&r) > ret(&l) { 1.0 } else { 0.0 });
-        }
+        let ret = |s: &[f32]| s.chunks(3).map(|c| c[0]).sum::<f32>();
+        let prefs = random_prefs(3, 200, |l, r, _| if ret(r) > ret(l) { 1.0 } else { 0.0 });
         for engine in [Engine::Fused, Engine::Candle] {
             let mut ens = RewardEnsemble::new(&cfg, &ComputeSection { engine, ..Default::default() }, 3).unwrap();
             // Seeded weights and batches: with candle's unseeded init the
@@ -477,13 +486,7 @@ mod tests {
     #[test]
     fn an_updates_first_and_last_loss_are_means_over_its_first_and_last_tenth_of_steps() {
         let cfg = RewardConfig { hidden: 16, segment_len: 5, batch_size: 8, ..Default::default() };
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        let mut prefs = PreferenceBuffer::new(3, 5);
-        for _ in 0..40 {
-            let l: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
-            let r: Vec<f32> = (0..15).map(|_| rng.gen_range(-1.0..1.0)).collect();
-            prefs.push(&l, &r, if rng.gen_bool(0.5) { 1.0 } else { 0.0 });
-        }
+        let prefs = random_prefs(9, 40, |_, _, rng| if rng.gen_bool(0.5) { 1.0 } else { 0.0 });
         let compute = ComputeSection { engine: Engine::Candle, ..Default::default() };
         let (mut whole, mut stepwise) = (RewardEnsemble::new(&cfg, &compute, 3).unwrap(), RewardEnsemble::new(&cfg, &compute, 3).unwrap());
         seed_weights(&mut whole, 2);
