@@ -15,6 +15,8 @@
 # and runs/$PREFIX-b/turns.log (one line per turn: its first and last env
 # step and Unix times). Re-running after an interruption goes on from the
 # turn that did not finish. Extra arguments go to every fresh start.
+# summary.json's figures per service (SAC s, render s, ...) count the last
+# turn's processes only; its wall_s counts every turn.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps=${STEPS:-20000}

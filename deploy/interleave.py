@@ -6,10 +6,15 @@ env steps in both runs) takes the difference of the rows' wall_s, the
 run's own clock, which stops between turns. An interval that begins a
 resumed turn also holds the shutdown before it and the restart (loading
 the checkpoint, starting the services, Meta-World and the VLE): those
-are listed apart, and the ratio is given both over the intervals without
-a restart and over all of them. turns.log (first and last env step, Unix
-start and end of each turn) says where the turns began and how far
-apart in time the two runs did the same steps.
+are listed apart, and the ratio is given both over all intervals (the
+two runs' own ratio: each has the same restarts) and over the intervals
+without a restart. A row marks the actor's step; the learner may then
+still be up to `actor.max_lead` steps behind, so one interval can hold
+up to that many steps of the learner's work more or less than the next:
+single intervals swing, sums over adjacent intervals do not. turns.log
+(first and last env step, Unix start and end of each turn) says where
+the turns began and how far apart in time the two runs did the same
+steps.
 
 Usage: .venv/bin/python deploy/interleave.py runs/<prefix>-a runs/<prefix>-b
 """
@@ -83,7 +88,7 @@ def main():
         if not restart:
             steady.append((sa, sb))
     print()
-    for label, part in (("without restarts", steady), ("all intervals", every)):
+    for label, part in (("all intervals", every), ("without restarts", steady)):
         sa, sb = sum(x for x, _ in part), sum(y for _, y in part)
         pair = [y / x for x, y in part]
         print(
