@@ -14,11 +14,14 @@
 # Writes runs/$PREFIX-a, runs/$PREFIX-b (the runs), runs/$PREFIX-a/turns.log
 # and runs/$PREFIX-b/turns.log (one line per turn: its first and last env
 # step and Unix times). Re-running after an interruption goes on from the
-# turn that did not finish. Extra arguments go to every fresh start.
+# turn that did not finish. Extra arguments go to every fresh start;
+# EVAL_EVERY (default 2500) and EVAL_EPISODES (default 10) set the
+# evaluations, whose rows end the turns.
 # summary.json's figures per service (SAC s, render s, ...) count the last
 # turn's processes only; its wall_s counts every turn.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source deploy/bench-args.sh
 steps=${STEPS:-20000}
 slice=${SLICE:-5000}
 seed=${SEED:-1}
@@ -27,6 +30,7 @@ prefix=${PREFIX:-il}
 bin=${BIN:-target/release}
 config=${CONFIG:-deploy/roved.toml}
 every=${EVAL_EVERY:-2500}
+evals=${EVAL_EPISODES:-10}
 if (( slice % every != 0 || steps % slice != 0 )); then
   echo "SLICE ($slice) must be a multiple of EVAL_EVERY ($every), and STEPS ($steps) of SLICE" >&2
   exit 2
@@ -52,12 +56,8 @@ turn() {
   if [ -f "runs/$name/checkpoints/latest/state.json" ]; then
     args+=(--resume)
   else
-    local vle=()
-    case "$method" in roved*|vle-reward) vle=(--set vle.replicas=1) ;; esac
-    args+=(--fresh --set env.task="\"$task\"" --set run.total_env_steps="$steps"
-      --set actor.eval_every="$every" --set oracle.budget="$budget" --set run.seed="$seed"
-      --set run.method="\"$method\"" "${vle[@]}"
-      --set zenoh.base_port="$port" --set zenoh.metrics_base_port=$((port + 2000)) "${extra[@]}")
+    run_args "$task" "$steps" "$every" "$evals" "$budget" "$seed" "$method" "$port"
+    args+=(--fresh "${RUN_ARGS[@]}" "${extra[@]}")
   fi
   local t0
   t0=$(date +%s.%N)

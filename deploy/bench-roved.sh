@@ -11,6 +11,7 @@
 # the config and the binaries.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+source deploy/bench-args.sh
 steps=${STEPS:-20000}
 methods=${METHODS:-pebble roved}
 budgets=${BUDGETS:-500}
@@ -25,15 +26,8 @@ for seed in $seeds; do
     for method in $methods; do
       name="$prefix-${task%-v3}-$method-b$budget-s$seed"
       if [ -f "runs/$name/summary.json" ]; then echo "skip $name (done)"; continue; fi
-      vle=()
-      case "$method" in
-        roved*|vle-reward) vle=(--set vle.replicas=1) ;;
-      esac
-      "$bin/roved" train --config "$config" --name "$name" --fresh \
-        --set env.task="\"$task\"" --set run.total_env_steps="$steps" --set actor.eval_every=2500 \
-        --set actor.eval_episodes="$evals" --set oracle.budget="$budget" \
-        --set run.seed="$seed" --set run.method="\"$method\"" "${vle[@]}" \
-        --set zenoh.base_port=$((7800 + 10 * seed)) --set zenoh.metrics_base_port=$((9800 + 10 * seed)) "$@"
+      run_args "$task" "$steps" 2500 "$evals" "$budget" "$seed" "$method" $((7800 + 10 * seed))
+      "$bin/roved" train --config "$config" --name "$name" --fresh "${RUN_ARGS[@]}" "$@"
     done
   done
 done

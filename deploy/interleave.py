@@ -20,18 +20,30 @@ Usage: .venv/bin/python deploy/interleave.py runs/<prefix>-a runs/<prefix>-b
 """
 import argparse
 import csv
+import json
 import os
 import statistics
 import sys
 
 
 def rows(run):
-    """{env_steps: wall_s} of a run's metrics.csv (the last row per step)."""
+    """({env_steps: wall_s} of a run's metrics.csv (the last row per step),
+    the oracle labels used at its last row)."""
     path = os.path.join(run, "metrics.csv")
     if not os.path.exists(path):
         sys.exit(f"{path}: missing; is {run} a run directory?")
     with open(path) as f:
-        return {int(r["env_steps"]): float(r["wall_s"]) for r in csv.DictReader(f)}
+        table = list(csv.DictReader(f))
+    return {int(r["env_steps"]): float(r["wall_s"]) for r in table}, int(table[-1]["oracle_labels_used"]) if table else 0
+
+
+def whole_wall_s(run):
+    """The run's wall_s in summary.json: every turn, up to its end."""
+    path = os.path.join(run, "summary.json")
+    if not os.path.exists(path):
+        sys.exit(f"{path}: missing; has {run} finished?")
+    with open(path) as f:
+        return json.load(f)["wall_s"]
 
 
 def turns(run):
@@ -67,7 +79,7 @@ def main():
     p.add_argument("a")
     p.add_argument("b")
     args = p.parse_args()
-    wa, wb = rows(args.a), rows(args.b)
+    (wa, labels_a), (wb, labels_b) = rows(args.a), rows(args.b)
     ta, tb = turns(args.a), turns(args.b)
     if sorted(wa) != sorted(wb):
         sys.exit(f"the runs' evaluation steps differ: {sorted(wa)} against {sorted(wb)}")
@@ -79,10 +91,8 @@ def main():
     steady, every = [], []
     for (lo, hi, sa, ra), (_, _, sb, rb) in zip(ia, ib):
         restart = ra or rb
-        apart = None
-        if when(ta, hi) is not None and when(tb, hi) is not None:
-            apart = abs(when(ta, hi) - when(tb, hi)) / 60
-        apart_s = "" if apart is None else f"{apart:.0f}"
+        at_a, at_b = when(ta, hi), when(tb, hi)
+        apart_s = "" if at_a is None or at_b is None else f"{abs(at_a - at_b) / 60:.0f}"
         print(f"| {lo}-{hi} | {sa:.1f} | {sb:.1f} | {sb / sa:.3f} | {'yes' if restart else ''} | {apart_s} |")
         every.append((sa, sb))
         if not restart:
@@ -95,6 +105,9 @@ def main():
             f"{label}: {len(part)} intervals, A {sa:.0f} s, B {sb:.0f} s, A's env steps/s {sb / sa:.3f} of B's"
             f" (per interval: median {statistics.median(pair):.3f}, {min(pair):.3f}-{max(pair):.3f})"
         )
+    whole_a, whole_b = whole_wall_s(args.a), whole_wall_s(args.b)
+    print(f"whole runs (summary.json's wall_s): A {whole_a:.0f} s, B {whole_b:.0f} s, A's env steps/s {whole_b / whole_a:.3f} of B's")
+    print(f"oracle labels used: A {labels_a}, B {labels_b}")
     restarts_a = [s for lo, _, s, r in ia if r]
     restarts_b = [s for lo, _, s, r in ib if r]
     if restarts_a:
