@@ -14,6 +14,7 @@
 use crate::cadence::Cadence;
 use crate::journal::Journal;
 use crate::learner::{Learner, Work};
+use crate::stats::{parts_line, Timing};
 use crate::LearnerError;
 use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, RunControl, TransitionBatch, WeightSnapshot};
 use std::path::{Path, PathBuf};
@@ -61,6 +62,36 @@ struct Clock {
     label_wait: Duration,
 }
 
+impl Clock {
+    /// Each part by the name the heartbeat gives it, in seconds.
+    fn parts(&self) -> [(&'static str, f64); 4] {
+        [
+            ("idle_s", self.idle.as_secs_f64()),
+            ("ingest_s", self.ingest.as_secs_f64()),
+            ("publish_s", self.publish.as_secs_f64()),
+            ("label_wait_s", self.label_wait.as_secs_f64()),
+        ]
+    }
+
+    fn since(&self, earlier: &Clock) -> Clock {
+        Clock {
+            idle: self.idle.saturating_sub(earlier.idle),
+            ingest: self.ingest.saturating_sub(earlier.ingest),
+            publish: self.publish.saturating_sub(earlier.publish),
+            label_wait: self.label_wait.saturating_sub(earlier.label_wait),
+        }
+    }
+}
+
+/// The learner thread's clocks as they read at the end of a feedback
+/// round (or at the start), so that the next round's log line gives the
+/// time each part took in between.
+struct RoundMark {
+    at: Instant,
+    timing: Timing,
+    clock: Clock,
+}
+
 /// The label request in flight and its attempts.
 struct Asking {
     request_id: u64,
@@ -88,6 +119,7 @@ pub struct Driver<'a> {
     last_control: Option<Instant>,
     finished: bool,
     journal: Option<Journal>,
+    round_mark: RoundMark,
 }
 
 impl<'a> Driver<'a> {
@@ -96,6 +128,7 @@ impl<'a> Driver<'a> {
     pub fn new(learner: &'a mut Learner, checkpoints: &Path) -> Self {
         let c = learner.config();
         let cadence = Cadence::new(c.sac.publish_every, RESEND_WEIGHTS_AFTER, c.run.checkpoint_every, learner.processed());
+        let round_mark = RoundMark { at: Instant::now(), timing: learner.stats().timing(), clock: Clock::default() };
         Driver {
             learner,
             checkpoints: checkpoints.to_path_buf(),
@@ -108,6 +141,7 @@ impl<'a> Driver<'a> {
             last_control: None,
             finished: false,
             journal: None,
+            round_mark,
         }
     }
 
@@ -237,6 +271,8 @@ impl<'a> Driver<'a> {
                             ?stats,
                             "feedback round"
                         );
+                        let times = self.round_times();
+                        tracing::info!(round = self.learner.feedback().rounds(), "time since the last round: {times}");
                     }
                     None => self.stale_answers += 1,
                 },
@@ -356,17 +392,22 @@ impl<'a> Driver<'a> {
     }
 
     fn figures(&self) -> Vec<(String, f64)> {
-        let c = self.clock;
         let mut v = self.learner.figures();
-        v.extend([
-            ("label_answers_stale".to_string(), self.stale_answers as f64),
-            ("wall_s".into(), self.started.elapsed().as_secs_f64()),
-            ("idle_s".into(), c.idle.as_secs_f64()),
-            ("ingest_s".into(), c.ingest.as_secs_f64()),
-            ("publish_s".into(), c.publish.as_secs_f64()),
-            ("label_wait_s".into(), c.label_wait.as_secs_f64()),
-        ]);
+        v.extend([("label_answers_stale".to_string(), self.stale_answers as f64), ("wall_s".into(), self.started.elapsed().as_secs_f64())]);
+        v.extend(self.clock.parts().iter().map(|(n, s)| (n.to_string(), *s)));
         v
+    }
+
+    /// The wall time and each part's time since the last round's labels
+    /// were taken (or since the start), as one log line; marks now as the
+    /// next round's start.
+    fn round_times(&mut self) -> String {
+        let now = RoundMark { at: Instant::now(), timing: self.learner.stats().timing(), clock: self.clock };
+        let mut parts = vec![("wall_s", now.at.duration_since(self.round_mark.at).as_secs_f64())];
+        parts.extend(now.timing.since(&self.round_mark.timing).parts());
+        parts.extend(now.clock.since(&self.round_mark.clock).parts());
+        self.round_mark = now;
+        parts_line(&parts)
     }
 }
 

@@ -24,6 +24,44 @@ pub struct Timing {
     pub vle_label: Duration,
 }
 
+impl Timing {
+    /// Each part by the name the heartbeat gives it, in seconds.
+    pub fn parts(&self) -> [(&'static str, f64); 8] {
+        [
+            ("sac_s", self.sac.as_secs_f64()),
+            ("entropy_s", self.entropy.as_secs_f64()),
+            ("reward_train_s", self.reward_train.as_secs_f64()),
+            ("relabel_s", self.relabel.as_secs_f64()),
+            ("pair_sampling_s", self.pair_sampling.as_secs_f64()),
+            ("adapt_s", self.adapt.as_secs_f64()),
+            ("frame_wait_s", self.frame_wait.as_secs_f64()),
+            ("vle_label_s", self.vle_label.as_secs_f64()),
+        ]
+    }
+
+    /// The time each part took after the reading `earlier` of the same
+    /// clock (zero for a part that did not grow).
+    pub fn since(&self, earlier: &Timing) -> Timing {
+        Timing {
+            sac: self.sac.saturating_sub(earlier.sac),
+            entropy: self.entropy.saturating_sub(earlier.entropy),
+            reward_train: self.reward_train.saturating_sub(earlier.reward_train),
+            relabel: self.relabel.saturating_sub(earlier.relabel),
+            pair_sampling: self.pair_sampling.saturating_sub(earlier.pair_sampling),
+            adapt: self.adapt.saturating_sub(earlier.adapt),
+            frame_wait: self.frame_wait.saturating_sub(earlier.frame_wait),
+            vle_label: self.vle_label.saturating_sub(earlier.vle_label),
+        }
+    }
+}
+
+/// The parts that took any time, as `name=seconds` with two decimals,
+/// space-separated: one line of the learner's log per feedback round.
+pub fn parts_line(parts: &[(&str, f64)]) -> String {
+    let shown: Vec<String> = parts.iter().filter(|(_, s)| *s >= 0.005).map(|(n, s)| format!("{n}={s:.2}")).collect();
+    shown.join(" ")
+}
+
 /// The learner's running statistics.
 #[derive(Debug, Clone, Default)]
 pub struct Stats {
@@ -60,8 +98,9 @@ impl Stats {
         let first_loss = self.reward_history.first().map(|s| s.first_loss as f64).unwrap_or(f64::NAN);
         let last = self.reward_history.last().copied().unwrap_or_default();
         let t = self.timing;
-        vec![
-            ("reward_rounds".into(), self.reward_history.len() as f64),
+        let mut v: Vec<(String, f64)> = t.parts().iter().map(|(n, s)| (n.to_string(), *s)).collect();
+        v.extend([
+            ("reward_rounds".to_string(), self.reward_history.len() as f64),
             ("reward_first_loss".into(), first_loss),
             ("reward_last_loss".into(), last.last_loss as f64),
             ("reward_accuracy".into(), last.accuracy as f64),
@@ -69,20 +108,55 @@ impl Stats {
             ("alpha".into(), self.last_update.alpha as f64),
             ("rejected_transitions".into(), self.rejected_transitions as f64),
             ("foreign_epoch_steps".into(), self.foreign_epoch_steps as f64),
-            ("sac_s".into(), t.sac.as_secs_f64()),
-            ("entropy_s".into(), t.entropy.as_secs_f64()),
-            ("reward_train_s".into(), t.reward_train.as_secs_f64()),
-            ("relabel_s".into(), t.relabel.as_secs_f64()),
-            ("pair_sampling_s".into(), t.pair_sampling.as_secs_f64()),
-            ("adapt_s".into(), t.adapt.as_secs_f64()),
-            ("frame_wait_s".into(), t.frame_wait.as_secs_f64()),
             ("frame_wait_timeouts".into(), self.frame_wait_timeouts as f64),
-            ("vle_label_s".into(), t.vle_label.as_secs_f64()),
             ("vle_pairs_labelled".into(), self.vle_pairs_labelled as f64),
             (
                 "vle_label_ms_per_pair".into(),
                 if self.vle_pairs_labelled > 0 { 1e3 * t.vle_label.as_secs_f64() / self.vle_pairs_labelled as f64 } else { f64::NAN },
             ),
-        ]
+        ]);
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ms(n: u64) -> Duration {
+        Duration::from_millis(n)
+    }
+
+    #[test]
+    fn since_gives_each_parts_growth_between_two_readings() {
+        let earlier = Timing { sac: ms(1_000), reward_train: ms(500), adapt: ms(40), ..Timing::default() };
+        let now = Timing { sac: ms(3_500), reward_train: ms(500), adapt: ms(100), vle_label: ms(7), ..Timing::default() };
+        let d = now.since(&earlier);
+        assert_eq!(d.sac, ms(2_500));
+        assert_eq!(d.reward_train, Duration::ZERO);
+        assert_eq!(d.adapt, ms(60));
+        assert_eq!(d.vle_label, ms(7));
+        assert_eq!(d.relabel, Duration::ZERO);
+    }
+
+    #[test]
+    fn since_an_unrelated_later_reading_is_zero_not_a_wrap() {
+        let later = Timing { sac: ms(9_000), ..Timing::default() };
+        assert_eq!(Timing { sac: ms(1_000), ..Timing::default() }.since(&later).sac, Duration::ZERO);
+    }
+
+    #[test]
+    fn the_round_line_shows_only_parts_that_took_time_with_two_decimals() {
+        let d = Timing { sac: ms(2_504), adapt: ms(60), vle_label: ms(4), ..Timing::default() };
+        assert_eq!(parts_line(&d.parts()), "sac_s=2.50 adapt_s=0.06");
+        assert_eq!(parts_line(&Timing::default().parts()), "");
+    }
+
+    #[test]
+    fn the_heartbeat_names_every_timed_part_once() {
+        let f = Stats::default().figures();
+        for (name, _) in Timing::default().parts() {
+            assert_eq!(f.iter().filter(|(n, _)| n == name).count(), 1, "{name}");
+        }
     }
 }
