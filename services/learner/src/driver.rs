@@ -14,7 +14,7 @@
 use crate::cadence::Cadence;
 use crate::journal::Journal;
 use crate::learner::{Learner, Work};
-use crate::stats::{parts_line, Timing};
+use crate::stats::{parts_line, parts_since};
 use crate::LearnerError;
 use roved_proto::{FrameEmbeddings, LabelBatch, LabelRequest, RunControl, TransitionBatch, WeightSnapshot};
 use std::path::{Path, PathBuf};
@@ -72,24 +72,6 @@ impl Clock {
             ("label_wait_s", self.label_wait.as_secs_f64()),
         ]
     }
-
-    fn since(&self, earlier: &Clock) -> Clock {
-        Clock {
-            idle: self.idle.saturating_sub(earlier.idle),
-            ingest: self.ingest.saturating_sub(earlier.ingest),
-            publish: self.publish.saturating_sub(earlier.publish),
-            label_wait: self.label_wait.saturating_sub(earlier.label_wait),
-        }
-    }
-}
-
-/// The learner thread's clocks as they read at the end of a feedback
-/// round (or at the start), so that the next round's log line gives the
-/// time each part took in between.
-struct RoundMark {
-    at: Instant,
-    timing: Timing,
-    clock: Clock,
 }
 
 /// The label request in flight and its attempts.
@@ -119,7 +101,9 @@ pub struct Driver<'a> {
     last_control: Option<Instant>,
     finished: bool,
     journal: Option<Journal>,
-    round_mark: RoundMark,
+    /// The thread's clocks (`round_parts`) as they read at the end of the
+    /// last feedback round, or at the start.
+    round_mark: Vec<(&'static str, f64)>,
 }
 
 impl<'a> Driver<'a> {
@@ -128,8 +112,7 @@ impl<'a> Driver<'a> {
     pub fn new(learner: &'a mut Learner, checkpoints: &Path) -> Self {
         let c = learner.config();
         let cadence = Cadence::new(c.sac.publish_every, RESEND_WEIGHTS_AFTER, c.run.checkpoint_every, learner.processed());
-        let round_mark = RoundMark { at: Instant::now(), timing: learner.stats().timing(), clock: Clock::default() };
-        Driver {
+        let mut driver = Driver {
             learner,
             checkpoints: checkpoints.to_path_buf(),
             cadence,
@@ -141,8 +124,10 @@ impl<'a> Driver<'a> {
             last_control: None,
             finished: false,
             journal: None,
-            round_mark,
-        }
+            round_mark: Vec::new(),
+        };
+        driver.round_mark = driver.round_parts();
+        driver
     }
 
     /// Journals every answered round in `journal` before it is trained on,
@@ -398,16 +383,23 @@ impl<'a> Driver<'a> {
         v
     }
 
+    /// The wall time and each part of the thread's time so far, by the
+    /// heartbeat's names.
+    fn round_parts(&self) -> Vec<(&'static str, f64)> {
+        let mut v = vec![("wall_s", self.started.elapsed().as_secs_f64())];
+        v.extend(self.learner.stats().timing().parts());
+        v.extend(self.clock.parts());
+        v
+    }
+
     /// The wall time and each part's time since the last round's labels
     /// were taken (or since the start), as one log line; marks now as the
     /// next round's start.
     fn round_times(&mut self) -> String {
-        let now = RoundMark { at: Instant::now(), timing: self.learner.stats().timing(), clock: self.clock };
-        let mut parts = vec![("wall_s", now.at.duration_since(self.round_mark.at).as_secs_f64())];
-        parts.extend(now.timing.since(&self.round_mark.timing).parts());
-        parts.extend(now.clock.since(&self.round_mark.clock).parts());
+        let now = self.round_parts();
+        let line = parts_line(&parts_since(&now, &self.round_mark));
         self.round_mark = now;
-        parts_line(&parts)
+        line
     }
 }
 

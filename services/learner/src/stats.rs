@@ -38,21 +38,12 @@ impl Timing {
             ("vle_label_s", self.vle_label.as_secs_f64()),
         ]
     }
+}
 
-    /// The time each part took after the reading `earlier` of the same
-    /// clock (zero for a part that did not grow).
-    pub fn since(&self, earlier: &Timing) -> Timing {
-        Timing {
-            sac: self.sac.saturating_sub(earlier.sac),
-            entropy: self.entropy.saturating_sub(earlier.entropy),
-            reward_train: self.reward_train.saturating_sub(earlier.reward_train),
-            relabel: self.relabel.saturating_sub(earlier.relabel),
-            pair_sampling: self.pair_sampling.saturating_sub(earlier.pair_sampling),
-            adapt: self.adapt.saturating_sub(earlier.adapt),
-            frame_wait: self.frame_wait.saturating_sub(earlier.frame_wait),
-            vle_label: self.vle_label.saturating_sub(earlier.vle_label),
-        }
-    }
+/// Each part's growth from the reading `earlier` to the reading `now` of
+/// the same parts (in the same order); zero for a part that did not grow.
+pub fn parts_since<'a>(now: &[(&'a str, f64)], earlier: &[(&str, f64)]) -> Vec<(&'a str, f64)> {
+    now.iter().zip(earlier).map(|(&(name, s), &(_, e))| (name, (s - e).max(0.0))).collect()
 }
 
 /// The parts that took any time, as `name=seconds` with two decimals,
@@ -127,22 +118,26 @@ mod tests {
         Duration::from_millis(n)
     }
 
+    fn part(parts: &[(&str, f64)], name: &str) -> f64 {
+        parts.iter().find(|(n, _)| *n == name).map(|(_, s)| *s).unwrap_or(f64::NAN)
+    }
+
     #[test]
     fn since_gives_each_parts_growth_between_two_readings() {
         let earlier = Timing { sac: ms(1_000), reward_train: ms(500), adapt: ms(40), ..Timing::default() };
         let now = Timing { sac: ms(3_500), reward_train: ms(500), adapt: ms(100), vle_label: ms(7), ..Timing::default() };
-        let d = now.since(&earlier);
-        assert_eq!(d.sac, ms(2_500));
-        assert_eq!(d.reward_train, Duration::ZERO);
-        assert_eq!(d.adapt, ms(60));
-        assert_eq!(d.vle_label, ms(7));
-        assert_eq!(d.relabel, Duration::ZERO);
+        let d = parts_since(&now.parts(), &earlier.parts());
+        assert_eq!(part(&d, "sac_s"), 2.5);
+        assert_eq!(part(&d, "reward_train_s"), 0.0);
+        assert!((part(&d, "adapt_s") - 0.06).abs() < 1e-9);
+        assert!((part(&d, "vle_label_s") - 0.007).abs() < 1e-9);
+        assert_eq!(part(&d, "relabel_s"), 0.0);
     }
 
     #[test]
     fn since_an_unrelated_later_reading_is_zero_not_a_wrap() {
         let later = Timing { sac: ms(9_000), ..Timing::default() };
-        assert_eq!(Timing { sac: ms(1_000), ..Timing::default() }.since(&later).sac, Duration::ZERO);
+        assert_eq!(part(&parts_since(&Timing { sac: ms(1_000), ..Timing::default() }.parts(), &later.parts()), "sac_s"), 0.0);
     }
 
     #[test]
