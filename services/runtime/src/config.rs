@@ -1106,6 +1106,27 @@ mod tests {
     }
 
     #[test]
+    fn quickstart_changes_only_the_fields_it_documents() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/quickstart.toml");
+        let q = RunConfig::load(Some(&path), &[]).unwrap();
+        assert_eq!((q.run.method, q.env.task.as_str(), q.vle.replicas), (Method::Roved, "drawer-close-v3", 1));
+        assert!(q.oracle.budget > q.feedback.initial_pairs as u64, "the quick start's budget must leave labels for the VLE rounds");
+        // Put back the fields its header names: the rest is the paper's.
+        let d = RunConfig::default();
+        let mut back = q.clone();
+        back.run.name = d.run.name.clone();
+        back.run.method = d.run.method;
+        back.run.total_env_steps = d.run.total_env_steps;
+        back.run.checkpoint_every = d.run.checkpoint_every;
+        back.env.task = d.env.task.clone();
+        back.actor.eval_every = d.actor.eval_every;
+        back.sac.batch_size = d.sac.batch_size;
+        back.oracle.budget = d.oracle.budget;
+        back.vle.replicas = d.vle.replicas;
+        assert_eq!(back, d, "deploy/quickstart.toml changes a field its header does not name");
+    }
+
+    #[test]
     fn overrides_apply_and_unknown_fields_fail() {
         let c = RunConfig::load(None, &["sac.batch_size=256".into(), "env.task=door-open-v3".into(), "run.method=\"sac-gt\"".into()]).unwrap();
         assert_eq!(c.sac.batch_size, 256);
