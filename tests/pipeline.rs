@@ -368,7 +368,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_a_new_actor_or_the_run_says
     // Without a checkpoint it cannot resume: the run stops and says so.
     // The run is long enough that the kill lands before its end, which
     // writes a checkpoint: on a fast machine the tiny run's 3,000 steps
-    // are over within 10 s of the learner starting.
+    // were over within the 3 s the test waits after the learner starts.
     let run = Run::new("nockpt", 5);
     let mut child = train(&run, "nockpt", &["--set", "run.checkpoint_every=0", "--set", "run.total_env_steps=1000000"]);
     let dir = run.dir.0.clone();
