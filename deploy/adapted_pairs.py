@@ -14,7 +14,7 @@ import json
 import os
 import sys
 
-from decisions import records
+from decisions import answer, records
 
 SHUT = 250.0
 
@@ -26,14 +26,16 @@ def row(run):
     with open(path) as f:
         report = json.load(f)
     task = report["tasks"][0]
+    name = os.path.basename(os.path.normpath(run))
+    if task["task"] != "drawer-close-v3":
+        sys.exit(f"{name}: a {task['task']} run; the shut-drawer share is drawer-close-v3's")
     answered = [r["returns"] for r in records(os.path.join(run, "oracle-ledger.jsonl"))
-                if isinstance(r.get("outcome"), dict) and "Answered" in r["outcome"] and r.get("returns")]
+                if answer(r) is not None and r.get("returns")]
     n = max(len(answered), 1)
     shut = sum(1 for a, b in answered if max(a, b) >= SHUT)
     one = sum(1 for a, b in answered if max(a, b) >= SHUT > min(a, b))
     return {
-        "run": os.path.basename(os.path.normpath(run)),
-        "task": task["task"],
+        "run": name,
         # Reports written before `--mesh-detail` existed drew full meshes.
         "detail": report.get("mesh_detail", 1.0),
         "frozen": task["label_accuracy_mean"],
@@ -51,8 +53,6 @@ if __name__ == "__main__":
     print("| run | mesh detail of the report | VLE label accuracy, frozen / adapted | answered oracle queries | with a shut segment | with exactly one |")
     print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        if r["task"] != "drawer-close-v3":
-            sys.exit(f"{r['run']}: a {r['task']} run; the shut-drawer share is drawer-close-v3's")
         print(f"| {r['run']} | {r['detail']} | {r['frozen']:.3f} / {r['accuracy']:.3f} | {r['answered']} | {r['shut']:.3f} | {r['one']:.3f} |")
     if len(rows) >= 3:
         from scipy import stats

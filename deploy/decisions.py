@@ -35,6 +35,13 @@ def records(path):
             yield json.loads(line)
 
 
+def answer(record):
+    """The oracle's answer in an oracle-ledger record ("Left", "Right" or
+    "Equal"), or None where the query was not answered."""
+    outcome = record.get("outcome")
+    return outcome.get("Answered") if isinstance(outcome, dict) else None
+
+
 def rounds_of(path):
     """The records of a JSON-lines log that carries `request_id` (the
     decision log, the oracle ledger), grouped by round in file order."""

@@ -13,7 +13,7 @@ import collections
 import os
 import sys
 
-from decisions import rounds_of
+from decisions import answer, rounds_of
 
 
 def summary(run):
@@ -27,9 +27,7 @@ def summary(run):
         tied = sum(1 for a, b in returns if a == b)
         zero = sum(1 for a, b in returns if a == 0 and b == 0)
         near = sum(1 for a, b in returns if abs(a - b) <= 1e-6)
-        answers = collections.Counter(
-            r["outcome"]["Answered"] for r in recs if isinstance(r.get("outcome"), dict) and "Answered" in r["outcome"]
-        )
+        answers = collections.Counter(a for a in map(answer, recs) if a is not None)
         total.update(queries=len(recs), tied=tied, zero=zero, near=near, **{k.lower(): v for k, v in answers.items()})
         print(f"| {rid} | {len(recs)} | {tied} | {zero} | {near} | {answers['Left']} / {answers['Right']} / {answers['Equal']} |")
     q = max(total["queries"], 1)
