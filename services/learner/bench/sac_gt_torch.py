@@ -6,7 +6,8 @@ It runs the schedule of a roved sac-gt run with an independent SAC: the
 update is reference_torch.Sac (B-Pref's update, Adam 1e-4, 3 hidden layers
 of 256, learned temperature from 0.1, target entropy -|A|, Polyak 5e-3
 every 2 updates), on the same environments (roved_env.Env, the module the
-actor loads):
+actor loads, seeded as a roved run of the same seed seeds them; `--env-seed`
+seeds them apart from the networks, noise and batches):
 
 - `--seed-steps` uniformly random actions, then actions sampled from the
   policy, whose weights the actor takes every `--publish-every` updates
@@ -16,15 +17,17 @@ actor loads):
   the target bootstraps through time-limit ends (only `terminated` stops
   it);
 - every `--eval-every` steps, `--eval-episodes` episodes with the mean
-  action tanh(mu) of the actor's weights on an env seeded seed + 1,000,003; an episode succeeds if
-  info['success'] was ever 1.
+  action tanh(mu) of the actor's weights on an env seeded env seed +
+  1,000,003; an episode succeeds if info['success'] was ever 1.
 
 `--init` sets how every Linear layer starts: `torch` (PyTorch's default),
 `orthogonal` (B-Pref's weight_init: orthogonal weights, zero biases) or
 `kaiming` (roved's, candle's Linear: Kaiming-normal weights for ReLU with
 fan-in, biases uniform in +-1/sqrt(fan-in)).
 
-Prints one CSV line per evaluation: env_steps,success_rate,mean_return.
+Prints one CSV line per evaluation: env_steps,success_rate,mean_return
+(and cross_success_rate,cross_mean_return with `--cross-eval-seed`: the
+same policy on another seed's evaluation episodes).
 """
 import argparse
 import os
@@ -85,6 +88,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task", default="drawer-close-v3")
     ap.add_argument("--seed", type=int, required=True)
+    ap.add_argument("--env-seed", type=int, help="seed of the environments (default: --seed); the networks, noise and batches follow --seed")
+    ap.add_argument("--cross-eval-seed", type=int,
+                    help="also evaluate each time on the evaluation episodes of this env seed (two more CSV columns)")
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--seed-steps", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=256)
@@ -98,8 +104,10 @@ def main():
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    env = Env(args.task, args.seed, False)
-    eval_env = Env(args.task, args.seed + 1_000_003, False)
+    env_seed = args.seed if args.env_seed is None else args.env_seed
+    env = Env(args.task, env_seed, False)
+    eval_env = Env(args.task, env_seed + 1_000_003, False)
+    cross_env = None if args.cross_eval_seed is None else Env(args.task, args.cross_eval_seed + 1_000_003, False)
     if (env.obs_dim, env.action_dim) != (reference_torch.OBS, reference_torch.ACT):
         sys.exit(f"{args.task}: obs {env.obs_dim}, action {env.action_dim}; reference_torch is built for {reference_torch.OBS}, {reference_torch.ACT}")
 
@@ -117,7 +125,7 @@ def main():
     buf_rew = np.zeros((n, 1), np.float32)
     buf_not_done = np.zeros((n, 1), np.float32)
 
-    print("env_steps,success_rate,mean_return", flush=True)
+    print("env_steps,success_rate,mean_return" + ("" if cross_env is None else ",cross_success_rate,cross_mean_return"), flush=True)
     started = time.time()
     obs, updates = obs_of(env.reset()), 0
     for step in range(n):
@@ -139,7 +147,11 @@ def main():
                 behaviour.load_state_dict(sac.actor.state_dict())
         if (step + 1) % args.eval_every == 0:
             rate, ret = evaluate(behaviour, eval_env, args.eval_episodes)
-            print(f"{step + 1},{rate:.2f},{ret:.1f}", flush=True)
+            line = f"{step + 1},{rate:.2f},{ret:.1f}"
+            if cross_env is not None:
+                rate, ret = evaluate(behaviour, cross_env, args.eval_episodes)
+                line += f",{rate:.2f},{ret:.1f}"
+            print(line, flush=True)
     print(f"# {n} env steps, {updates} updates, {time.time() - started:.0f} s", file=sys.stderr)
 
 
