@@ -20,10 +20,8 @@ seeds them apart from the networks, noise and batches):
   action tanh(mu) of the actor's weights on an env seeded env seed +
   1,000,003; an episode succeeds if info['success'] was ever 1.
 
-`--init` sets how every Linear layer starts: `torch` (PyTorch's default),
-`orthogonal` (B-Pref's weight_init: orthogonal weights, zero biases) or
-`kaiming` (roved's, candle's Linear: Kaiming-normal weights for ReLU with
-fan-in, biases uniform in +-1/sqrt(fan-in)).
+`--init` sets how every Linear layer starts: `torch` (PyTorch's default)
+or `orthogonal` (B-Pref's weight_init: orthogonal weights, zero biases).
 
 Prints one CSV line per evaluation: env_steps,success_rate,mean_return
 (and cross_success_rate,cross_mean_return with `--cross-eval-seed`: the
@@ -71,17 +69,11 @@ def evaluate(actor, env, episodes):
     return successes / episodes, returns / episodes
 
 
-def initialise(module, how):
+def orthogonal(module):
     for m in module.modules():
-        if not isinstance(m, torch.nn.Linear):
-            continue
-        if how == "orthogonal":
+        if isinstance(m, torch.nn.Linear):
             torch.nn.init.orthogonal_(m.weight)
             torch.nn.init.zeros_(m.bias)
-        elif how == "kaiming":
-            torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
-            bound = m.in_features ** -0.5
-            torch.nn.init.uniform_(m.bias, -bound, bound)
 
 
 def main():
@@ -97,9 +89,12 @@ def main():
     ap.add_argument("--publish-every", type=int, default=250)
     ap.add_argument("--eval-every", type=int, default=2500)
     ap.add_argument("--eval-episodes", type=int, default=10)
-    ap.add_argument("--init", choices=["torch", "orthogonal", "kaiming"], default="torch")
+    ap.add_argument("--init", choices=["torch", "orthogonal"], default="torch")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
+    for flag in ("steps", "batch", "publish_every", "eval_every", "eval_episodes", "threads"):
+        if getattr(args, flag) < 1:
+            ap.error(f"--{flag.replace('_', '-')} must be at least 1")
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -112,9 +107,9 @@ def main():
         sys.exit(f"{args.task}: obs {env.obs_dim}, action {env.action_dim}; reference_torch is built for {reference_torch.OBS}, {reference_torch.ACT}")
 
     sac = reference_torch.Sac()
-    if args.init != "torch":
-        initialise(sac.actor, args.init)
-        initialise(sac.critic, args.init)
+    if args.init == "orthogonal":
+        orthogonal(sac.actor)
+        orthogonal(sac.critic)
         sac.target.load_state_dict(sac.critic.state_dict())
     behaviour = reference_torch.Actor()
     behaviour.load_state_dict(sac.actor.state_dict())
