@@ -53,6 +53,11 @@ class Actor(nn.Module):
         super().__init__()
         self.trunk = mlp(OBS, 2 * ACT)
 
+    def mean_action(self, obs):
+        """The deterministic action tanh(mu), as evaluation takes it."""
+        mu, _ = self.trunk(obs).chunk(2, dim=-1)
+        return torch.tanh(mu)
+
     def sample(self, obs):
         mu, log_std = self.trunk(obs).chunk(2, dim=-1)
         lo, hi = LOG_STD

@@ -58,8 +58,7 @@ def evaluate(actor, env, episodes):
         obs, success = obs_of(env.reset()), False
         while True:
             with torch.no_grad():
-                mu, _ = actor.trunk(torch.from_numpy(obs.copy()).unsqueeze(0)).chunk(2, dim=-1)
-                action = torch.tanh(mu)[0].numpy()
+                action = actor.mean_action(torch.from_numpy(obs.copy()).unsqueeze(0))[0].numpy()
             obs, reward, terminated, truncated, s = act(env, action)
             returns += reward
             success |= s > 0.0
