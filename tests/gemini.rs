@@ -418,13 +418,20 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
         std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let preferences = lines.iter().filter(|l| l["answer"] == "left" || l["answer"] == "right").count();
     assert!(vle > 0 && used < 50 && checked == preferences && checked >= 5, "VLE labels {vle}, oracle queries {used}, checked {checked} of {preferences}");
-    // Paid once, charged once; the quota ended the oracle's share.
+    // Paid once, charged once, and never past the quota.
     let cached = lines.iter().filter(|l| l["answer"] != "compared").count();
-    let paid = standin.seen.lock().unwrap().iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
+    let seen = standin.seen.lock().unwrap();
+    let paid = seen.iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
     assert_eq!((used, cached), (paid, paid), "{s}");
-    if paid == 21 {
-        assert_eq!(fig(&s, "oracle", "exhausted"), 1.0, "{s}");
-    }
+    // The gateway counts itself exhausted exactly when a call met the
+    // spent quota (a 429 after the storm's). Whether a run meets it
+    // depends on how many pairs its later rounds leave uncertain: with
+    // none or one, 20 or 21 are paid and no call meets it. The test above
+    // meets it every time.
+    assert!(paid <= 21, "{paid} comparisons paid past the quota");
+    let quota_hits = seen.iter().skip(STORM).filter(|r| r.status == 429).count();
+    println!("comparisons paid {paid}, calls that met the quota {quota_hits}");
+    assert_eq!(fig(&s, "oracle", "exhausted"), f64::from(u8::from(quota_hits > 0)), "{quota_hits} calls met the quota; {s}");
     key_nowhere(&dir);
 }
 
