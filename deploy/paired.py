@@ -25,12 +25,11 @@ def figures(item):
     seed = re.search(r"-s(\d+)/?$", item)
     if not seed:
         sys.exit(f"{item}: neither a run directory named ...-s<seed> nor s<seed>=<last3>/<half>")
-    path = os.path.join(item, "metrics.csv")
     if not os.path.isdir(item):
         sys.exit(f"{item}: no such run directory")
     if not os.path.exists(os.path.join(item, "summary.json")):
         sys.exit(f"{item}: no summary.json, the run has not finished")
-    return (int(seed[1]), *success_figures(list(csv.DictReader(open(path)))))
+    return (int(seed[1]), *success_figures(list(csv.DictReader(open(os.path.join(item, "metrics.csv"))))))
 
 
 def success_figures(rows):

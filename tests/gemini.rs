@@ -137,6 +137,18 @@ impl Script {
     }
 }
 
+/// Comparisons the stand-in was paid for: its 200s to a comparison's second
+/// step, the one that carries no images.
+fn paid(seen: &[Seen]) -> usize {
+    seen.iter().filter(|r| r.status == 200 && r.images().is_empty()).count()
+}
+
+/// Calls that met the spent per-day quota: the 429s after the first
+/// `STORM` calls' rate limits.
+fn quota_hits(seen: &[Seen]) -> usize {
+    seen.iter().skip(STORM).filter(|r| r.status == 429).count()
+}
+
 /// Follows the run's transitions and states: observations, and the frames the
 /// gateway will render, hashed.
 /// This process's one renderer, shared by its tests: Python and
@@ -287,7 +299,7 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     // before the pause can still be waiting there for its frames to be
     // rendered (and then be answered 200 to a dead gateway), so the
     // stand-in must also have answered every call it took.
-    let paid_now = |s: &StandIn| s.seen.lock().unwrap().iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
+    let paid_now = |s: &StandIn| paid(&s.seen.lock().unwrap());
     assert!(wait_until(Duration::from_secs(240), || paid_now(&standin) >= 6), "6 comparisons paid");
     paused.store(true, Ordering::SeqCst);
     std::thread::sleep(Duration::from_millis(1500));
@@ -322,7 +334,7 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     // Each comparison was paid once and charged once, across the crash:
     // the stand-in's answered second steps, the cache's lines and the
     // ledger agree.
-    let paid = seen.iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
+    let paid = paid(&seen);
     assert_eq!(paid, PAID_BEFORE_QUOTA, "comparisons answered before the quota");
     let lines: Vec<serde_json::Value> =
         std::fs::read_to_string(dir.join("oracle-cache.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
@@ -348,7 +360,7 @@ fn a_gemini_run_learns_from_answers_on_the_right_frames_within_the_pace_the_quot
     }
     let most = (0..at.len()).map(|i| at[i..].iter().take_while(|t| t.duration_since(at[i]) < Duration::from_millis(59_500)).count()).max().unwrap_or(0);
     println!("Gemini calls {}, most in any 59.5 s: {most} (limit {RPM} a minute)", at.len());
-    let quota_hits = seen.iter().skip(STORM).filter(|r| r.status == 429).count();
+    let quota_hits = quota_hits(&seen);
     assert!((1..=4).contains(&quota_hits), "{quota_hits} calls met the spent quota (4 in flight at most)");
 
     // Every oracle label the learner got is the ground truth's on the
@@ -421,7 +433,7 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
     // Paid once, charged once, and never past the quota.
     let cached = lines.iter().filter(|l| l["answer"] != "compared").count();
     let seen = standin.seen.lock().unwrap();
-    let paid = seen.iter().filter(|r| r.status == 200 && r.images().is_empty()).count();
+    let paid = paid(&seen);
     assert_eq!((used, cached), (paid, paid), "{s}");
     // The gateway counts itself exhausted exactly when a call met the
     // spent quota (a 429 after the storm's). Whether a run meets it
@@ -429,7 +441,7 @@ fn a_roved_run_asks_gemini_for_its_uncertain_share_only_and_takes_the_truths_ans
     // none or one, 20 or 21 are paid and no call meets it. The test above
     // meets it every time.
     assert!(paid <= 21, "{paid} comparisons paid past the quota");
-    let quota_hits = seen.iter().skip(STORM).filter(|r| r.status == 429).count();
+    let quota_hits = quota_hits(&seen);
     println!("comparisons paid {paid}, calls that met the quota {quota_hits}");
     assert_eq!(fig(&s, "oracle", "exhausted"), f64::from(u8::from(quota_hits > 0)), "{quota_hits} calls met the quota; {s}");
     key_nowhere(&dir);
