@@ -149,8 +149,6 @@ fn quota_hits(seen: &[Seen]) -> usize {
     seen.iter().skip(STORM).filter(|r| r.status == 429).count()
 }
 
-/// Follows the run's transitions and states: observations, and the frames the
-/// gateway will render, hashed.
 /// This process's one renderer, shared by its tests: Python and
 /// Meta-World run on one thread of a process, and a second rendering env
 /// made after the first would render black.
@@ -191,7 +189,8 @@ impl Watch {
     }
 }
 
-/// Follows the transitions and states of a run of `procs` processes.
+/// Follows the transitions and states of a run of `procs` processes: their
+/// observations, and the frames the gateway will render, hashed.
 fn watch(run: &Run, name: &str, truth: Shared, procs: u16) -> Watch {
     let z = roved_runtime::config::ZenohSection { connect: (0..procs).map(|i| format!("tcp/127.0.0.1:{}", run.base + i)).collect(), ..Default::default() };
     let session = zenoh::open(roved_runtime::args::zenoh_config(&z).unwrap()).wait().unwrap();
