@@ -432,6 +432,15 @@ impl Learner {
                 &entropy_reward
             }
         };
+        let scale = self.cfg.sac.reward_scale as f32;
+        let scaled: Vec<f32>;
+        let reward = if scale == 1.0 {
+            reward
+        } else {
+            scaled = reward.iter().map(|r| r * scale).collect();
+            &scaled
+        };
+        self.stats.last_batch_reward = reward.iter().sum::<f32>() / reward.len().max(1) as f32;
         let start = Instant::now();
         self.stats.last_update = self.sac.update(&batch, reward, &mut self.rng)?;
         self.stats.timing.sac += start.elapsed();
@@ -831,6 +840,18 @@ mod tests {
         assert!(drive(&mut l).is_empty());
         assert_eq!(l.sac.updates(), 900);
         assert!(l.replay.rewards().iter().all(|&r| r == 7.0));
+    }
+
+    #[test]
+    fn sac_trains_on_the_reward_times_its_scale_and_the_buffer_keeps_it_unscaled() {
+        for (scale, seen) in [(1.0, 7.0), (0.25, 1.75)] {
+            let mut c = cfg(Method::SacGt);
+            c.sac.reward_scale = scale;
+            let mut l = Learner::new(&c, 3, 2).unwrap();
+            drive(&mut l);
+            assert_eq!(figure(&l, "sac_batch_reward"), seen);
+            assert!(l.replay.rewards().iter().all(|&r| r == 7.0));
+        }
     }
 
     #[test]

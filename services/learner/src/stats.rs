@@ -59,6 +59,9 @@ pub struct Stats {
     pub(crate) timing: Timing,
     pub(crate) reward_history: Vec<RewardTrainStats>,
     pub(crate) last_update: UpdateStats,
+    /// The mean reward of the last SAC batch, as SAC trained on it (times
+    /// `sac.reward_scale`).
+    pub(crate) last_batch_reward: f32,
     pub(crate) rejected_transitions: u64,
     /// Steps of batches made for another learner epoch (dropped).
     pub(crate) foreign_epoch_steps: u64,
@@ -97,6 +100,7 @@ impl Stats {
             ("reward_accuracy".into(), last.accuracy as f64),
             ("critic_loss".into(), self.last_update.critic_loss as f64),
             ("alpha".into(), self.last_update.alpha as f64),
+            ("sac_batch_reward".into(), self.last_batch_reward as f64),
             ("rejected_transitions".into(), self.rejected_transitions as f64),
             ("foreign_epoch_steps".into(), self.foreign_epoch_steps as f64),
             ("frame_wait_timeouts".into(), self.frame_wait_timeouts as f64),

@@ -333,6 +333,10 @@ pub struct SacConfig {
     /// Gradient updates right after the critic reset that ends the
     /// unsupervised phase (B-Pref `reset_update`).
     pub reset_updates: u64,
+    /// SAC trains on the reward times this, whatever its source (the
+    /// learned, ground-truth, VLE or entropy reward). 1 in B-Pref and the
+    /// paper.
+    pub reward_scale: f64,
 }
 
 impl Default for SacConfig {
@@ -355,6 +359,7 @@ impl Default for SacConfig {
             publish_every: 250,
             replay_capacity: 1_000_000,
             reset_updates: 100,
+            reward_scale: 1.0,
         }
     }
 }
@@ -969,7 +974,7 @@ impl RunConfig {
             }
         }
         let (a, f) = (&self.adapt, &self.filter);
-        for (name, v) in [("adapt.temperature", a.temperature), ("adapt.lr", a.lr)] {
+        for (name, v) in [("adapt.temperature", a.temperature), ("adapt.lr", a.lr), ("sac.reward_scale", self.sac.reward_scale)] {
             if v.is_nan() || v <= 0.0 || v.is_infinite() {
                 return Err(ConfigError::invalid(name, "must be a positive number"));
             }
@@ -1156,5 +1161,14 @@ mod tests {
             assert!(e.contains("vle.mesh_detail must be above 0 and at most 1"), "{bad}: {e}");
         }
         assert_eq!(RunConfig::load(None, &["vle.mesh_detail=0.2".into()]).unwrap().vle.mesh_detail, 0.2);
+    }
+
+    #[test]
+    fn a_reward_scale_that_is_not_a_positive_number_is_refused() {
+        for bad in ["0.0", "-1.0", "nan", "inf"] {
+            let e = RunConfig::load(None, &[format!("sac.reward_scale={bad}")]).unwrap_err().to_string();
+            assert!(e.contains("sac.reward_scale must be a positive number"), "{bad}: {e}");
+        }
+        assert_eq!(RunConfig::load(None, &["sac.reward_scale=10.0".into()]).unwrap().sac.reward_scale, 10.0);
     }
 }
