@@ -1145,30 +1145,29 @@ mod tests {
         assert!(e.contains("/nonexistent/x.toml"), "{e}");
     }
 
+    /// Each of `bad` as `key`'s value stops the load with `message`.
+    fn refused(key: &str, bad: &[&str], message: &str) {
+        for b in bad {
+            let e = RunConfig::load(None, &[format!("{key}={b}")]).unwrap_err().to_string();
+            assert!(e.contains(message), "{key}={b}: {e}");
+        }
+    }
+
     #[test]
     fn a_labeller_niceness_outside_0_to_19_is_refused() {
-        for bad in ["-1", "20"] {
-            let e = RunConfig::load(None, &[format!("vle.nice={bad}")]).unwrap_err().to_string();
-            assert!(e.contains("vle.nice must be 0 to 19"), "{bad}: {e}");
-        }
+        refused("vle.nice", &["-1", "20"], "vle.nice must be 0 to 19");
         assert_eq!(RunConfig::load(None, &["vle.nice=19".into()]).unwrap().vle.nice, 19);
     }
 
     #[test]
     fn a_mesh_detail_outside_zero_to_one_is_refused() {
-        for bad in ["0.0", "-0.5", "1.5", "nan"] {
-            let e = RunConfig::load(None, &[format!("vle.mesh_detail={bad}")]).unwrap_err().to_string();
-            assert!(e.contains("vle.mesh_detail must be above 0 and at most 1"), "{bad}: {e}");
-        }
+        refused("vle.mesh_detail", &["0.0", "-0.5", "1.5", "nan"], "vle.mesh_detail must be above 0 and at most 1");
         assert_eq!(RunConfig::load(None, &["vle.mesh_detail=0.2".into()]).unwrap().vle.mesh_detail, 0.2);
     }
 
     #[test]
     fn a_reward_scale_that_is_not_a_positive_number_is_refused() {
-        for bad in ["0.0", "-1.0", "nan", "inf"] {
-            let e = RunConfig::load(None, &[format!("sac.reward_scale={bad}")]).unwrap_err().to_string();
-            assert!(e.contains("sac.reward_scale must be a positive number"), "{bad}: {e}");
-        }
+        refused("sac.reward_scale", &["0.0", "-1.0", "nan", "inf"], "sac.reward_scale must be a positive number");
         assert_eq!(RunConfig::load(None, &["sac.reward_scale=10.0".into()]).unwrap().sac.reward_scale, 10.0);
     }
 }
