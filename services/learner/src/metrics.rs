@@ -16,6 +16,7 @@ pub const EXPORTS: &[Export] = &[
     Export::counter("updates", "learner_sac_updates_total", "SAC gradient updates"),
     Export::gauge("critic_loss", "learner_sac_critic_loss", "The critic's loss at the latest SAC update"),
     Export::gauge("alpha", "learner_sac_alpha", "SAC's entropy temperature at the latest update"),
+    Export::gauge("sac_batch_reward", "learner_sac_batch_reward", "The mean reward of the latest SAC batch, as SAC trained on it (times sac.reward_scale)"),
     Export::counter("reward_rounds", "learner_reward_updates_total", "Reward-model trainings (one a feedback round)"),
     Export::gauge("reward_last_loss", "learner_reward_loss", "The reward ensemble's Bradley-Terry loss over the last tenth of its latest training's steps"),
     Export::gauge("reward_accuracy", "learner_reward_accuracy", "The reward ensemble's accuracy on its preference buffer after its latest training"),
