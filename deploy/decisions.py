@@ -86,6 +86,35 @@ def tensors(path):
     return out
 
 
+def mlp(w, h, hidden, out):
+    """The forward pass of a checkpointed MLP (layers l0, l1, ...) on the
+    rows of h: `hidden` after every layer but the last, `out` after it."""
+    layers = len([k for k in w if k.endswith(".weight")])
+    for layer in range(layers):
+        h = h @ w[f"l{layer}.weight"].T + w[f"l{layer}.bias"]
+        h = out(h) if layer == layers - 1 else hidden(h)
+    return h
+
+
+def reward_members(run):
+    """The tensors of each reward model in a run's last checkpoint; exits
+    with a message naming the directory when it holds none."""
+    directory = os.path.join(run, "checkpoints", "latest")
+    names = sorted(f for f in os.listdir(directory) if f.startswith("reward-") and f.endswith(".safetensors")) \
+        if os.path.isdir(directory) else []
+    if not names:
+        sys.exit(f"{directory}: no reward-<i>.safetensors (a run that learned a reward, with a checkpoint)")
+    return [tensors(os.path.join(directory, f)) for f in names]
+
+
+def learned_reward(members, x):
+    """The ensemble-mean learned reward of the rows x = [obs, action] under
+    reward models (reward_members' list), as the learner computes it:
+    LeakyReLU 0.01 hidden layers, tanh output."""
+    leaky = lambda h: np.where(h > 0, h, 0.01 * h)  # noqa: E731
+    return np.mean([mlp(w, x, leaky, np.tanh)[:, 0] for w in members], 0)
+
+
 def buffer_at_end(run):
     """The VLE pairs of the final preference buffer against the ground
     truth. The buffer holds, in the log's order, the answered pairs of the

@@ -7,8 +7,9 @@ ensemble, safetensors) and the oracle gateway's ground truth
 (oracle-gt/gt-steps-0.bin), recomputes the ensemble-mean reward of every
 stored (s, a) with numpy, and prints its correlation with the ground-truth
 reward, the check that it equals the relabelled rewards stored in the replay
-buffer, and how often it ranks random 50-step segment pairs of one episode
-the way the ground truth does. Then the gripper: drawer-close's reward is
+buffer, how often it ranks random 50-step segment pairs of one episode
+the way the ground truth does, and the spread of either reward per step
+(standard deviation and percentiles over the buffer). Then the gripper: drawer-close's reward is
 zero unless the gripper action (the last action dimension) is positive or the
 drawer is shut, so it prints per quarter of the buffer how often the stored
 (sampled) actions and the deterministic policy tanh(mu) on the same states
@@ -17,7 +18,7 @@ close the gripper, and the true and learned reward on either side
 `decisions.tensors`).
 """
 import numpy as np, sys, tomllib
-from decisions import tensors as load
+from decisions import learned_reward, mlp, reward_members, tensors as load
 run = sys.argv[1]
 buf = load(f'{run}/checkpoints/latest/buffers.safetensors')
 x = np.concatenate([buf['obs'], buf['actions']], 1)
@@ -30,15 +31,7 @@ truth[rec['step']] = rec['reward']
 gt = truth[seq]
 if np.isnan(gt).any():
     sys.exit(f'{run}: {int(np.isnan(gt).sum())} replay steps have no ground truth in oracle-gt/gt-steps-0.bin')
-def mlp(w, h, hidden, out):
-    """The forward pass of a checkpointed MLP (layers l0, l1, ...)."""
-    L = len([k for k in w if k.endswith('.weight')])
-    for l in range(L):
-        h = h @ w[f'l{l}.weight'].T + w[f'l{l}.bias']
-        h = out(h) if l == L-1 else hidden(h)
-    return h
-leaky = lambda h: np.where(h > 0, h, 0.01*h)
-r = np.mean([mlp(load(f'{run}/checkpoints/latest/reward-{i}.safetensors'), x, leaky, np.tanh)[:, 0] for i in range(3)], 0)
+r = learned_reward(reward_members(run), x)
 def rank(a): return np.argsort(np.argsort(a))
 def r3(v): return round(float(v), 3)
 print('rows', len(r), 'pearson', np.corrcoef(r, gt)[0,1], 'spearman', np.corrcoef(rank(r), rank(gt))[0,1])
@@ -53,6 +46,9 @@ for _ in range(2000):
     n += 1; agree += (ga > gb) == (ra > rb)
 print('segment-pair agreement with GT', agree / n, 'of', n)
 print('gt mean by quarter of buffer', [r3(q.mean()) for q in np.array_split(gt, 4)])
+pct = [1, 25, 50, 75, 99]
+print('per-step reward: std learned', r3(r.std()), 'true', r3(gt.std()),
+      '| percentiles', pct, 'learned', [r3(v) for v in np.percentile(r, pct)], 'true', [r3(v) for v in np.percentile(gt, pct)])
 
 # The gripper. Meta-World's drawer-close reward is the Hamacher product of
 # reaching (itself Hamacher-multiplied by max(0, min(a[-1], 1))) and the

@@ -23,6 +23,13 @@ seeds them apart from the networks, noise and batches):
 `--init` sets how every Linear layer starts: `torch` (PyTorch's default)
 or `orthogonal` (B-Pref's weight_init: orthogonal weights, zero biases).
 
+`--reward-from runs/<run>` trains SAC on a roved run's final learned reward
+instead of Meta-World's: the ensemble mean of the reward models in the run's
+checkpoints/latest (LeakyReLU hidden layers, tanh output, on [obs, action]),
+fixed from the first step. The evaluation still scores the true success and
+return. `--reward-scale` multiplies whichever reward SAC trains on, as
+roved's `sac.reward_scale` does.
+
 Prints one CSV line per evaluation: env_steps,success_rate,mean_return
 (and cross_success_rate,cross_mean_return with `--cross-eval-seed`: the
 same policy on another seed's evaluation episodes).
@@ -38,9 +45,11 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "..", "sim", "python"))
+sys.path.insert(0, os.path.join(HERE, "..", "..", "..", "deploy"))
 
 import reference_torch  # noqa: E402
 from roved_env import Env  # noqa: E402
+from decisions import learned_reward, reward_members  # noqa: E402
 
 
 def obs_of(raw):
@@ -90,10 +99,15 @@ def main():
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--init", choices=["torch", "orthogonal"], default="torch")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--reward-from", metavar="RUN", help="train on this roved run's final learned reward, fixed")
+    ap.add_argument("--reward-scale", type=float, default=1.0, help="multiply the reward SAC trains on (default 1)")
     args = ap.parse_args()
     for flag in ("steps", "batch", "publish_every", "eval_every", "eval_episodes", "threads"):
         if getattr(args, flag) < 1:
             ap.error(f"--{flag.replace('_', '-')} must be at least 1")
+    if not (np.isfinite(args.reward_scale) and args.reward_scale > 0):
+        ap.error("--reward-scale must be a positive number")
+    members = None if args.reward_from is None else reward_members(args.reward_from)
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -129,7 +143,9 @@ def main():
             with torch.no_grad():
                 action = behaviour.sample(torch.from_numpy(obs.copy()).unsqueeze(0))[0][0].numpy()
         next_obs, reward, terminated, truncated, _ = act(env, action)
-        buf_obs[step], buf_act[step], buf_rew[step], buf_next[step] = obs, action, reward, next_obs
+        if members is not None:
+            reward = float(learned_reward(members, np.concatenate([obs, action])[None, :])[0])
+        buf_obs[step], buf_act[step], buf_rew[step], buf_next[step] = obs, action, reward * args.reward_scale, next_obs
         buf_not_done[step] = 0.0 if terminated else 1.0
         obs = obs_of(env.reset()) if terminated or truncated else next_obs
 
