@@ -9,9 +9,9 @@ stored (s, a) with numpy, and prints its correlation with the ground-truth
 reward, the check that it equals the relabelled rewards stored in the replay
 buffer, how often it ranks random 50-step segment pairs of one episode
 the way the ground truth does, and the spread of either reward per step
-(standard deviation and percentiles over the buffer). Then the gripper: drawer-close's reward is
-zero unless the gripper action (the last action dimension) is positive or the
-drawer is shut, so it prints per quarter of the buffer how often the stored
+(standard deviation and percentiles over the buffer). Then the gripper:
+drawer-close's reward is zero unless the gripper action (the last action
+dimension) is positive or the drawer is shut, so it prints per quarter of the buffer how often the stored
 (sampled) actions and the deterministic policy tanh(mu) on the same states
 close the gripper, and the true and learned reward on either side
 (drawer-close-v3 runs only). Needs only numpy (safetensors files are read by
