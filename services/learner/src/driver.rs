@@ -254,6 +254,8 @@ impl<'a> Driver<'a> {
                             budget = batch.oracle_budget,
                             prefs = self.learner.prefs().len(),
                             ?stats,
+                            alpha = self.learner.stats().last_update.alpha,
+                            sac_batch_reward = self.learner.stats().last_batch_reward,
                             "feedback round"
                         );
                         let times = self.round_times();
