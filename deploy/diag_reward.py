@@ -11,11 +11,11 @@ buffer, how often it ranks random 50-step segment pairs of one episode
 the way the ground truth does, and the spread of either reward per step
 (standard deviation and percentiles over the buffer). Then the gripper:
 drawer-close's reward is zero unless the gripper action (the last action
-dimension) is positive or the drawer is shut, so it prints per quarter of the buffer how often the stored
-(sampled) actions and the deterministic policy tanh(mu) on the same states
-close the gripper, and the true and learned reward on either side
-(drawer-close-v3 runs only). Needs only numpy (safetensors files are read by
-`decisions.tensors`).
+dimension) is positive or the drawer is shut, so it prints per quarter of
+the buffer how often the stored (sampled) actions and the deterministic
+policy tanh(mu) on the same states close the gripper, and the true and
+learned reward on either side (drawer-close-v3 runs only). Needs only
+numpy (safetensors files are read by `decisions.tensors`).
 """
 import numpy as np, sys, tomllib
 from decisions import learned_reward, mlp, reward_members, tensors as load
